@@ -1,0 +1,1 @@
+"""Data: the synthetic nuScenes-format world, the nuScenes index, dataset and datamodule."""

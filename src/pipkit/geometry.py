@@ -1,0 +1,59 @@
+"""Rigid transforms in the conventions of DESIGN.md.
+
+Transforms are 4x4 homogeneous matrices named ``<to>_from_<from>``; they compose left to
+right: ``ego_from_global @ global_from_cam == ego_from_cam``. Quaternions are nuScenes'
+``(w, x, y, z)``. Angles are radians; lengths metres.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from pyquaternion import Quaternion
+
+
+def se3(rotation_wxyz: Sequence[float], translation: Sequence[float]) -> np.ndarray:
+    """4x4 transform from a nuScenes (w, x, y, z) rotation and an (x, y, z) translation."""
+    mat = np.eye(4, dtype=np.float64)
+    mat[:3, :3] = Quaternion(list(rotation_wxyz)).rotation_matrix
+    mat[:3, 3] = np.asarray(translation, dtype=np.float64)
+    return mat
+
+
+def invert_se3(mat: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid transform (4, 4) without a general matrix inverse."""
+    rot = mat[:3, :3]
+    inv = np.eye(4, dtype=mat.dtype)
+    inv[:3, :3] = rot.T
+    inv[:3, 3] = -rot.T @ mat[:3, 3]
+    return inv
+
+
+def transform_points(mat: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to points ``(..., 3)`` (or ``(..., 2)`` on the z=0 plane)."""
+    points = np.asarray(points, dtype=np.float64)
+    dim = points.shape[-1]
+    if dim == 2:
+        xyz = np.concatenate([points, np.zeros(points.shape[:-1] + (1,))], axis=-1)
+    elif dim == 3:
+        xyz = points
+    else:
+        raise ValueError(f"points must end in 2 or 3 coordinates, got shape {points.shape}")
+    out = xyz @ mat[:3, :3].T + mat[:3, 3]
+    return out[..., :dim]
+
+
+def yaw_from_rotation(mat: np.ndarray) -> float:
+    """Heading (rad) of the x axis of a rotation or transform, about +z."""
+    return float(np.arctan2(mat[1, 0], mat[0, 0]))
+
+
+def quat_from_yaw(yaw_rad: float) -> list[float]:
+    """nuScenes (w, x, y, z) quaternion of a rotation by ``yaw_rad`` about +z."""
+    return [float(np.cos(yaw_rad / 2.0)), 0.0, 0.0, float(np.sin(yaw_rad / 2.0))]
+
+
+def wrap_angle(angle_rad: np.ndarray | float) -> np.ndarray | float:
+    """Wrap angles to [-pi, pi)."""
+    return (np.asarray(angle_rad) + np.pi) % (2.0 * np.pi) - np.pi
