@@ -1,0 +1,88 @@
+"""Base classes of the registry's kinds; each docstring is that kind's contract.
+
+A component is any subclass registered under its kind (see :mod:`pipkit.registry`).
+Tensors follow DESIGN.md: the ego frame of the current key frame, metres, and the paper's
+symbols (B batch, T_h history frames, N_v cameras, N_A agent queries, N_I map instances,
+N_P points per instance, K modes, T_f future steps, C channels).
+"""
+
+from __future__ import annotations
+
+from torch import nn
+from torch.utils.data import Dataset
+
+
+class Backbone(nn.Module):
+    """Image feature extractor shared by every camera and history frame.
+
+    ``forward(imgs (N, 3, H, W)) -> list[Tensor]`` of multi-scale feature maps
+    ``(N, C, H / s, W / s)``, finest first, where N = B * T_h * N_v. Exposes
+    ``out_channels: int`` (C of every level) and ``strides: tuple[int, ...]``. It never
+    downloads weights: a ``pretrained`` argument is a local checkpoint path.
+    """
+
+
+class BEVEncoder(nn.Module):
+    """Lifts multi-view image features to a bird's-eye-view grid in the current ego frame.
+
+    ``forward(feats, img_from_ego (B, T_h, N_v, 4, 4), ego_from_past (B, T_h, 4, 4),
+    image_size_hw) -> Tensor (B, C, H_bev, W_bev)``; ``feats`` is the backbone's list with
+    the leading N split into (B, T_h, N_v). Exposes ``bev_channels``, ``bev_shape`` (H, W)
+    and ``bev_range_m`` (x_min, x_max, y_min, y_max); row i / column j of the grid cover
+    ego x / y in increasing order.
+    """
+
+
+class DetHead(nn.Module):
+    """3D agent detection from the BEV with N_A agent queries.
+
+    ``forward(bev) -> dict`` with per-layer ``det_logits (L, B, N_A, 10)``,
+    ``det_boxes (L, B, N_A, 10)`` (x, y, z, w, l, h, sin, cos, vx, vy) and the last
+    layer's ``agent_queries (B, N_A, C)`` that the Motion Interactor starts from.
+    """
+
+
+class MapHead(nn.Module):
+    """Online vectorized map from the BEV with N_I instance x N_P point queries.
+
+    ``forward(bev) -> dict`` with per-layer ``map_logits (L, B, N_I, 3)`` and
+    ``map_pts (L, B, N_I, N_P, 2)`` (ego frame, metres), and the last layer's
+    ``map_point_feats (B, N_I, N_P, C)``: the same contract for every map head, so the
+    interactor, the filters and the map encoder work with any of them.
+    """
+
+
+class MapEncoder(nn.Module):
+    """Encodes map polylines to one feature per instance (VectorNet-style).
+
+    ``forward(pts (..., N_I, N_P, 2), point_feats (..., N_I, N_P, C) | None) ->
+    (..., N_I, C)``. Points may be agent-centric; the encoder does not care which frame.
+    """
+
+
+class MapFilter(nn.Module):
+    """Agent-wise selection of the map instances each agent may attend to.
+
+    ``forward(map_scores (B, N_I), closest_dist_m (B, N_A, N_I)) -> mask (B, N_A, N_I)``
+    bool, True where the instance is kept. Parameter-free filters are still modules so
+    that every kind builds and moves the same way.
+    """
+
+
+class TrajDecoder(nn.Module):
+    """Multi-modal trajectories from the interacted motion queries.
+
+    ``forward(motion_queries (B, N_A, K, C), ...) -> dict`` with ``traj (B, N_A, K, T_f, 2)``
+    per-step offsets in the agent-centric frame and ``mode_logits (B, N_A, K)``;
+    decoder-specific extras (goal or heatmap logits) go in the same dict and its own
+    ``loss(...)`` terms are named in ``loss.weights``.
+    """
+
+
+class DatasetBase(Dataset):
+    """A map-style dataset of :class:`pipkit.data.types.Sample` key frames.
+
+    ``__getitem__(i) -> Sample`` in the current ego frame, ``__len__``; constructed from the
+    ``data`` config node. A missing or unreadable file raises
+    :class:`pipkit.errors.DataFileError` naming it.
+    """

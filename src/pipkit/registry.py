@@ -1,0 +1,355 @@
+"""The component registry: kinds, ``register`` / ``build`` / ``list``, entry-point plugins.
+
+Every swappable part of pipkit is an *entry* of a *kind*. The kinds are declared once, in
+:data:`KINDS`, each with the base class that built objects are checked against (its
+docstring is the kind's contract, see :mod:`pipkit.bases`).
+
+Built-in entries live in the modules of :data:`BUILTIN_MODULES`, imported on the first
+lookup. Outside packages add entries through the ``pipkit.plugins`` entry-point group: the
+entry point names a :class:`Plugin` (or a callable taking the :class:`Registry`), which
+registers its components explicitly and may name a Hydra config directory that the CLI
+adds to Hydra's search path. Plugins load lazily on the first lookup; a plugin that fails
+to load is a :class:`PluginWarning`, never a crash; ``PIPKIT_DISABLE_PLUGIN_AUTOLOAD=1``
+turns autoloading off.
+
+Example::
+
+    from pipkit.registry import register
+    from pipkit.bases import TrajDecoder
+
+    @register("traj_decoder", "my_decoder", aliases=("mine",))
+    class MyDecoder(TrajDecoder): ...
+
+    decoder = build("traj_decoder", {"name": "my_decoder", "hidden_dim": 256})
+"""
+
+from __future__ import annotations
+
+import contextlib
+import difflib
+import importlib
+import inspect
+import os
+import warnings
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from pathlib import Path
+from typing import Any, TypeVar
+
+from pipkit import bases
+from pipkit.bases import (  # re-exported: components subclass these
+    Backbone,
+    BEVEncoder,
+    DatasetBase,
+    DetHead,
+    MapEncoder,
+    MapFilter,
+    MapHead,
+    TrajDecoder,
+)
+from pipkit.errors import ConfigError, RegistryError
+
+ENTRY_POINT_GROUP = "pipkit.plugins"
+DISABLE_AUTOLOAD_ENV = "PIPKIT_DISABLE_PLUGIN_AUTOLOAD"
+
+
+@dataclass(frozen=True)
+class Kind:
+    """A kind of component: its name, the base class built objects must be, its contract."""
+
+    name: str
+    base: type
+    contract: str
+
+
+def _kind(name: str, base: type) -> Kind:
+    return Kind(name, base, inspect.cleandoc(base.__doc__ or ""))
+
+
+KINDS: dict[str, Kind] = {
+    k.name: k
+    for k in (
+        _kind("backbone", bases.Backbone),
+        _kind("bev_encoder", bases.BEVEncoder),
+        _kind("det_head", bases.DetHead),
+        _kind("map_head", bases.MapHead),
+        _kind("map_encoder", bases.MapEncoder),
+        _kind("map_filter", bases.MapFilter),
+        _kind("traj_decoder", bases.TrajDecoder),
+        _kind("dataset", bases.DatasetBase),
+    )
+}
+"""The one place where kinds are declared."""
+
+BUILTIN_MODULES: tuple[str, ...] = ("pipkit.data.dataset",)
+"""Modules whose ``@register`` decorators define the built-in entries."""
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One registered component."""
+
+    kind: str
+    name: str
+    factory: Callable[..., Any]
+    aliases: tuple[str, ...] = ()
+    module: str = ""
+    distribution: str | None = None
+    """The plugin distribution that registered it; None for built-ins."""
+
+    @property
+    def source(self) -> str:
+        return "builtin" if self.distribution is None else f"plugin ({self.distribution})"
+
+
+@dataclass(frozen=True)
+class Plugin:
+    """What a ``pipkit.plugins`` entry point names.
+
+    Attributes:
+        register: called once with the :class:`Registry`; adds the plugin's components.
+        config_dir: a directory of Hydra config groups (e.g. holding
+            ``model/traj_decoder/<name>.yaml``) added to Hydra's search path.
+    """
+
+    register: Callable[[Registry], None]
+    config_dir: str | Path | None = None
+
+
+class PluginWarning(UserWarning):
+    """A plugin could not be loaded; pipkit goes on without it."""
+
+
+T = TypeVar("T")
+
+
+@dataclass
+class Registry:
+    """Entries per kind, with aliases; see the module docstring."""
+
+    builtin_modules: tuple[str, ...] = BUILTIN_MODULES
+    entry_point_group: str = ENTRY_POINT_GROUP
+    _entries: dict[str, dict[str, Entry]] = field(default_factory=lambda: {k: {} for k in KINDS})
+    _aliases: dict[str, dict[str, str]] = field(default_factory=lambda: {k: {} for k in KINDS})
+    _config_dirs: list[Path] = field(default_factory=list)
+    _loading_distribution: str | None = None
+    _builtins_loaded: bool = False
+    _plugins_loaded: bool = False
+
+    # ----------------------------------------------------------------- registering
+    def register(
+        self, kind: str, name: str, aliases: tuple[str, ...] | list[str] = (), override: bool = False
+    ) -> Callable[[T], T]:
+        """Decorator registering a class (or factory) as ``name`` of ``kind``."""
+
+        def decorator(factory: T) -> T:
+            self.add(kind, name, factory, aliases=aliases, override=override)
+            return factory
+
+        return decorator
+
+    def add(
+        self,
+        kind: str,
+        name: str,
+        factory: Callable[..., Any],
+        aliases: tuple[str, ...] | list[str] = (),
+        override: bool = False,
+    ) -> Entry:
+        """Register ``factory`` as ``name`` of ``kind``; a taken name raises unless ``override``."""
+        self._check_kind(kind)
+        entry = Entry(
+            kind=kind,
+            name=name,
+            factory=factory,
+            aliases=tuple(aliases),
+            module=getattr(factory, "__module__", "") or "",
+            distribution=self._loading_distribution,
+        )
+        for label in (name, *entry.aliases):
+            owner = self._owner(kind, label)
+            if owner is not None and not (override and owner.name == name):
+                if override:
+                    raise RegistryError(
+                        f"{kind} alias '{label}' belongs to '{owner.name}' ({owner.module}); "
+                        f"override=True replaces only the entry of the same name"
+                    )
+                raise RegistryError(
+                    f"{kind} '{label}' is already registered by {owner.module} ({owner.source}); "
+                    f"{entry.module} tried to register it again (pass override=True to replace it on purpose)"
+                )
+        old = self._entries[kind].pop(name, None)
+        if old is not None:
+            for alias in old.aliases:
+                self._aliases[kind].pop(alias, None)
+        self._entries[kind][name] = entry
+        for alias in entry.aliases:
+            self._aliases[kind][alias] = name
+        return entry
+
+    # ------------------------------------------------------------------- looking up
+    def get(self, kind: str, name: str) -> Entry:
+        """The entry called ``name`` (or an alias of it); unknown -> RegistryError with suggestions."""
+        self._check_kind(kind)
+        self.ensure_loaded()
+        entry = self._owner(kind, name)
+        if entry is not None:
+            return entry
+        known = sorted(self._entries[kind]) + sorted(self._aliases[kind])
+        available = ", ".join(sorted(self._entries[kind])) or "(none)"
+        close = difflib.get_close_matches(str(name), known, n=3, cutoff=0.5)
+        hint = f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+        raise RegistryError(f"unknown {kind} '{name}'; available: {available}{hint}")
+
+    def names(self, kind: str) -> list[str]:
+        """Sorted entry names of ``kind`` (aliases excluded)."""
+        self._check_kind(kind)
+        self.ensure_loaded()
+        return sorted(self._entries[kind])
+
+    def entries(self, kind: str | None = None) -> list[Entry]:
+        """All entries, or those of one kind, sorted by kind then name."""
+        self.ensure_loaded()
+        kinds = [kind] if kind is not None else list(KINDS)
+        for k in kinds:
+            self._check_kind(k)
+        return [self._entries[k][n] for k in kinds for n in sorted(self._entries[k])]
+
+    def build(self, kind: str, cfg: Mapping[str, Any] | Any, **extra: Any) -> Any:
+        """Build the entry named by ``cfg["name"]`` with the rest of ``cfg`` (and ``extra``) as arguments.
+
+        ``cfg`` may be a dict or an OmegaConf node. Unknown arguments are a ConfigError naming
+        them; the built object must be an instance of the kind's base class.
+        """
+        params = _to_dict(cfg)
+        if "name" not in params:
+            raise ConfigError(f"{kind} config needs a 'name' (one of: {', '.join(self.names(kind))})")
+        name = params.pop("name")
+        entry = self.get(kind, name)
+        params.update(extra)
+        _check_arguments(entry, params)
+        obj = entry.factory(**params)
+        base = KINDS[kind].base
+        if not isinstance(obj, base):
+            raise RegistryError(
+                f"{kind} '{name}' ({entry.module}) built a {type(obj).__qualname__}, "
+                f"which is not a {base.__module__}.{base.__qualname__}"
+            )
+        return obj
+
+    # ---------------------------------------------------------------------- loading
+    def ensure_loaded(self) -> None:
+        """Import the built-in modules and, unless disabled, the plugins (once each)."""
+        if not self._builtins_loaded:
+            self._builtins_loaded = True
+            for module in self.builtin_modules:
+                importlib.import_module(module)
+        if not self._plugins_loaded:
+            self._plugins_loaded = True
+            if os.environ.get(DISABLE_AUTOLOAD_ENV, "") not in ("1", "true", "True", "yes"):
+                self.load_plugins()
+
+    def load_plugins(self) -> list[str]:
+        """Load every ``pipkit.plugins`` entry point; returns the names that loaded."""
+        loaded = []
+        for ep in entry_points(group=self.entry_point_group):
+            dist = getattr(ep, "dist", None)
+            dist_name = dist.metadata["Name"] if dist is not None else ep.name
+            try:
+                with self._as_distribution(dist_name):
+                    self._load_one(ep.load())
+            except Exception as exc:  # a broken plugin must never take pipkit down
+                warnings.warn(
+                    f"pipkit plugin '{ep.name}' ({dist_name}, {ep.value}) failed to load and is skipped: "
+                    f"{type(exc).__name__}: {exc}",
+                    PluginWarning,
+                    stacklevel=2,
+                )
+                continue
+            loaded.append(ep.name)
+        return loaded
+
+    def config_dirs(self) -> list[Path]:
+        """Hydra config directories named by the loaded plugins."""
+        self.ensure_loaded()
+        return list(self._config_dirs)
+
+    def _load_one(self, obj: Any) -> None:
+        if isinstance(obj, Plugin):
+            obj.register(self)
+            config_dir = obj.config_dir
+        elif callable(obj):
+            config_dir = obj(self)
+        else:
+            raise TypeError(f"entry point must name a pipkit.registry.Plugin or a callable, got {type(obj)}")
+        if config_dir is not None:
+            path = Path(config_dir)
+            if not path.is_dir():
+                raise FileNotFoundError(f"config_dir {path} is not a directory")
+            self._config_dirs.append(path.resolve())
+
+    @contextlib.contextmanager
+    def _as_distribution(self, dist_name: str) -> Iterator[None]:
+        previous, self._loading_distribution = self._loading_distribution, dist_name
+        try:
+            yield
+        finally:
+            self._loading_distribution = previous
+
+    def _owner(self, kind: str, label: str) -> Entry | None:
+        name = label if label in self._entries[kind] else self._aliases[kind].get(label)
+        return self._entries[kind].get(name) if name is not None else None
+
+    @staticmethod
+    def _check_kind(kind: str) -> None:
+        if kind not in KINDS:
+            close = difflib.get_close_matches(str(kind), list(KINDS), n=1)
+            hint = f"; did you mean '{close[0]}'?" if close else ""
+            raise RegistryError(f"unknown registry kind '{kind}'; kinds: {', '.join(KINDS)}{hint}")
+
+
+def _to_dict(cfg: Mapping[str, Any] | Any) -> dict[str, Any]:
+    try:
+        from omegaconf import DictConfig, OmegaConf
+
+        if isinstance(cfg, DictConfig):
+            return dict(OmegaConf.to_container(cfg, resolve=True))  # type: ignore[arg-type]
+    except ImportError:  # pragma: no cover - omegaconf is a dependency
+        pass
+    if isinstance(cfg, str):
+        return {"name": cfg}
+    if not isinstance(cfg, Mapping):
+        raise ConfigError(f"component config must be a mapping with a 'name', got {type(cfg).__name__}")
+    return dict(cfg)
+
+
+def _check_arguments(entry: Entry, params: dict[str, Any]) -> None:
+    try:
+        signature = inspect.signature(entry.factory)
+    except (TypeError, ValueError):  # builtins without a signature: let the call decide
+        return
+    try:
+        signature.bind(**params)
+    except TypeError as exc:
+        accepted = [p for p in signature.parameters if p not in ("self", "args", "kwargs")]
+        raise ConfigError(
+            f"{entry.kind} '{entry.name}': {exc} (accepted arguments: {', '.join(accepted) or 'none'})"
+        ) from None
+
+
+__all__ = [
+    "KINDS", "Kind", "Entry", "Plugin", "PluginWarning", "Registry", "REGISTRY",
+    "register", "build", "get", "names", "entries", "config_dirs",
+    "Backbone", "BEVEncoder", "DatasetBase", "DetHead", "MapEncoder", "MapFilter", "MapHead", "TrajDecoder",
+]
+
+REGISTRY = Registry()
+"""The process-wide registry used by :func:`register`, :func:`build` and the CLI."""
+
+register = REGISTRY.register
+build = REGISTRY.build
+get = REGISTRY.get
+names = REGISTRY.names
+entries = REGISTRY.entries
+config_dirs = REGISTRY.config_dirs

@@ -1,0 +1,225 @@
+"""Registry: registration, duplicates, unknown names, type checks and entry-point plugins."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+from torch import nn
+
+from pipkit.bases import MapFilter, TrajDecoder
+from pipkit.errors import ConfigError, RegistryError
+from pipkit.registry import KINDS, Registry
+
+
+def fresh() -> Registry:
+    """A registry with no built-ins and no plugins, so tests see only what they add."""
+    reg = Registry(builtin_modules=(), entry_point_group="pipkit.tests.none")
+    return reg
+
+
+class Dec(TrajDecoder):
+    def __init__(self, hidden_dim: int = 8) -> None:
+        super().__init__()
+        self.hidden_dim = hidden_dim
+
+
+def test_every_kind_has_a_base_and_a_contract() -> None:
+    """The eight kinds of DESIGN.md are declared, each with a base class and a contract text."""
+    assert set(KINDS) == {
+        "backbone", "bev_encoder", "det_head", "map_head", "map_encoder", "map_filter", "traj_decoder", "dataset"
+    }
+    for kind in KINDS.values():
+        assert isinstance(kind.base, type)
+        assert len(kind.contract) > 40, kind.name
+
+
+def test_register_build_and_alias() -> None:
+    """A registered class builds from a config mapping by name or alias, with its arguments."""
+    reg = fresh()
+    reg.register("traj_decoder", "dec", aliases=("d",))(Dec)
+    built = reg.build("traj_decoder", {"name": "d", "hidden_dim": 16})
+    assert isinstance(built, Dec) and built.hidden_dim == 16
+    assert reg.names("traj_decoder") == ["dec"]
+
+
+def test_duplicate_name_raises_and_names_both_modules() -> None:
+    """Registering a taken name fails, naming the module that holds it and the one that tried."""
+    reg = fresh()
+    reg.add("traj_decoder", "dec", Dec)
+
+    def other(**kw):  # defined here, so its module is this test module too
+        return Dec()
+
+    other.__module__ = "someplugin.decoders"
+    with pytest.raises(RegistryError) as err:
+        reg.add("traj_decoder", "dec", other)
+    msg = str(err.value)
+    assert "tests.test_registry" in msg or "test_registry" in msg
+    assert "someplugin.decoders" in msg and "override=True" in msg
+
+
+def test_duplicate_alias_raises() -> None:
+    """An alias that collides with another entry's name is a duplicate too."""
+    reg = fresh()
+    reg.add("traj_decoder", "dec", Dec)
+    with pytest.raises(RegistryError, match="'dec' is already registered"):
+        reg.add("traj_decoder", "other", Dec, aliases=("dec",))
+
+
+def test_override_replaces_on_purpose() -> None:
+    """override=True replaces the entry of the same name and drops its old aliases."""
+    reg = fresh()
+    reg.add("traj_decoder", "dec", Dec, aliases=("old",))
+
+    class Dec2(Dec):
+        pass
+
+    reg.add("traj_decoder", "dec", Dec2, override=True)
+    assert reg.get("traj_decoder", "dec").factory is Dec2
+    with pytest.raises(RegistryError):
+        reg.get("traj_decoder", "old")
+
+
+def test_unknown_name_lists_available_and_suggests() -> None:
+    """An unknown name names the kind, lists the available names and suggests the nearest."""
+    reg = fresh()
+    reg.add("traj_decoder", "regression", Dec)
+    reg.add("traj_decoder", "goal", Dec)
+    with pytest.raises(RegistryError) as err:
+        reg.get("traj_decoder", "regresion")
+    msg = str(err.value)
+    assert msg.startswith("unknown traj_decoder 'regresion'")
+    assert "available: goal, regression" in msg
+    assert "did you mean 'regression'" in msg
+
+
+def test_unknown_kind() -> None:
+    """A misspelled kind is an error that suggests the right kind."""
+    with pytest.raises(RegistryError, match="did you mean 'traj_decoder'"):
+        fresh().get("traj_decoders", "x")
+
+
+def test_built_object_is_type_checked() -> None:
+    """A factory that builds something that is not the kind's base class is rejected."""
+    reg = fresh()
+    reg.add("map_filter", "bad", lambda: nn.Identity())
+    with pytest.raises(RegistryError, match="is not a pipkit.bases.MapFilter"):
+        reg.build("map_filter", {"name": "bad"})
+
+    class Good(MapFilter):
+        pass
+
+    reg.add("map_filter", "good", Good)
+    assert isinstance(reg.build("map_filter", {"name": "good"}), Good)
+
+
+def test_bad_arguments_name_the_argument() -> None:
+    """An argument the component does not take is a ConfigError naming it and the accepted ones."""
+    reg = fresh()
+    reg.add("traj_decoder", "dec", Dec)
+    with pytest.raises(ConfigError, match="hidden_dm") as err:
+        reg.build("traj_decoder", {"name": "dec", "hidden_dm": 3})
+    assert "hidden_dim" in str(err.value)
+    with pytest.raises(ConfigError, match="needs a 'name'"):
+        reg.build("traj_decoder", {"hidden_dim": 3})
+
+
+def test_build_accepts_omegaconf_nodes() -> None:
+    """Config nodes from Hydra (DictConfig) build the same as dicts."""
+    from omegaconf import OmegaConf
+
+    reg = fresh()
+    reg.add("traj_decoder", "dec", Dec)
+    built = reg.build("traj_decoder", OmegaConf.create({"name": "dec", "hidden_dim": 5}))
+    assert built.hidden_dim == 5
+
+
+# ----------------------------------------------------------------- entry-point plugins
+GOOD_PLUGIN = '''
+from pathlib import Path
+from pipkit.bases import TrajDecoder
+from pipkit.registry import Plugin
+
+class TinyDecoder(TrajDecoder):
+    def __init__(self, width: int = 4):
+        super().__init__()
+        self.width = width
+
+def _register(registry):
+    registry.add("traj_decoder", "tiny_plugin_decoder", TinyDecoder, aliases=("tpd",))
+
+PLUGIN = Plugin(register=_register, config_dir=Path(__file__).parent / "conf")
+'''
+
+BROKEN_PLUGIN = '''
+raise ImportError("this plugin needs a package that is not installed")
+'''
+
+
+def write_distribution(site: Path, dist: str, module: str, source: str, ep_value: str) -> None:
+    """Write a real (unzipped, installed-style) distribution with a pipkit.plugins entry point."""
+    pkg = site / module
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text(textwrap.dedent(source))
+    (pkg / "conf" / "model" / "traj_decoder").mkdir(parents=True)
+    (pkg / "conf" / "model" / "traj_decoder" / "tiny_plugin_decoder.yaml").write_text(
+        "name: tiny_plugin_decoder\nwidth: 4\n"
+    )
+    info = site / f"{dist.replace('-', '_')}-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist}\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[pipkit.plugins]\n{dist} = {ep_value}\n")
+    (info / "RECORD").write_text("")
+
+
+def run_python(code: str, site: Path, **env: str) -> subprocess.CompletedProcess[str]:
+    environ = dict(os.environ, PYTHONPATH=str(site), **env)
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=environ, timeout=120)
+
+
+PROBE = """
+import warnings
+warnings.simplefilter("always")
+from pipkit.registry import Registry
+reg = Registry(builtin_modules=())
+entry = reg.get("traj_decoder", "tpd")
+print("ENTRY", entry.name, entry.source, entry.module)
+print("CONFIG", [str(p) for p in reg.config_dirs()])
+"""
+
+
+@pytest.fixture()
+def plugin_site(tmp_path: Path) -> Path:
+    site = tmp_path / "site"
+    site.mkdir()
+    write_distribution(site, "pipkit-tiny-plugin", "pipkit_tiny_plugin", GOOD_PLUGIN, "pipkit_tiny_plugin:PLUGIN")
+    return site
+
+
+def test_plugin_registers_through_entry_point(plugin_site: Path) -> None:
+    """An installed distribution's pipkit.plugins entry point registers its decoder and config dir."""
+    out = run_python(PROBE, plugin_site)
+    assert out.returncode == 0, out.stderr
+    assert "ENTRY tiny_plugin_decoder plugin (pipkit-tiny-plugin) pipkit_tiny_plugin" in out.stdout
+    assert str(plugin_site / "pipkit_tiny_plugin" / "conf") in out.stdout
+
+
+def test_broken_plugin_is_a_warning_not_a_crash(plugin_site: Path) -> None:
+    """A plugin that fails to import gives a warning naming it; the good plugin still loads."""
+    write_distribution(plugin_site, "pipkit-broken", "pipkit_broken", BROKEN_PLUGIN, "pipkit_broken:PLUGIN")
+    out = run_python(PROBE, plugin_site)
+    assert out.returncode == 0, out.stderr
+    assert "PluginWarning" in out.stderr and "pipkit plugin 'pipkit-broken'" in out.stderr
+    assert "ENTRY tiny_plugin_decoder" in out.stdout
+
+
+def test_autoload_can_be_disabled(plugin_site: Path) -> None:
+    """PIPKIT_DISABLE_PLUGIN_AUTOLOAD=1 keeps plugins out: the plugin's name is unknown."""
+    out = run_python(PROBE, plugin_site, PIPKIT_DISABLE_PLUGIN_AUTOLOAD="1")
+    assert out.returncode != 0
+    assert "unknown traj_decoder 'tpd'" in out.stderr
