@@ -1,0 +1,26 @@
+# pipkit eval ckpt_path=PATH [overrides]
+defaults:
+  - paths: default
+  - data: synthetic
+  - model: pip
+  - loss: default
+  - trainer: cpu
+  - logger: csv
+  - experiment: null
+  - debug: null
+  - _self_
+
+task_name: eval
+seed: 42
+ckpt_path: ???
+split: val
+protocol: pip            # motion-metric protocol: pip | vip3d | vad
+
+hydra:
+  run:
+    dir: ${paths.log_dir}/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: ${paths.log_dir}/multirun/${task_name}/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

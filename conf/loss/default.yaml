@@ -1,0 +1,10 @@
+# One multi-task loss; a task with weight 0 is switched off (the paper's multi-task ablation).
+weights:
+  det_cls: 0.8     # lambda_1
+  det_reg: 0.1     # lambda_2
+  map_cls: 0.8     # lambda_3
+  map_reg: 0.4     # lambda_4
+  mot_reg: 0.2     # lambda_5
+  mode_cls: 0.5
+focal_alpha: 0.25
+focal_gamma: 2.0

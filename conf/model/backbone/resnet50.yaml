@@ -1,0 +1,4 @@
+name: resnet50
+pretrained: null         # a local checkpoint path; nothing is ever downloaded
+out_channels: ${model.embed_dims}
+frozen_stages: 1

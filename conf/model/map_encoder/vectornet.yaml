@@ -1,0 +1,2 @@
+name: vectornet
+num_subgraph_layers: 3

@@ -1,0 +1,21 @@
+# The PIP model: Perceive (backbone -> BEV -> det + map heads), Interact (Motion Interactor),
+# Predict (trajectory decoder). Each sub-group names a registry entry; swap one with e.g.
+#   model/traj_decoder=goal   or   model/bev_encoder=lss
+defaults:
+  - backbone: resnet18
+  - bev_encoder: bevformer
+  - det_head: detr
+  - map_head: maptr
+  - map_encoder: vectornet
+  - map_filter: score_distance
+  - traj_decoder: regression
+  - _self_
+
+embed_dims: 256          # C, shared by the queries
+num_agent_queries: 300   # N_A
+num_modes: 6             # K (= N_mode)
+num_future_steps: ${data.num_future_steps}   # T_f
+agent_wise_normalization: true
+motion_map_interaction: true
+interaction_pe: true
+map_source: predicted    # predicted | gt (the HD-map row of the paper's Table 2)
