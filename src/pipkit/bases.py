@@ -25,30 +25,34 @@ class Backbone(nn.Module):
 class BEVEncoder(nn.Module):
     """Lifts multi-view image features to a bird's-eye-view grid in the current ego frame.
 
-    ``forward(feats, img_from_ego (B, T_h, N_v, 4, 4), ego_from_past (B, T_h, 4, 4),
-    image_size_hw) -> Tensor (B, C, H_bev, W_bev)``; ``feats`` is the backbone's list with
-    the leading N split into (B, T_h, N_v). Exposes ``bev_channels``, ``bev_shape`` (H, W)
-    and ``bev_range_m`` (x_min, x_max, y_min, y_max); row i / column j of the grid cover
-    ego x / y in increasing order.
+    ``forward(feats: list[(B, T_h, N_v, C, h_l, w_l)], img_from_ego (B, T_h, N_v, 4, 4),
+    ego_from_past (B, T_h, 4, 4), image_size_hw: (H, W)) -> Tensor (B, C, H_bev, W_bev)``:
+    the BEV of the current (last) frame; ``feats`` is the backbone's list with the leading
+    N split into (B, T_h, N_v); ``img_from_ego[:, t]`` projects frame t's own ego
+    coordinates into the (resized) images of frame t. Exposes ``bev_channels``,
+    ``bev_shape`` (H_bev, W_bev) and ``bev_range_m`` (x_min, x_max, y_min, y_max); row i
+    of the grid covers ego x increasing with i, column j ego y increasing with j.
     """
 
 
 class DetHead(nn.Module):
     """3D agent detection from the BEV with N_A agent queries.
 
-    ``forward(bev) -> dict`` with per-layer ``det_logits (L, B, N_A, 10)``,
-    ``det_boxes (L, B, N_A, 10)`` (x, y, z, w, l, h, sin, cos, vx, vy) and the last
-    layer's ``agent_queries (B, N_A, C)`` that the Motion Interactor starts from.
+    Built with ``bev_range_m`` of the BEV encoder. ``forward(bev (B, C, H_bev, W_bev))
+    -> dict`` with per-layer ``det_logits (L, B, N_A, 10)`` and ``det_boxes (L, B, N_A,
+    10)`` (x, y, z, w, l, h in metres, sin, cos of the yaw, vx, vy in m/s; ego frame) and
+    the last layer's ``agent_queries (B, N_A, C)`` that the Motion Interactor starts from.
     """
 
 
 class MapHead(nn.Module):
     """Online vectorized map from the BEV with N_I instance x N_P point queries.
 
-    ``forward(bev) -> dict`` with per-layer ``map_logits (L, B, N_I, 3)`` and
-    ``map_pts (L, B, N_I, N_P, 2)`` (ego frame, metres), and the last layer's
-    ``map_point_feats (B, N_I, N_P, C)``: the same contract for every map head, so the
-    interactor, the filters and the map encoder work with any of them.
+    Built with ``bev_range_m`` of the BEV encoder and ``map_range_m`` (the area its
+    points may cover). ``forward(bev (B, C, H_bev, W_bev)) -> dict`` with per-layer
+    ``map_logits (L, B, N_I, 3)`` and ``map_pts (L, B, N_I, N_P, 2)`` (ego frame, metres),
+    and the last layer's ``map_point_feats (B, N_I, N_P, C)``: the same contract for every
+    map head, so the interactor, the filters and the map encoder work with any of them.
     """
 
 
@@ -72,8 +76,9 @@ class MapFilter(nn.Module):
 class TrajDecoder(nn.Module):
     """Multi-modal trajectories from the interacted motion queries.
 
-    ``forward(motion_queries (B, N_A, K, C), ...) -> dict`` with ``traj (B, N_A, K, T_f, 2)``
-    per-step offsets in the agent-centric frame and ``mode_logits (B, N_A, K)``;
+    ``forward(motion_queries (B, N_A, K, C_m)) -> dict`` with ``traj (B, N_A, K, T_f, 2)``
+    per-step offsets (metres, ego-frame axes, starting at the agent) and
+    ``mode_logits (B, N_A, K)``;
     decoder-specific extras (goal or heatmap logits) go in the same dict and its own
     ``loss(...)`` terms are named in ``loss.weights``.
     """

@@ -1,0 +1,1 @@
+"""The PIP model: backbones, BEV encoders, heads, the Motion Interactor and decoders."""

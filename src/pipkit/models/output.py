@@ -1,0 +1,41 @@
+"""What the PIP model returns (DESIGN.md, "Model contract").
+
+Per-layer fields carry a leading L (decoder layers; the last is used at inference).
+Boxes are ``(x, y, z, w, l, h, sin, cos, vx, vy)``: centre and size in metres, heading as
+sin/cos, velocity in m/s, all in the current ego frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+
+@dataclass
+class PIPOutput:
+    """Raw outputs of one forward pass.
+
+    Attributes:
+        det_logits: ``(L_det, B, N_A, 10)`` class logits (sigmoid / focal).
+        det_boxes: ``(L_det, B, N_A, 10)`` decoded boxes.
+        map_logits: ``(L_map, B, N_I, 3)`` class logits.
+        map_pts: ``(L_map, B, N_I, N_P, 2)`` points, ego frame, metres.
+        traj: ``(B, N_A, K, T_f, 2)`` per-step offsets (metres) of each mode; cumulated and
+            started at the predicted box centre at inference.
+        mode_logits: ``(B, N_A, K)``.
+        motion_map_attn: ``(B, N_A, K, N_I)`` cross-attention weights of the Motion
+            Interactor (zeros where the filter dropped the instance), for the pictures.
+        motion_map_mask: ``(B, N_A, N_I)`` bool, the map filter's keep-mask.
+        extras: decoder-specific tensors (e.g. goal or heatmap logits) for their losses.
+    """
+
+    det_logits: torch.Tensor | None = None
+    det_boxes: torch.Tensor | None = None
+    map_logits: torch.Tensor | None = None
+    map_pts: torch.Tensor | None = None
+    traj: torch.Tensor | None = None
+    mode_logits: torch.Tensor | None = None
+    motion_map_attn: torch.Tensor | None = None
+    motion_map_mask: torch.Tensor | None = None
+    extras: dict[str, torch.Tensor] = field(default_factory=dict)
