@@ -1,0 +1,43 @@
+# pipkit: `make demo` and `make test` are the whole set-up on a fresh machine.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIPKIT := $(VENV)/bin/pipkit
+# Re-install whenever pyproject.toml changes.
+STAMP := $(VENV)/.installed-$(shell sha1sum pyproject.toml | cut -c1-12)
+DEMO_DIR ?= outputs/demo
+
+.PHONY: install demo test test-full lint bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	# torch first and exactly: these releases install from the machine's local wheels
+	$(PY) -m pip install -q "torch==2.14.1" "torchvision==0.29.1"
+	$(PY) -m pip install -q -e ".[dev]"
+	rm -f $(VENV)/.installed-*
+	touch $@
+
+demo: install
+	$(PIPKIT) synth
+	$(PIPKIT) prepare
+	@for i in 0 1 2; do $(PIPKIT) viz sample split=val index=$$i out=$(DEMO_DIR)/gt_val_$$i.png || exit 1; done
+	@echo "demo: GT pictures in $(DEMO_DIR)/"
+
+test: install
+	$(PY) -m pytest -q
+
+test-full: install
+	$(PY) -m pytest -q -m "slow or not slow"
+
+lint: install
+	$(VENV)/bin/ruff check src tests bench
+
+bench: install
+	$(PY) bench/bench_synth.py
+
+clean:
+	rm -rf $(VENV) outputs multirun

@@ -1,0 +1,181 @@
+"""The ``pipkit`` command line.
+
+``pipkit <command> [hydra overrides] [-m]``: every command that does work composes its
+Hydra config (``conf/<command>.yaml``) with the overrides, validates them before anything
+runs, and runs once, or once per combination with ``-m`` (multirun). ``pipkit list`` and
+``pipkit --help`` need no config.
+
+A user mistake prints one line, ``pipkit: error: <what, naming the file, key or option>``,
+and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import difflib
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from pipkit.errors import PipkitError
+
+EXIT_USER_ERROR = 2
+
+
+@dataclass(frozen=True)
+class Command:
+    """A subcommand: its config name, the task run with the composed config, a summary."""
+
+    config_name: str | None
+    run: Callable
+    summary: str
+
+
+def _tasks():  # imported lazily so that `pipkit --help` and `pipkit list` stay fast
+    from pipkit import tasks
+
+    return tasks
+
+
+def _hydra_task(name: str) -> Callable:
+    def task(cfg) -> None:
+        getattr(_tasks(), name)(cfg)
+
+    task.__name__ = name
+    task.__module__ = "pipkit.tasks"
+    return task
+
+
+COMMANDS: dict[str, Command] = {
+    "synth": Command("synth", _hydra_task("synth"), "write a synthetic nuScenes-format world (root=DIR seed=N)"),
+    "prepare": Command("prepare", _hydra_task("prepare"), "read a nuScenes-format root once and cache its index"),
+    "viz": Command("viz", _hydra_task("viz"), "draw a sample's GT: `pipkit viz sample [split=val index=0]`"),
+    "list": Command(None, lambda argv: _list(argv), "print the registry: `pipkit list [KIND]`"),
+}
+
+VIZ_MODES = ("sample",)
+
+
+def _usage() -> str:
+    rows = "\n".join(f"  {name:<9} {cmd.summary}" for name, cmd in COMMANDS.items())
+    return (
+        "usage: pipkit <command> [key=value ...] [group=option ...] [-m]\n\n"
+        f"commands:\n{rows}\n\n"
+        "Hydra flags work after the command: --cfg job (print the config), -m (multirun), --help.\n"
+        "Examples:\n"
+        "  pipkit synth root=/tmp/world seed=3\n"
+        "  pipkit prepare data=nuscenes data.root=/data/nuscenes data.version=v1.0-mini\n"
+        "  pipkit list traj_decoder\n"
+    )
+
+
+def _list(argv: Sequence[str]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    from pipkit import registry
+
+    if len(argv) > 1 or any(a.startswith("-") for a in argv):
+        raise PipkitError(f"usage: pipkit list [KIND]; kinds: {', '.join(registry.KINDS)}")
+    kind = argv[0] if argv else None
+    entries = registry.entries(kind)
+    table = Table(title=f"pipkit registry{f' ({kind})' if kind else ''}")
+    for column in ("kind", "name", "aliases", "module", "source"):
+        table.add_column(column)
+    for e in entries:
+        table.add_row(e.kind, e.name, ", ".join(e.aliases), e.module, e.source)
+    Console(width=160).print(table)
+
+
+def run_hydra_command(name: str, argv: Sequence[str]) -> None:
+    """Validate ``argv``'s overrides for command ``name``, then run it through Hydra."""
+    from hydra._internal.utils import _run_hydra, get_args_parser
+
+    from pipkit import config, registry
+
+    command = COMMANDS[name]
+    argv = list(argv)
+    if name == "viz":
+        argv = _viz_mode(argv)
+    extra = config.searchpath_override(registry.config_dirs())
+    parser = get_args_parser()
+    args = parser.parse_args(argv + extra)
+    if not (args.help or args.hydra_help or args.info or args.shell_completion):
+        config.validate_overrides(command.config_name, args.overrides)
+    args.config_name = None
+    args.config_path = None
+    _run_hydra(
+        args=args,
+        args_parser=parser,
+        task_function=_guarded(command.run),
+        config_path=str(config.config_root()),
+        config_name=command.config_name,
+    )
+
+
+def _viz_mode(argv: list[str]) -> list[str]:
+    if not argv or argv[0].startswith("-") or "=" in argv[0]:
+        raise PipkitError(f"usage: pipkit viz <{'|'.join(VIZ_MODES)}> [overrides]")
+    mode, rest = argv[0], argv[1:]
+    if mode not in VIZ_MODES:
+        raise PipkitError(f"unknown viz mode '{mode}'; available: {', '.join(VIZ_MODES)}")
+    return [f"what={mode}", *rest]
+
+
+def _guarded(task: Callable) -> Callable:
+    """Wrap a Hydra task so a PipkitError inside it exits with one line, even in a multirun."""
+
+    def guarded(cfg) -> None:
+        try:
+            task(cfg)
+        except PipkitError as exc:
+            _fail(exc)
+
+    guarded.__name__ = task.__name__
+    guarded.__module__ = task.__module__
+    return guarded
+
+
+def _fail(exc: BaseException) -> None:
+    message = _last_line(str(exc)) or type(exc).__name__
+    sys.stderr.write(f"pipkit: error: {message}\n")
+    sys.stderr.flush()
+    raise SystemExit(EXIT_USER_ERROR)
+
+
+def _last_line(message: str) -> str:
+    """The user's message; DataLoader workers wrap it after a traceback, so take the last line."""
+    lines = [ln.strip() for ln in message.splitlines() if ln.strip()]
+    if len(lines) <= 1:
+        return lines[0] if lines else ""
+    last = lines[-1]
+    prefix, sep, rest = last.partition(": ")
+    return rest if sep and prefix.endswith("Error") else last
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Entry point of the ``pipkit`` console script."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        sys.stdout.write(_usage())
+        return
+    if argv[0] == "--version":
+        from pipkit import __version__
+
+        sys.stdout.write(f"pipkit {__version__}\n")
+        return
+    name, rest = argv[0], argv[1:]
+    try:
+        if name not in COMMANDS:
+            close = difflib.get_close_matches(name, list(COMMANDS), n=1)
+            hint = f"; did you mean '{close[0]}'?" if close else ""
+            raise PipkitError(f"unknown command '{name}'; commands: {', '.join(COMMANDS)}{hint}")
+        if COMMANDS[name].config_name is None:
+            COMMANDS[name].run(rest)
+        else:
+            run_hydra_command(name, rest)
+    except PipkitError as exc:
+        _fail(exc)
+
+
+if __name__ == "__main__":
+    main()
