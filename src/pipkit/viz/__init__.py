@@ -1,0 +1,1 @@
+"""Pictures: BEV and camera renderers (OpenCV, PNG/MP4)."""
