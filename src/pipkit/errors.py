@@ -30,9 +30,24 @@ class DataError(PipkitError):
 
 
 class DataFileError(DataError):
-    """One file of a dataset is missing or unreadable; the message names it."""
+    """One file of a dataset is missing or unreadable; the message names it.
 
-    def __init__(self, path: str | Path, reason: str) -> None:
+    ``DataFileError(path, reason)``. torch re-raises a DataLoader worker's exception in the
+    main process as ``type(exc)(text)`` with the worker's formatted traceback as the only
+    argument; that form is accepted too: path and reason come back from its last line, and
+    the traceback is kept in ``worker_traceback``.
+    """
+
+    def __init__(self, path: str | Path, reason: str | None = None) -> None:
+        self.worker_traceback: str | None = None
+        if reason is None:
+            text = str(path)
+            self.worker_traceback = text
+            lines = [ln for ln in text.strip().splitlines() if ln.strip()]
+            _, _, body = (lines[-1] if lines else "").partition(": ")
+            path, _, reason = body.rpartition(": ")
+            if not path:
+                path, reason = body or text, "unreadable"
         self.path = str(path)
         self.reason = reason
         super().__init__(f"{self.path}: {reason}")

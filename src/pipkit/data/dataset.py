@@ -1,0 +1,155 @@
+"""The nuScenes(-format) key-frame dataset: index records -> :class:`pipkit.data.types.Sample`.
+
+Everything is read from the index cache written by ``pipkit prepare``
+(:mod:`pipkit.data.index`) except the camera images, which OpenCV decodes per item.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import get_worker_info
+
+from pipkit.bases import DatasetBase
+from pipkit.data.index import Index, load_index
+from pipkit.data.transforms import (
+    PhotometricJitter,
+    img_from_ego,
+    resize_image,
+    scale_intrinsics,
+    to_chw_normalized,
+)
+from pipkit.data.types import Sample
+from pipkit.errors import ConfigError, DataFileError
+from pipkit.geometry import invert_se3
+from pipkit.registry import register
+
+
+class ImageReadError(DataFileError):
+    """A camera image that cannot be read (a DataFileError naming the file, also from a worker)."""
+
+
+def read_image_rgb(path: str | Path) -> np.ndarray:
+    """``(h, w, 3)`` uint8 RGB; a missing or undecodable file raises :class:`ImageReadError`
+    (a DataFileError) naming it."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ImageReadError(path, "cannot read image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _check_size(image_size: Sequence[int]) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in image_size)
+    except (TypeError, ValueError):
+        raise ConfigError(f"image_size must be (H, W), got {image_size!r}") from None
+    if h < 1 or w < 1:
+        raise ConfigError(f"image_size must be positive (H, W), got {image_size!r}")
+    return h, w
+
+
+@register("dataset", "nuscenes")
+class NuScenesDataset(DatasetBase):
+    """Key frames of one split of an index.
+
+    Args:
+        index: a loaded :class:`~pipkit.data.index.Index` or the path of an index cache.
+        split: split name, e.g. ``train`` or ``val``.
+        image_size: ``(H, W)`` the images are resized to (intrinsics follow).
+        photometric_aug: jitter brightness / contrast / saturation / hue per image.
+        seed: base seed of the jitter. Draws are seeded by (worker seed or ``seed``, item
+            index, per-process draw count), so a run seeded with ``seed_everything`` repeats.
+        jitter: strengths of the jitter (a :class:`PhotometricJitter` or its fields).
+
+    Items are :class:`Sample`; ``meta`` holds ``sample_token``, ``scene_name``,
+    ``timestamp_us``, ``instance_tokens`` [M], ``location``, ``frame_tokens`` [T_h] and
+    ``history_valid`` [T_h] (False where an earlier frame was repeated as padding).
+    """
+
+    def __init__(
+        self,
+        index: Index | str | Path,
+        split: str,
+        image_size: Sequence[int] = (192, 352),
+        photometric_aug: bool = False,
+        seed: int = 0,
+        jitter: PhotometricJitter | dict[str, float] | None = None,
+    ) -> None:
+        super().__init__()
+        self.index = index if isinstance(index, Index) else load_index(index)
+        self.split = split
+        self.records = self.index.split(split)
+        self.root = Path(self.index.root)
+        self.image_size = _check_size(image_size)
+        self.photometric_aug = bool(photometric_aug)
+        self.seed = int(seed)
+        self.jitter = jitter if isinstance(jitter, PhotometricJitter) else PhotometricJitter(**(jitter or {}))
+        self._draws = 0
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+    def _rng(self, item: int) -> np.random.Generator:
+        info = get_worker_info()
+        base = info.seed if info is not None else self.seed
+        self._draws += 1
+        return np.random.default_rng([base % (2**63), item, self._draws])
+
+    def _load_camera(self, filename: str, rng: np.random.Generator | None) -> tuple[np.ndarray, float, float]:
+        """``(3, H, W)`` normalized image of one file and its x, y resize factors."""
+        img, sx, sy = resize_image(read_image_rgb(self.root / filename), self.image_size)
+        if rng is not None:
+            img = self.jitter(img, rng)
+        return to_chw_normalized(img), sx, sy
+
+    def _cameras(self, rec: dict[str, Any], rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
+        """imgs ``(T_h, N_v, 3, H, W)`` and img_from_ego ``(T_h, N_v, 4, 4)`` of a record."""
+        names = rec["filenames"]
+        t_h, n_v = len(names), len(names[0])
+        imgs = np.empty((t_h, n_v, 3, *self.image_size), np.float32)
+        proj = np.empty((t_h, n_v, 4, 4), np.float32)
+        done: dict[str, tuple[np.ndarray, float, float]] = {}  # padded frames repeat files
+        for t in range(t_h):
+            for v in range(n_v):
+                name = names[t][v]
+                if name not in done:
+                    done[name] = self._load_camera(name, rng)
+                img, sx, sy = done[name]
+                imgs[t, v] = img
+                k = scale_intrinsics(rec["intrinsics"][t, v], sx, sy)
+                proj[t, v] = img_from_ego(k, rec["cam_from_ego"][t, v].astype(np.float64))
+        return imgs, proj
+
+    def __getitem__(self, item: int) -> Sample:
+        rec = self.records[item]
+        rng = self._rng(item) if self.photometric_aug else None
+        imgs, proj = self._cameras(rec, rng)
+        global_from_ego = rec["global_from_ego"]  # (T_h, 4, 4), current last
+        ego_from_past = invert_se3(global_from_ego[-1]) @ global_from_ego
+        ego_from_past[-1] = np.eye(4)
+        meta = {
+            "sample_token": rec["sample_token"],
+            "scene_name": rec["scene_name"],
+            "timestamp_us": rec["timestamp_us"],
+            "instance_tokens": list(rec["instance_tokens"]),
+            "location": rec["location"],
+            "frame_tokens": list(rec["frame_tokens"]),
+            "history_valid": [bool(v) for v in rec["history_valid"]],
+        }
+        return Sample(
+            imgs=torch.from_numpy(imgs),
+            img_from_ego=torch.from_numpy(proj),
+            ego_from_past=torch.from_numpy(ego_from_past.astype(np.float32)),
+            gt_boxes=torch.from_numpy(rec["gt_boxes"].astype(np.float32)),
+            gt_labels=torch.from_numpy(rec["gt_labels"].astype(np.int64)),
+            gt_future=torch.from_numpy(rec["gt_future"].astype(np.float32)),
+            gt_future_valid=torch.from_numpy(rec["gt_future_valid"].astype(bool)),
+            gt_map_pts=torch.from_numpy(rec["gt_map_pts"].astype(np.float32)),
+            gt_map_labels=torch.from_numpy(rec["gt_map_labels"].astype(np.int64)),
+            meta=meta,
+        )
