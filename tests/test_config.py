@@ -106,3 +106,14 @@ def test_good_overrides_pass() -> None:
 def test_config_ships_in_the_source_tree() -> None:
     """The tree lives at <repo>/conf (shipped as pipkit/conf in the wheel)."""
     assert (Path(ROOT) / "train.yaml").is_file()
+
+
+def test_synthetic_data_config_lists_every_world_parameter() -> None:
+    """data=synthetic's `synthetic` node holds exactly SynthConfig's fields, with its defaults."""
+    import dataclasses
+
+    from pipkit.data.synth import SynthConfig
+
+    node = OmegaConf.to_container(compose("train").data.synthetic)
+    fields = {f.name: f.default for f in dataclasses.fields(SynthConfig)}
+    assert node == fields

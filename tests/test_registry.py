@@ -5,12 +5,12 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import pytest
 from torch import nn
 
+from helpers.plugins import BROKEN_PLUGIN, GOOD_PLUGIN, write_distribution
 from pipkit.bases import MapFilter, TrajDecoder
 from pipkit.errors import ConfigError, RegistryError
 from pipkit.registry import KINDS, Registry
@@ -140,43 +140,6 @@ def test_build_accepts_omegaconf_nodes() -> None:
 
 
 # ----------------------------------------------------------------- entry-point plugins
-GOOD_PLUGIN = '''
-from pathlib import Path
-from pipkit.bases import TrajDecoder
-from pipkit.registry import Plugin
-
-class TinyDecoder(TrajDecoder):
-    def __init__(self, width: int = 4):
-        super().__init__()
-        self.width = width
-
-def _register(registry):
-    registry.add("traj_decoder", "tiny_plugin_decoder", TinyDecoder, aliases=("tpd",))
-
-PLUGIN = Plugin(register=_register, config_dir=Path(__file__).parent / "conf")
-'''
-
-BROKEN_PLUGIN = '''
-raise ImportError("this plugin needs a package that is not installed")
-'''
-
-
-def write_distribution(site: Path, dist: str, module: str, source: str, ep_value: str) -> None:
-    """Write a real (unzipped, installed-style) distribution with a pipkit.plugins entry point."""
-    pkg = site / module
-    pkg.mkdir(parents=True)
-    (pkg / "__init__.py").write_text(textwrap.dedent(source))
-    (pkg / "conf" / "model" / "traj_decoder").mkdir(parents=True)
-    (pkg / "conf" / "model" / "traj_decoder" / "tiny_plugin_decoder.yaml").write_text(
-        "name: tiny_plugin_decoder\nwidth: 4\n"
-    )
-    info = site / f"{dist.replace('-', '_')}-0.1.dist-info"
-    info.mkdir()
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist}\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text(f"[pipkit.plugins]\n{dist} = {ep_value}\n")
-    (info / "RECORD").write_text("")
-
-
 def run_python(code: str, site: Path, **env: str) -> subprocess.CompletedProcess[str]:
     environ = dict(os.environ, PYTHONPATH=str(site), **env)
     return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=environ, timeout=120)

@@ -46,6 +46,8 @@ def _hydra_task(name: str) -> Callable:
 
 
 COMMANDS: dict[str, Command] = {
+    "train": Command("train", _hydra_task("train"), "train a model: `pipkit train experiment=demo`"),
+    "predict": Command("predict", _hydra_task("predict"), "write per-sample predictions: ckpt_path=PATH"),
     "synth": Command("synth", _hydra_task("synth"), "write a synthetic nuScenes-format world (root=DIR seed=N)"),
     "prepare": Command("prepare", _hydra_task("prepare"), "read a nuScenes-format root once and cache its index"),
     "viz": Command("viz", _hydra_task("viz"), "draw a sample's GT: `pipkit viz sample [split=val index=0]`"),
@@ -98,7 +100,7 @@ def run_hydra_command(name: str, argv: Sequence[str]) -> None:
         argv = _viz_mode(argv)
     extra = config.searchpath_override(registry.config_dirs())
     parser = get_args_parser()
-    args = parser.parse_args(argv + extra)
+    args = parser.parse_args(extra + argv)
     if not (args.help or args.hydra_help or args.info or args.shell_completion):
         config.validate_overrides(command.config_name, args.overrides)
     args.config_name = None

@@ -97,7 +97,7 @@ def _is_group(loader: Any, group: str, searchpath: list[str], config_name: str) 
 def _check_group_option(loader: Any, group: str, ov: Any, searchpath: list[str], config_name: str) -> None:
     if ov.is_delete():
         return
-    options = loader.get_group_options(group)
+    options = loader.get_group_options(group, config_name=config_name, overrides=searchpath)
     values = list(ov.sweep_string_iterator()) if ov.is_sweep_override() else [ov.value()]
     for value in values:
         if value is None or str(value) == "null":

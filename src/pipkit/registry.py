@@ -37,17 +37,6 @@ from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any, TypeVar
 
-from pipkit import bases
-from pipkit.bases import (  # re-exported: components subclass these
-    Backbone,
-    BEVEncoder,
-    DatasetBase,
-    DetHead,
-    MapEncoder,
-    MapFilter,
-    MapHead,
-    TrajDecoder,
-)
 from pipkit.errors import ConfigError, RegistryError
 
 ENTRY_POINT_GROUP = "pipkit.plugins"
@@ -56,33 +45,48 @@ DISABLE_AUTOLOAD_ENV = "PIPKIT_DISABLE_PLUGIN_AUTOLOAD"
 
 @dataclass(frozen=True)
 class Kind:
-    """A kind of component: its name, the base class built objects must be, its contract."""
+    """A kind of component: its name, the base class built objects must be, its contract.
+
+    The base class is named, not imported, so that commands which build nothing (``pipkit
+    synth``, ``--help``) do not pay for importing torch.
+    """
 
     name: str
-    base: type
-    contract: str
+    base_name: str
 
+    @property
+    def base(self) -> type:
+        return getattr(importlib.import_module("pipkit.bases"), self.base_name)
 
-def _kind(name: str, base: type) -> Kind:
-    return Kind(name, base, inspect.cleandoc(base.__doc__ or ""))
+    @property
+    def contract(self) -> str:
+        return inspect.cleandoc(self.base.__doc__ or "")
 
 
 KINDS: dict[str, Kind] = {
-    k.name: k
-    for k in (
-        _kind("backbone", bases.Backbone),
-        _kind("bev_encoder", bases.BEVEncoder),
-        _kind("det_head", bases.DetHead),
-        _kind("map_head", bases.MapHead),
-        _kind("map_encoder", bases.MapEncoder),
-        _kind("map_filter", bases.MapFilter),
-        _kind("traj_decoder", bases.TrajDecoder),
-        _kind("dataset", bases.DatasetBase),
+    name: Kind(name, base)
+    for name, base in (
+        ("backbone", "Backbone"),
+        ("bev_encoder", "BEVEncoder"),
+        ("det_head", "DetHead"),
+        ("map_head", "MapHead"),
+        ("map_encoder", "MapEncoder"),
+        ("map_filter", "MapFilter"),
+        ("traj_decoder", "TrajDecoder"),
+        ("dataset", "DatasetBase"),
     )
 }
 """The one place where kinds are declared."""
 
-BUILTIN_MODULES: tuple[str, ...] = ("pipkit.data.dataset",)
+BUILTIN_MODULES: tuple[str, ...] = (
+    "pipkit.data.dataset",
+    "pipkit.models.backbones",
+    "pipkit.models.bev.bevformer",
+    "pipkit.models.heads",
+    "pipkit.models.motion.vectornet",
+    "pipkit.models.motion.filters",
+    "pipkit.models.motion.decoders.regression",
+)
 """Modules whose ``@register`` decorators define the built-in entries."""
 
 
@@ -245,6 +249,9 @@ class Registry:
             self._builtins_loaded = True
             for module in self.builtin_modules:
                 importlib.import_module(module)
+        self._ensure_plugins()
+
+    def _ensure_plugins(self) -> None:
         if not self._plugins_loaded:
             self._plugins_loaded = True
             if os.environ.get(DISABLE_AUTOLOAD_ENV, "") not in ("1", "true", "True", "yes"):
@@ -271,8 +278,8 @@ class Registry:
         return loaded
 
     def config_dirs(self) -> list[Path]:
-        """Hydra config directories named by the loaded plugins."""
-        self.ensure_loaded()
+        """Hydra config directories named by the plugins (loads plugins, not the built-ins)."""
+        self._ensure_plugins()
         return list(self._config_dirs)
 
     def _load_one(self, obj: Any) -> None:
@@ -341,7 +348,6 @@ def _check_arguments(entry: Entry, params: dict[str, Any]) -> None:
 __all__ = [
     "KINDS", "Kind", "Entry", "Plugin", "PluginWarning", "Registry", "REGISTRY",
     "register", "build", "get", "names", "entries", "config_dirs",
-    "Backbone", "BEVEncoder", "DatasetBase", "DetHead", "MapEncoder", "MapFilter", "MapHead", "TrajDecoder",
 ]
 
 REGISTRY = Registry()

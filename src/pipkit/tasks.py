@@ -131,3 +131,131 @@ class _progress:
 
     def __exit__(self, *exc) -> None:
         self.progress.stop()
+
+
+# ---------------------------------------------------------------------------- training
+def build_module(cfg: DictConfig):
+    """The PIPModule of ``cfg.model`` / ``cfg.loss`` / ``cfg.optim``."""
+    from pipkit.training.module import PIPModule
+
+    return PIPModule(
+        model=_container(cfg.model),
+        loss=_container(cfg.loss),
+        optim=_container(cfg.get("optim")) or {},
+        postprocess=_container(cfg.get("postprocess")) or {},
+    )
+
+
+def build_trainer(cfg: DictConfig, **overrides: Any):
+    """lightning.Trainer from ``cfg.trainer`` with the configured loggers and callbacks."""
+    from hydra.utils import instantiate
+
+    kwargs: dict[str, Any] = {}
+    if "logger" not in overrides:
+        kwargs["logger"] = [instantiate(node) for node in (cfg.get("logger") or {}).values()] or False
+    if "callbacks" not in overrides:
+        kwargs["callbacks"] = [instantiate(node) for node in (cfg.get("callbacks") or {}).values()]
+    return instantiate(cfg.trainer, **kwargs, **overrides)
+
+
+def resolve_ckpt(ckpt_path: str | None, cfg: DictConfig) -> str | None:
+    """``last``: this run's last.ckpt, else the newest last.ckpt under paths.log_dir/train."""
+    if not ckpt_path:
+        return None
+    if ckpt_path != "last":
+        path = Path(ckpt_path).expanduser()
+        if not path.is_file():
+            raise PipkitError(f"ckpt_path={ckpt_path}: no such checkpoint file")
+        return str(path)
+    here = Path(cfg.paths.output_dir) / "checkpoints" / "last.ckpt"
+    if here.is_file():
+        return str(here)
+    found = sorted(Path(cfg.paths.log_dir).glob("train/*/checkpoints/last.ckpt"), key=lambda p: p.stat().st_mtime)
+    if not found:
+        raise PipkitError(f"ckpt_path=last: no last.ckpt in {here.parent} nor under {cfg.paths.log_dir}/train/")
+    print(f"resuming from {found[-1]}")
+    return str(found[-1])
+
+
+def train(cfg: DictConfig) -> None:
+    """``pipkit train``: fit, then (predict_after_fit) predict the val split and draw it."""
+    import lightning as L
+
+    L.seed_everything(int(cfg.seed), workers=True)
+    dm = build_datamodule(cfg)
+    module = build_module(cfg)
+    trainer = build_trainer(cfg)
+    ckpt = resolve_ckpt(cfg.ckpt_path, cfg)
+    start = time.perf_counter()
+    trainer.fit(module, datamodule=dm, ckpt_path=ckpt)
+    wall_s = time.perf_counter() - start
+    if trainer.global_rank != 0:
+        return
+    pictures: list[Path] = []
+    if cfg.predict_after_fit:
+        pictures = predict_and_draw(trainer, module, dm, Path(cfg.paths.output_dir), int(cfg.num_pictures))
+    _train_summary(trainer, wall_s, Path(cfg.paths.output_dir), pictures)
+
+
+def predict_and_draw(trainer, module, dm, out_dir: Path, num_pictures: int) -> list[Path]:
+    """Predict the val split, save the predictions and draw the first ``num_pictures``."""
+    import pickle
+
+    from pipkit.viz.gt import write_png
+    from pipkit.viz.pred import prediction_panel
+
+    dm.setup("predict")
+    loader = dm.val_dataloader()
+    batches = trainer.predict(module, dataloaders=loader)
+    preds = [p for batch in batches for p in batch]
+    with open(out_dir / "predictions.pkl", "wb") as fh:
+        pickle.dump([p.to_numpy() for p in preds], fh)
+    dataset = dm.datasets[dm.val_split]
+    paths = []
+    for i in range(min(num_pictures, len(preds))):
+        panel = prediction_panel(dataset[i], preds[i])
+        paths.append(write_png(out_dir / "pictures" / f"val_{i:03d}_{preds[i].meta['sample_token']}.png", panel))
+    return paths
+
+
+def _train_summary(trainer, wall_s: float, out_dir: Path, pictures: list[Path]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="pipkit train")
+    table.add_column("what")
+    table.add_column("value", justify="right")
+    for key, value in sorted(trainer.callback_metrics.items()):
+        if key.endswith("_epoch") or key.startswith("val/"):
+            table.add_row(key, f"{float(value):.4f}")
+    table.add_row("steps", str(trainer.global_step))
+    table.add_row("wall time (s)", f"{wall_s:.0f}")
+    ckpt_cb = trainer.checkpoint_callback
+    if ckpt_cb is not None:
+        table.add_row("last checkpoint", str(ckpt_cb.last_model_path or "-"))
+    table.add_row("run directory", str(out_dir))
+    if pictures:
+        table.add_row("pictures", str(pictures[0].parent))
+    Console(width=140).print(table)
+
+
+def predict(cfg: DictConfig) -> None:
+    """``pipkit predict ckpt_path=PATH``: per-sample predictions of a split as a pickle."""
+    import pickle
+
+    from pipkit.training.module import PIPModule
+
+    ckpt = resolve_ckpt(cfg.ckpt_path, cfg)
+    dm = build_datamodule(cfg)
+    dm.setup("predict")
+    module = PIPModule.load_from_checkpoint(ckpt, map_location="cpu")
+    trainer = build_trainer(cfg, logger=False, callbacks=[])
+    loader = dm.dataloader(cfg.split, shuffle=False)
+    preds = [p.to_numpy() for batch in trainer.predict(module, dataloaders=loader) for p in batch]
+    out = Path(cfg.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(out.suffix + ".tmp")
+    with open(tmp, "wb") as fh:
+        pickle.dump(preds, fh)
+    tmp.replace(out)
+    print(f"{len(preds)} predictions -> {out}")

@@ -121,30 +121,57 @@ def camera_panel(sample: Sample, frame: int = -1, cam_width_px: int = 480) -> np
     return np.concatenate(rows, axis=0)
 
 
+def draw_map(canvas: np.ndarray, view: BEVView, pts: np.ndarray, labels: np.ndarray, thickness: int = 2) -> None:
+    """Polylines (Q, N_P, 2) in their map-class colours."""
+    for line, label in zip(pts, labels):
+        cv2.polylines(canvas, [view.to_px(line).round().astype(np.int32)], False, map_color(label), thickness,
+                      cv2.LINE_AA)
+
+
+def draw_boxes(canvas: np.ndarray, view: BEVView, boxes: np.ndarray, labels: np.ndarray, thickness: int = 2) -> None:
+    """Box footprints (M, >=7) with a heading tick, in class colours."""
+    for box, label in zip(boxes.astype(np.float64), labels):
+        color = det_color(label)
+        footprint = view.to_px(box_corners(box[None])[0, :4, :2]).round().astype(np.int32)
+        cv2.polylines(canvas, [footprint], True, color, thickness, cv2.LINE_AA)
+        tip = box[:2] + box[4] / 2 * np.array([np.cos(box[6]), np.sin(box[6])])
+        nose = view.to_px(np.stack([box[:2], tip])).round().astype(int)
+        cv2.line(canvas, tuple(nose[0]), tuple(nose[1]), color, thickness)
+
+
+def draw_path(canvas: np.ndarray, view: BEVView, path_xy: np.ndarray, color: tuple[int, int, int],
+              thickness: int = 1, dots: bool = True) -> None:
+    """A trajectory (T, 2) from its first point, with a dot per step."""
+    if len(path_xy) < 2:
+        return
+    px = view.to_px(path_xy).round().astype(np.int32)
+    cv2.polylines(canvas, [px], False, color, thickness, cv2.LINE_AA)
+    if dots:
+        for p in px[1:]:
+            cv2.circle(canvas, (int(p[0]), int(p[1])), 2, color, -1, cv2.LINE_AA)
+
+
+def draw_ego(canvas: np.ndarray, view: BEVView) -> None:
+    ego = view.to_px(box_corners(np.array([[0.0, 0.0, 0.0, 1.9, 4.6, 1.7, 0.0]]))[0, :4, :2])
+    cv2.fillPoly(canvas, [ego.round().astype(np.int32)], EGO_BGR)
+
+
+def bev_canvas(view: BEVView) -> np.ndarray:
+    h, w = view.size_hw
+    return np.full((h, w, 3), BACKGROUND_BGR, dtype=np.uint8)
+
+
 def bev_panel(sample: Sample, view: BEVView | None = None) -> np.ndarray:
     """BEV of the GT: map polylines, boxes with heading, future trajectories, the ego car."""
     view = view or BEVView()
-    h, w = view.size_hw
-    canvas = np.full((h, w, 3), BACKGROUND_BGR, dtype=np.uint8)
-    for pts, label in zip(sample.gt_map_pts.numpy(), sample.gt_map_labels.numpy()):
-        px = view.to_px(pts).round().astype(np.int32)
-        cv2.polylines(canvas, [px], False, map_color(label), 2, cv2.LINE_AA)
+    canvas = bev_canvas(view)
+    draw_map(canvas, view, sample.gt_map_pts.numpy(), sample.gt_map_labels.numpy())
     boxes = sample.gt_boxes.numpy().astype(np.float64)
-    for box, label, fut, valid in zip(
-        boxes, sample.gt_labels.numpy(), sample.gt_future.numpy(), sample.gt_future_valid.numpy()
-    ):
-        color = det_color(label)
-        path = np.concatenate([box[None, :2], fut[valid]], axis=0)
-        if len(path) > 1:
-            cv2.polylines(canvas, [view.to_px(path).round().astype(np.int32)], False, color, 1, cv2.LINE_AA)
-            for p in view.to_px(fut[valid]).round().astype(int):
-                cv2.circle(canvas, (int(p[0]), int(p[1])), 2, color, -1, cv2.LINE_AA)
-        footprint = view.to_px(box_corners(box[None])[0, :4, :2]).round().astype(np.int32)
-        cv2.polylines(canvas, [footprint], True, color, 2, cv2.LINE_AA)
-        nose = view.to_px(np.array([box[:2], box[:2] + box[4] / 2 * np.array([np.cos(box[6]), np.sin(box[6])])]))
-        cv2.line(canvas, tuple(nose[0].round().astype(int)), tuple(nose[1].round().astype(int)), color, 2)
-    ego = view.to_px(box_corners(np.array([[0.0, 0.0, 0.0, 1.9, 4.6, 1.7, 0.0]]))[0, :4, :2])
-    cv2.fillPoly(canvas, [ego.round().astype(np.int32)], EGO_BGR)
+    labels = sample.gt_labels.numpy()
+    for box, label, fut, valid in zip(boxes, labels, sample.gt_future.numpy(), sample.gt_future_valid.numpy()):
+        draw_path(canvas, view, np.concatenate([box[None, :2], fut[valid]], axis=0), det_color(label))
+    draw_boxes(canvas, view, boxes, labels)
+    draw_ego(canvas, view)
     _legend(canvas)
     return canvas
 

@@ -1,0 +1,194 @@
+"""The `pipkit` command run as a user runs it: a subprocess of the installed console script."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import pytest
+
+from conftest import TINY_SYNTH_OVERRIDES
+from helpers.plugins import GOOD_PLUGIN, write_distribution
+from helpers.worlds import linked_copy, own_file
+
+PIPKIT = str(Path(sys.executable).with_name("pipkit"))
+TINY_DATA = [f"data.synthetic.{k}={v}" for k, v in TINY_SYNTH_OVERRIDES.items()]
+
+
+def pipkit(*args: str, cwd: Path, env: dict[str, str] | None = None, timeout: int = 300):
+    environ = dict(os.environ, PIPKIT_CACHE_DIR=str(cwd / "cache"), PIPKIT_LOG_DIR=str(cwd / "outputs"))
+    environ.update(env or {})
+    return subprocess.run([PIPKIT, *args], cwd=cwd, capture_output=True, text=True, env=environ, timeout=timeout)
+
+
+def assert_one_line_error(proc, *needles: str) -> None:
+    assert proc.returncode == 2, (proc.returncode, proc.stdout[-2000:], proc.stderr[-2000:])
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("pipkit: error: "), proc.stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]
+    assert "Traceback" not in proc.stderr
+
+
+def test_help_lists_the_commands(tmp_path: Path) -> None:
+    """`pipkit --help` prints every command."""
+    out = pipkit("--help", cwd=tmp_path)
+    assert out.returncode == 0
+    for command in ("synth", "prepare", "viz", "list", "train", "predict"):
+        assert f"  {command} " in out.stdout
+
+
+def test_unknown_command_suggests(tmp_path: Path) -> None:
+    """A misspelled command is one line with a suggestion."""
+    assert_one_line_error(pipkit("prepar", cwd=tmp_path), "unknown command 'prepar'", "did you mean 'prepare'")
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["synth", "sed=3"], "unknown config key 'sed'; did you mean 'seed'"),
+        (["synth", "seed=three"], "config key 'seed' expects an integer, got 'three'"),
+        (["prepare", "data=nuscene"], "unknown option 'nuscene' for config group 'data'"),
+        (["synth", "data.synthetic.image_width=-5"], "image_width"),
+    ],
+    ids=["unknown-key", "wrong-type", "unknown-group-option", "bad-world-value"],
+)
+def test_bad_config_fails_before_any_work(tmp_path: Path, args: list[str], needle: str) -> None:
+    """A bad key, type, option or value is one line naming it, and nothing is written."""
+    out = pipkit(*args, f"root={tmp_path / 'world'}" if args[0] == "synth" else "force=false", cwd=tmp_path)
+    assert_one_line_error(out, needle)
+    assert not (tmp_path / "world").exists() and not (tmp_path / "cache").exists()
+
+
+def test_synth_writes_a_world_and_reuses_it(tmp_path: Path) -> None:
+    """`pipkit synth root=DIR seed=N` writes a nuScenes-format root; a second call reuses it."""
+    root = tmp_path / "world"
+    args = ["synth", f"root={root}", "seed=7", *TINY_DATA]
+    out = pipkit(*args, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert (root / "v1.0-trainval" / "sample.json").is_file() and (root / "splits.json").is_file()
+    assert len(list((root / "samples" / "CAM_FRONT").glob("*.jpg"))) == 36
+    again = pipkit(*args, cwd=tmp_path)
+    assert again.returncode == 0 and "True" in again.stdout  # cached
+
+
+def test_synth_refuses_a_foreign_directory(tmp_path: Path) -> None:
+    """Writing into a non-empty directory that is not a pipkit world fails and touches nothing."""
+    foreign = tmp_path / "real_nuscenes"
+    (foreign / "v1.0-trainval").mkdir(parents=True)
+    (foreign / "v1.0-trainval" / "scene.json").write_text("[]")
+    out = pipkit("synth", f"root={foreign}", *TINY_DATA, cwd=tmp_path)
+    assert_one_line_error(out, str(foreign))
+    assert sorted(p.name for p in foreign.rglob("*")) == ["scene.json", "v1.0-trainval"]
+
+
+def test_prepare_prints_the_documented_json(tmp_path: Path, tiny_synth_root: Path) -> None:
+    """`pipkit prepare data=nuscenes data.root=DIR` ends with one JSON object of counts."""
+    out = pipkit("prepare", "data=nuscenes", f"data.root={tiny_synth_root}", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    stats = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(stats) == {"samples", "boxes_per_class", "agents_with_full_future", "map_elements_per_class",
+                          "skipped", "index"}
+    assert stats["samples"] == {"train": 24, "val": 12}
+    assert Path(stats["index"]).is_file()
+
+
+def test_prepare_skips_and_counts_bad_images(tmp_path: Path, tiny_synth_root: Path) -> None:
+    """A missing camera file and a truncated JPEG are skipped and counted, not fatal."""
+    root = linked_copy(tiny_synth_root, tmp_path / "root")
+    files = sorted((root / "samples" / "CAM_FRONT").glob("*.jpg"))
+    files[3].unlink()
+    corrupt = own_file(root, files[5].relative_to(root))
+    corrupt.write_bytes(corrupt.read_bytes()[:200])
+    out = pipkit("prepare", "data=nuscenes", f"data.root={root}", cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    stats = json.loads(out.stdout.strip().splitlines()[-1])
+    assert sum(stats["skipped"].values()) == 2, stats["skipped"]
+    assert sum(stats["samples"].values()) == 36 - 2
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["data=nuscenes", "data.root=/no/such/root"], "/no/such/root"),
+        (["data=nuscenes", "data.root=NOTNUSC"], "v1.0-trainval"),
+        (["data=nuscenes", "data.root=TINY", "data.name=nuscens"], "did you mean 'nuscenes'"),
+    ],
+    ids=["missing-root", "not-nuscenes", "unknown-registry-name"],
+)
+def test_prepare_bad_roots_are_one_line(tmp_path: Path, tiny_synth_root: Path, args: list[str], needle: str) -> None:
+    """A missing root, a root that is not nuScenes-format, an unknown dataset name: one line each."""
+    (tmp_path / "NOTNUSC").mkdir()
+    (tmp_path / "NOTNUSC" / "readme.txt").write_text("not a dataset")
+    args = [a.replace("NOTNUSC", str(tmp_path / "NOTNUSC")).replace("TINY", str(tiny_synth_root)) for a in args]
+    command = "viz" if any("data.name" in a for a in args) else "prepare"
+    out = pipkit(command, *(["sample"] if command == "viz" else []), *args, cwd=tmp_path)
+    assert_one_line_error(out, needle)
+
+
+def test_viz_sample_writes_a_readable_png(tmp_path: Path, tiny_synth_root: Path) -> None:
+    """`pipkit viz sample` writes a PNG with the 2x3 camera grid and the BEV panel."""
+    png = tmp_path / "pics" / "gt.png"
+    out = pipkit("viz", "sample", "data=nuscenes", f"data.root={tiny_synth_root}", "index=2", f"out={png}",
+                 cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    image = cv2.imread(str(png))
+    assert image is not None and image.shape[1] >= 3 * 480 and image.shape[0] >= 2 * 270
+    assert image.std() > 10  # not a blank canvas
+
+
+def test_viz_index_out_of_range(tmp_path: Path, tiny_synth_root: Path) -> None:
+    """An index past the split's end names the index and the split size; no file is written."""
+    out = pipkit("viz", "sample", "data=nuscenes", f"data.root={tiny_synth_root}", "index=999",
+                 f"out={tmp_path / 'x.png'}", cwd=tmp_path)
+    assert_one_line_error(out, "index=999", "has 12 samples")
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_list_shows_builtins_and_a_plugin_with_its_config(tmp_path: Path) -> None:
+    """An installed plugin shows in `pipkit list` and its Hydra file is selectable by override."""
+    site = tmp_path / "site"
+    site.mkdir()
+    write_distribution(site, "pipkit-tiny-plugin", "pipkit_tiny_plugin", GOOD_PLUGIN, "pipkit_tiny_plugin:PLUGIN")
+    env = {"PYTHONPATH": str(site)}
+    listed = pipkit("list", cwd=tmp_path, env=env)
+    assert listed.returncode == 0, listed.stderr
+    assert "nuscenes" in listed.stdout and "builtin" in listed.stdout
+    row = next(ln for ln in listed.stdout.splitlines() if "tiny_plugin_decoder" in ln)
+    assert "pipkit-tiny-plugin" in row and "tpd" in row
+    cfg = pipkit("train", "model/traj_decoder=tiny_plugin_decoder", "--cfg", "job", cwd=tmp_path, env=env)
+    assert cfg.returncode == 0, cfg.stderr
+    assert "name: tiny_plugin_decoder" in cfg.stdout and "width: 4" in cfg.stdout
+    missing = pipkit("train", "model/traj_decoder=tiny_plugin_decoder", "--cfg", "job", cwd=tmp_path)
+    assert_one_line_error(missing, "unknown option 'tiny_plugin_decoder'")
+
+
+def test_list_one_kind_and_a_bad_kind(tmp_path: Path) -> None:
+    """`pipkit list KIND` keeps to that kind; a misspelled kind is one line with a suggestion."""
+    out = pipkit("list", "map_filter", cwd=tmp_path)
+    assert out.returncode == 0 and "score_distance" in out.stdout and "nuscenes" not in out.stdout
+    assert_one_line_error(pipkit("list", "map_filtr", cwd=tmp_path), "did you mean 'map_filter'")
+
+
+def test_installed_wheel_finds_its_config_anywhere(tmp_path: Path) -> None:
+    """The config tree ships in the wheel: an installed pipkit composes from any directory."""
+    if shutil.which("git") is None:
+        pytest.skip("git is needed to export the source tree")
+    repo = Path(__file__).resolve().parents[1]
+    wheel_dir = tmp_path / "wheel"
+    build = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w", str(wheel_dir), str(repo)],
+        capture_output=True, text=True, timeout=300,
+    )
+    if build.returncode != 0:
+        pytest.skip(f"wheel build unavailable here: {build.stderr[-300:]}")
+    import zipfile
+
+    wheel = next(wheel_dir.glob("pipkit-*.whl"))
+    names = zipfile.ZipFile(wheel).namelist()
+    assert "pipkit/conf/train.yaml" in names and "pipkit/conf/model/pip.yaml" in names
