@@ -1,3 +1,10 @@
+# DETR-style 3D detection head (BEVFormer's, 2D reference points refined per layer).
+# bev_range_m is passed by the model assembler from the BEV encoder.
 name: detr
+embed_dims: ${model.embed_dims}          # C
+num_queries: ${model.num_agent_queries}  # N_A (paper: 300)
 num_layers: 6
+num_heads: ${model.num_heads}
+num_points: 4            # deformable sampling points per head
 num_classes: 10
+dropout: 0.1

@@ -1,5 +1,12 @@
+# MapTR (v1) vectorized-map head: N_I instance x N_P point queries, points refined per layer.
+# bev_range_m (BEV encoder) and map_range_m (data.map_range_m) are passed by the model assembler;
+# GT polylines are resampled to num_points by the loss.
 name: maptr
+embed_dims: ${model.embed_dims}   # C
 num_instances: 100       # N_I
-num_points: 20           # N_P
+num_points: 20           # N_P (MapTR: 20; the PIP paper uses 100 x 10)
 num_layers: 6
+num_heads: ${model.num_heads}
+num_cross_points: 4      # deformable sampling points per head
 num_classes: 3
+dropout: 0.1

@@ -1,0 +1,240 @@
+"""Set-prediction losses of the detection and map heads, with auxiliary losses for every decoder layer.
+
+Every decoder layer is matched to the GT on its own (Hungarian, :mod:`pipkit.losses.matching`)
+and gets the same losses; the per-layer values are **averaged** over layers (``layer_reduction=
+"mean"``, so the scale does not depend on the number of layers; ``"sum"`` gives DETR /
+BEVFormer's sum). Every term is normalized by the number of GT objects in the batch (at least
+1); a sample without GT contributes background classification only, and a batch without any
+GT gives finite losses (regression terms are an exact 0 that still carries a graph).
+The returned terms are **unweighted**; the multi-task loss applies ``loss.weights``.
+
+- ``det_cls``: sigmoid focal loss summed over all queries and classes (matched queries are
+  positives of their GT class, the others background) / num GT.
+- ``det_reg``: L1 between the matched predictions and GT encoded as (x, y, z, log w, log l,
+  log h, sin yaw, cos yaw, vx, vy), each term times ``code_weights`` (BEVFormer's
+  ``1, ..., 1, 0.2, 0.2``), summed over terms and matched boxes / num GT. Non-finite GT
+  entries (e.g. an unknown velocity) are left out.
+- ``map_cls``: sigmoid focal loss over all instances and the 3 classes / num GT elements.
+- ``map_reg``: L1 between the matched points and the GT points (resampled to N_P and put in the
+  matched, permutation-equivalent order), in coordinates **normalized to [0, 1] by
+  map_range_m**, summed over x and y, **averaged over the N_P points** (so the value does not
+  depend on N_P; MapTR sums over points), summed over matched elements / num GT.
+- ``map_dir`` (only when ``with_dir``): ``1 - cos`` between consecutive point differences of
+  the prediction and of the ordered GT, in metres, averaged over the N_P - 1 segments, summed
+  over matched elements / num GT (MapTR's direction loss; its weight there is 0.005).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pipkit.losses.focal import sigmoid_focal_loss
+from pipkit.losses.matching import (
+    DetMatch,
+    MapMatch,
+    encode_gt_boxes,
+    encode_pred_boxes,
+    match_detections,
+    match_map,
+    normalize_pts,
+)
+
+DEFAULT_CODE_WEIGHTS: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+
+
+def _with_layers(x: torch.Tensor, ndim_per_layer: int) -> torch.Tensor:
+    """Add the leading layer dimension L = 1 to a single layer's output."""
+    return x.unsqueeze(0) if x.dim() == ndim_per_layer else x
+
+
+def _reduce_layers(per_layer: list[dict[str, torch.Tensor]], reduction: str) -> dict[str, torch.Tensor]:
+    stacked = {k: torch.stack([d[k] for d in per_layer]) for k in per_layer[0]}
+    if reduction == "mean":
+        return {k: v.mean() for k, v in stacked.items()}
+    return {k: v.sum() for k, v in stacked.items()}
+
+
+def _flat_matches(matches: Sequence[DetMatch | MapMatch], device: torch.device) -> tuple[torch.Tensor, ...]:
+    """``(batch_idx, pred_idx, gt_idx)`` of all matched pairs of a batch, concatenated."""
+    b_idx = [torch.full_like(m.pred_idx, b) for b, m in enumerate(matches)]
+    cat = lambda xs: torch.cat(xs) if xs else torch.zeros(0, dtype=torch.long, device=device)  # noqa: E731
+    return cat(b_idx), cat([m.pred_idx for m in matches]), cat([m.gt_idx for m in matches])
+
+
+def _class_targets(logits: torch.Tensor, b_idx: torch.Tensor, p_idx: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """One-hot ``(B, Q, C)`` targets: matched queries get their GT class, others are all zero."""
+    targets = torch.zeros_like(logits)
+    targets[b_idx, p_idx, labels] = 1.0
+    return targets
+
+
+class DetLoss(nn.Module):
+    """``det_cls`` and ``det_reg`` of the detection head; see the module docstring.
+
+    Args:
+        num_classes: detection classes.
+        focal_alpha, focal_gamma: focal loss (and matching cost) parameters.
+        code_weights: per-term weights of ``det_reg`` (10 values).
+        cls_cost_weight, center_cost_weight, box_cost_weight: Hungarian cost weights
+            (:func:`pipkit.losses.matching.det_cost_matrix`).
+        layer_reduction: ``"mean"`` or ``"sum"`` over decoder layers.
+    """
+
+    def __init__(
+        self,
+        num_classes: int = 10,
+        focal_alpha: float = 0.25,
+        focal_gamma: float = 2.0,
+        code_weights: Sequence[float] = DEFAULT_CODE_WEIGHTS,
+        cls_cost_weight: float = 2.0,
+        center_cost_weight: float = 0.25,
+        box_cost_weight: float = 0.0,
+        layer_reduction: str = "mean",
+    ) -> None:
+        super().__init__()
+        if len(code_weights) != 10:
+            raise ValueError(f"code_weights needs 10 values, got {len(code_weights)}")
+        if layer_reduction not in ("mean", "sum"):
+            raise ValueError(f"layer_reduction must be 'mean' or 'sum', got {layer_reduction!r}")
+        self.num_classes, self.alpha, self.gamma = num_classes, focal_alpha, focal_gamma
+        self.register_buffer("code_weights", torch.tensor(list(code_weights), dtype=torch.float32), persistent=False)
+        self.cost = {"cls_weight": cls_cost_weight, "center_weight": center_cost_weight, "box_weight": box_cost_weight}
+        self.layer_reduction = layer_reduction
+
+    def layer_loss(
+        self, logits: torch.Tensor, boxes: torch.Tensor, gt_boxes: list[torch.Tensor], gt_labels: list[torch.Tensor]
+    ) -> tuple[dict[str, torch.Tensor], list[DetMatch]]:
+        """One layer: ``logits (B, N_A, C)``, ``boxes (B, N_A, 10)`` -> (losses, per-sample matches)."""
+        matches = [
+            match_detections(logits[b], boxes[b], gt_boxes[b], gt_labels[b], alpha=self.alpha, gamma=self.gamma,
+                             **self.cost)
+            for b in range(logits.shape[0])
+        ]
+        num_gt = max(sum(int(g.shape[0]) for g in gt_boxes), 1)
+        b_idx, p_idx, g_idx = _flat_matches(matches, logits.device)
+        labels = torch.cat([gt_labels[b][m.gt_idx] for b, m in enumerate(matches)]).to(logits.device).long()
+        targets = _class_targets(logits, b_idx, p_idx, labels)
+        det_cls = sigmoid_focal_loss(logits, targets, self.alpha, self.gamma, reduction="sum") / num_gt
+        pred = encode_pred_boxes(boxes[b_idx, p_idx])  # (n, 10)
+        gt = torch.cat([gt_boxes[b][m.gt_idx] for b, m in enumerate(matches)]).to(boxes)
+        gt = encode_gt_boxes(gt.reshape(-1, 9))
+        finite = torch.isfinite(gt)
+        diff = (pred - torch.where(finite, gt, pred.detach())).abs() * self.code_weights.to(pred)
+        det_reg = diff.sum() / num_gt + 0.0 * boxes.sum()
+        return {"det_cls": det_cls, "det_reg": det_reg}, matches
+
+    def forward(
+        self,
+        det_logits: torch.Tensor,
+        det_boxes: torch.Tensor,
+        gt_boxes: list[torch.Tensor],
+        gt_labels: list[torch.Tensor],
+    ) -> tuple[dict[str, torch.Tensor], list[DetMatch]]:
+        """Losses of every layer, reduced over layers.
+
+        Args:
+            det_logits: ``(L, B, N_A, C)`` (or ``(B, N_A, C)`` for one layer).
+            det_boxes: ``(L, B, N_A, 10)`` decoded boxes.
+            gt_boxes: B tensors ``(M_b, 9)`` (x, y, z, w, l, h, yaw, vx, vy).
+            gt_labels: B tensors ``(M_b,)`` long.
+
+        Returns:
+            ``({"det_cls", "det_reg"} scalars, the last layer's per-sample DetMatch list)``.
+        """
+        det_logits, det_boxes = _with_layers(det_logits, 3), _with_layers(det_boxes, 3)
+        per_layer, matches = [], []
+        for logits, boxes in zip(det_logits, det_boxes, strict=True):
+            losses, matches = self.layer_loss(logits, boxes, gt_boxes, gt_labels)
+            per_layer.append(losses)
+        return _reduce_layers(per_layer, self.layer_reduction), matches
+
+
+class MapLoss(nn.Module):
+    """``map_cls``, ``map_reg`` (and optionally ``map_dir``) of the map head; see the module docstring.
+
+    Args:
+        map_range_m: (x_min, x_max, y_min, y_max) normalizing the point cost and ``map_reg``.
+        num_classes: map classes.
+        focal_alpha, focal_gamma: focal loss (and matching cost) parameters.
+        cls_cost_weight, pts_cost_weight: Hungarian cost weights
+            (:func:`pipkit.losses.matching.map_cost_matrix`).
+        with_dir: also return ``map_dir``.
+        layer_reduction: ``"mean"`` or ``"sum"`` over decoder layers.
+    """
+
+    def __init__(
+        self,
+        map_range_m: Sequence[float],
+        num_classes: int = 3,
+        focal_alpha: float = 0.25,
+        focal_gamma: float = 2.0,
+        cls_cost_weight: float = 2.0,
+        pts_cost_weight: float = 5.0,
+        with_dir: bool = False,
+        layer_reduction: str = "mean",
+    ) -> None:
+        super().__init__()
+        if len(map_range_m) != 4:
+            raise ValueError(f"map_range_m is (x_min, x_max, y_min, y_max), got {tuple(map_range_m)}")
+        if layer_reduction not in ("mean", "sum"):
+            raise ValueError(f"layer_reduction must be 'mean' or 'sum', got {layer_reduction!r}")
+        self.map_range_m = tuple(float(v) for v in map_range_m)
+        self.num_classes, self.alpha, self.gamma = num_classes, focal_alpha, focal_gamma
+        self.cost = {"cls_weight": cls_cost_weight, "pts_weight": pts_cost_weight}
+        self.with_dir, self.layer_reduction = with_dir, layer_reduction
+
+    def layer_loss(
+        self, logits: torch.Tensor, pts: torch.Tensor, gt_pts: list[torch.Tensor], gt_labels: list[torch.Tensor]
+    ) -> tuple[dict[str, torch.Tensor], list[MapMatch]]:
+        """One layer: ``logits (B, N_I, C)``, ``pts (B, N_I, N_P, 2)`` metres -> (losses, matches)."""
+        matches = [
+            match_map(logits[b], pts[b], gt_pts[b], gt_labels[b], self.map_range_m, alpha=self.alpha,
+                      gamma=self.gamma, **self.cost)
+            for b in range(logits.shape[0])
+        ]
+        num_gt = max(sum(int(g.shape[0]) for g in gt_pts), 1)
+        b_idx, p_idx, _ = _flat_matches(matches, logits.device)
+        labels = torch.cat([gt_labels[b][m.gt_idx] for b, m in enumerate(matches)]).to(logits.device).long()
+        targets = _class_targets(logits, b_idx, p_idx, labels)
+        map_cls = sigmoid_focal_loss(logits, targets, self.alpha, self.gamma, reduction="sum") / num_gt
+        pred = pts[b_idx, p_idx]  # (n, N_P, 2) metres
+        gt = torch.cat([m.gt_pts for m in matches]).to(pred)
+        diff = (normalize_pts(pred, self.map_range_m) - normalize_pts(gt, self.map_range_m)).abs()
+        zero = 0.0 * pts.sum()
+        losses = {"map_cls": map_cls, "map_reg": diff.sum(-1).mean(-1).sum() / num_gt + zero}
+        if self.with_dir:
+            cos = F.cosine_similarity(pred[:, 1:] - pred[:, :-1], gt[:, 1:] - gt[:, :-1], dim=-1, eps=1e-6)
+            losses["map_dir"] = (1.0 - cos).mean(-1).sum() / num_gt + zero
+        return losses, matches
+
+    def forward(
+        self,
+        map_logits: torch.Tensor,
+        map_pts: torch.Tensor,
+        gt_map_pts: list[torch.Tensor],
+        gt_map_labels: list[torch.Tensor],
+    ) -> tuple[dict[str, torch.Tensor], list[MapMatch]]:
+        """Losses of every layer, reduced over layers.
+
+        Args:
+            map_logits: ``(L, B, N_I, C)`` (or ``(B, N_I, C)``).
+            map_pts: ``(L, B, N_I, N_P, 2)`` metres (or ``(B, N_I, N_P, 2)``).
+            gt_map_pts: B tensors ``(K_b, N_gt, 2)`` metres; closed elements have first == last.
+            gt_map_labels: B tensors ``(K_b,)`` long.
+
+        Returns:
+            ``({"map_cls", "map_reg"[, "map_dir"]} scalars, the last layer's MapMatch list)``.
+        """
+        map_logits, map_pts = _with_layers(map_logits, 3), _with_layers(map_pts, 4)
+        per_layer, matches = [], []
+        for logits, pts in zip(map_logits, map_pts, strict=True):
+            losses, matches = self.layer_loss(logits, pts, gt_map_pts, gt_map_labels)
+            per_layer.append(losses)
+        return _reduce_layers(per_layer, self.layer_reduction), matches
+
+
+__all__ = ["DEFAULT_CODE_WEIGHTS", "DetLoss", "MapLoss"]

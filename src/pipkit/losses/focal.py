@@ -1,0 +1,66 @@
+"""Sigmoid focal loss (Lin et al., RetinaNet) and its matching-cost form, functional."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def sigmoid_focal_loss(
+    logits: torch.Tensor,
+    targets: torch.Tensor,
+    alpha: float = 0.25,
+    gamma: float = 2.0,
+    reduction: str = "sum",
+) -> torch.Tensor:
+    """Element-wise ``-alpha_t (1 - p_t)^gamma log(p_t)`` with ``p = sigmoid(logits)``.
+
+    Args:
+        logits: ``(..., C)`` raw scores.
+        targets: same shape, in [0, 1] (one-hot; an all-zero row is background).
+        alpha: weight of the positives (``1 - alpha`` for negatives); a negative value
+            disables the alpha weighting.
+        gamma: focusing exponent.
+        reduction: ``"none"`` (same shape as ``logits``), ``"sum"`` or ``"mean"``.
+
+    Returns:
+        The loss; ``log(p_t)`` comes from ``binary_cross_entropy_with_logits``, so it is finite
+        for any logits.
+    """
+    targets = targets.to(logits.dtype)
+    p = logits.sigmoid()
+    ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p_t = p * targets + (1 - p) * (1 - targets)
+    loss = ce * (1 - p_t).pow(gamma)
+    if alpha >= 0:
+        loss = loss * (alpha * targets + (1 - alpha) * (1 - targets))
+    if reduction == "none":
+        return loss
+    if reduction == "sum":
+        return loss.sum()
+    if reduction == "mean":
+        return loss.mean()
+    raise ValueError(f"reduction must be 'none', 'sum' or 'mean', got {reduction!r}")
+
+
+def focal_cost(logits: torch.Tensor, labels: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0) -> torch.Tensor:
+    """Classification cost of assigning each prediction to each GT (Deformable DETR's FocalLossCost).
+
+    ``cost[q, g] = focal(logit[q, c_g], positive) - focal(logit[q, c_g], negative)``: how much
+    the loss grows when prediction q is made a positive of GT g's class instead of background.
+
+    Args:
+        logits: ``(Q, C)``.
+        labels: ``(G,)`` long class indices.
+
+    Returns:
+        ``(Q, G)``.
+    """
+    chosen = logits[:, labels]  # (Q, G)
+    ones = torch.ones_like(chosen)
+    pos = sigmoid_focal_loss(chosen, ones, alpha, gamma, reduction="none")
+    neg = sigmoid_focal_loss(chosen, torch.zeros_like(chosen), alpha, gamma, reduction="none")
+    return pos - neg
+
+
+__all__ = ["focal_cost", "sigmoid_focal_loss"]

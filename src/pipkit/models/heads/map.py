@@ -1,0 +1,158 @@
+"""MapTR (v1) vectorized-map head: hierarchical instance x point queries on the BEV.
+
+Each of the N_I x N_P queries is ``instance_embedding[i] + point_embedding[j]`` (both learned,
+split into a positional and a content half). Its initial reference point is a sigmoid of a
+linear map of its positional half, in coordinates normalized to ``map_range_m``. Every
+decoder layer runs self-attention over all N_I * N_P queries (MapTR v1; overridable, see
+:class:`MapDecoderLayer`), deformable cross-attention to the BEV around each query's current
+point, and an FFN; then a per-layer regression branch refines every point in logit space
+(``sigmoid(delta + logit(ref))``, detached for the next layer) and a per-layer classification
+branch scores each instance from the mean of its point features. Points are returned in metres
+in the ego frame, always inside ``map_range_m``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from pipkit.bases import MapHead
+from pipkit.models.heads.common import (
+    DecoderLayer,
+    bias_for_prior,
+    check_positive,
+    inverse_sigmoid,
+    metres_to_normalized,
+    mlp,
+    normalized_to_metres,
+)
+from pipkit.registry import register
+
+
+class MapDecoderLayer(DecoderLayer):
+    """A :class:`DecoderLayer` over the flattened ``(B, N_I * N_P, C)`` map queries.
+
+    :meth:`self_attention` receives ``num_instances`` and ``num_points`` so that a subclass can
+    attend within / across instances (MapTRv2's decoupled self-attention) instead of over all
+    queries at once, which is what this class does.
+    """
+
+    def self_attention(
+        self, query: torch.Tensor, query_pos: torch.Tensor, num_instances: int = 0, num_points: int = 0, **_: object
+    ) -> torch.Tensor:
+        """Self-attention over all N_I * N_P queries: ``(B, N_I * N_P, C)`` -> same shape."""
+        return super().self_attention(query, query_pos)
+
+
+@register("map_head", "maptr")
+class MapTRHead(MapHead):
+    """MapTR map head; see the module docstring.
+
+    Args:
+        embed_dims: C; must equal the BEV channels and be divisible by ``num_heads``.
+        num_instances: N_I instance queries.
+        num_points: N_P points per instance (GT is resampled to this by the loss).
+        num_layers: decoder layers L (each with its own class / point branches).
+        num_heads: attention heads.
+        num_cross_points: deformable sampling points per head in the cross-attention.
+        num_classes: map classes (0 divider, 1 ped_crossing, 2 boundary).
+        bev_range_m: (x_min, x_max, y_min, y_max) of the BEV grid; passed by the assembler.
+        map_range_m: (x_min, x_max, y_min, y_max) the points may cover (data.map_range_m).
+        dropout: in attention and FFN.
+    """
+
+    layer_cls: type[MapDecoderLayer] = MapDecoderLayer
+    """The decoder layer class :meth:`make_layer` builds; a variant head swaps it."""
+
+    def __init__(
+        self,
+        embed_dims: int = 256,
+        num_instances: int = 100,
+        num_points: int = 20,
+        num_layers: int = 6,
+        num_heads: int = 8,
+        num_cross_points: int = 4,
+        num_classes: int = 3,
+        *,
+        bev_range_m: Sequence[float],
+        map_range_m: Sequence[float],
+        dropout: float = 0.1,
+    ) -> None:
+        super().__init__()
+        check_positive(
+            embed_dims=embed_dims, num_instances=num_instances, num_points=num_points, num_layers=num_layers,
+            num_heads=num_heads, num_cross_points=num_cross_points, num_classes=num_classes,
+        )
+        if num_points < 2:
+            raise ValueError(f"a polyline needs num_points >= 2, got {num_points}")
+        self.embed_dims, self.num_instances, self.num_points = embed_dims, num_instances, num_points
+        self.num_layers, self.num_heads, self.num_cross_points = num_layers, num_heads, num_cross_points
+        self.num_classes, self.dropout = num_classes, dropout
+        self.bev_range_m = tuple(float(v) for v in bev_range_m)
+        self.map_range_m = tuple(float(v) for v in map_range_m)
+        self.instance_embedding = nn.Embedding(num_instances, 2 * embed_dims)
+        self.point_embedding = nn.Embedding(num_points, 2 * embed_dims)
+        self.reference_points = nn.Linear(embed_dims, 2)
+        self.layers = nn.ModuleList(self.make_layer() for _ in range(num_layers))
+        self.cls_branches = nn.ModuleList(
+            mlp(embed_dims, embed_dims, num_classes, 3, layer_norm=True) for _ in range(num_layers)
+        )
+        self.reg_branches = nn.ModuleList(mlp(embed_dims, embed_dims, 2, 3) for _ in range(num_layers))
+        self.reset_parameters()
+
+    def make_layer(self) -> DecoderLayer:
+        """One decoder layer (an instance of :attr:`layer_cls`)."""
+        return self.layer_cls(
+            self.embed_dims, self.num_heads, self.num_cross_points, 2 * self.embed_dims, self.dropout
+        )
+
+    def reset_parameters(self) -> None:
+        """Xavier reference-point projection, 0.01-prior class bias, zero point-offset bias."""
+        nn.init.xavier_uniform_(self.reference_points.weight)
+        nn.init.zeros_(self.reference_points.bias)
+        for branch in self.cls_branches:
+            nn.init.constant_(branch[-1].bias, bias_for_prior(0.01))
+        for branch in self.reg_branches:
+            nn.init.zeros_(branch[-1].bias)
+
+    def initial_queries(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(query_pos, query (B, N_I * N_P, C), reference (B, N_I * N_P, 2) map-normalized)``."""
+        embed = self.instance_embedding.weight[:, None, :] + self.point_embedding.weight[None, :, :]
+        pos, query = embed.flatten(0, 1).split(self.embed_dims, dim=-1)  # (N_I * N_P, C) each
+        reference = self.reference_points(pos).sigmoid()
+        expand = (batch_size, -1, -1)
+        return pos.unsqueeze(0).expand(expand), query.unsqueeze(0).expand(expand), reference.unsqueeze(0).expand(expand)
+
+    def forward(self, bev: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Predict map instances.
+
+        Args:
+            bev: ``(B, C, H_bev, W_bev)``.
+
+        Returns:
+            dict with ``map_logits (L, B, N_I, num_classes)``, ``map_pts (L, B, N_I, N_P, 2)``
+            (ego x, y in metres inside ``map_range_m``) and ``map_point_feats (B, N_I, N_P, C)``
+            (last layer).
+        """
+        b = bev.shape[0]
+        n_i, n_p, c = self.num_instances, self.num_points, self.embed_dims
+        query_pos, query, reference = self.initial_queries(b)
+        all_logits, all_pts = [], []
+        for layer, cls_branch, reg_branch in zip(self.layers, self.cls_branches, self.reg_branches, strict=True):
+            bev_uv = metres_to_normalized(normalized_to_metres(reference, self.map_range_m), self.bev_range_m)
+            query = layer(query, query_pos, bev_uv, bev, num_instances=n_i, num_points=n_p)
+            new_ref = (reg_branch(query) + inverse_sigmoid(reference)).sigmoid()  # (B, N_I * N_P, 2)
+            pts_m = normalized_to_metres(new_ref, self.map_range_m).view(b, n_i, n_p, 2)
+            all_pts.append(pts_m)
+            all_logits.append(cls_branch(query.view(b, n_i, n_p, c).mean(dim=2)))
+            reference = new_ref.detach()
+        return {
+            "map_logits": torch.stack(all_logits),
+            "map_pts": torch.stack(all_pts),
+            "map_point_feats": query.view(b, n_i, n_p, c),
+        }
+
+
+__all__ = ["MapDecoderLayer", "MapTRHead"]
