@@ -1,0 +1,2 @@
+# No filtering: every agent attends to every (valid) map instance.
+name: none

@@ -1,0 +1,181 @@
+"""Winner-take-all motion loss of the trajectory decoder.
+
+For every GT agent of a dynamic class (:data:`pipkit.data.classes.DYNAMIC_LABELS`) that the
+detection loss matched to a query (the last layer's assignment):
+
+- GT per-step offsets start at the GT box centre: ``off_t = pos_t - pos_{t-1}`` with
+  ``pos_{-1}`` = the centre; ``off_t`` is valid only where both ends are (the centre always is).
+- The winner is the mode with the smallest final displacement: each mode's offsets are
+  cumulated from the GT centre (so detection error does not pick the mode) and compared
+  with the GT position at the agent's last valid step. The average displacement plays no part.
+- ``mot_reg``: L1 (summed over x, y) between the winner's offsets and the GT offsets, summed
+  over valid offset steps of all agents and divided by the number of valid offset steps.
+- ``mode_cls``: cross-entropy of ``mode_logits`` toward the winner, summed over agents with
+  at least one valid future step and divided by their number.
+
+No matched dynamic agent -> both terms are 0 with a graph to the inputs (finite, no NaN).
+Normalization is per process (no all-reduce of the counts across DDP ranks).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from pipkit.data.classes import DYNAMIC_LABELS
+from pipkit.data.types import Batch
+
+
+@dataclass
+class MatchedAgents:
+    """Matched dynamic agents of all samples, concatenated (N of them).
+
+    Attributes:
+        traj: ``(N, K, T_f, 2)`` predicted offsets of the matched queries.
+        mode_logits: ``(N, K)``.
+        centre: ``(N, 2)`` GT box centres.
+        future: ``(N, T_f, 2)`` GT absolute future positions.
+        valid: ``(N, T_f)`` bool, GT step exists.
+    """
+
+    traj: torch.Tensor
+    mode_logits: torch.Tensor
+    centre: torch.Tensor
+    future: torch.Tensor
+    valid: torch.Tensor
+
+
+def gather_matched(
+    traj: torch.Tensor,
+    mode_logits: torch.Tensor,
+    assignment: Sequence[tuple[torch.Tensor, torch.Tensor]],
+    gt_boxes: Sequence[torch.Tensor],
+    gt_labels: Sequence[torch.Tensor],
+    gt_future: Sequence[torch.Tensor],
+    gt_future_valid: Sequence[torch.Tensor],
+    dynamic_labels: Sequence[int] = DYNAMIC_LABELS,
+) -> MatchedAgents:
+    """Concatenate the matched dynamic agents of the B samples (the only loop is over samples).
+
+    Args:
+        traj: ``(B, N_A, K, T_f, 2)``; mode_logits: ``(B, N_A, K)``.
+        assignment: per sample ``(pred_idx (P_b,), gt_idx (P_b,))`` long tensors.
+        gt_boxes, gt_labels, gt_future, gt_future_valid: per sample ``(M_b, 9)``, ``(M_b,)``,
+            ``(M_b, T_f, 2)``, ``(M_b, T_f)``.
+    """
+    if len(assignment) != traj.shape[0]:
+        raise ValueError(f"motion loss: {len(assignment)} assignments for a batch of {traj.shape[0]}")
+    device = traj.device
+    dyn = torch.as_tensor(list(dynamic_labels), dtype=torch.long, device=device)
+    b_idx, q_idx, centres, futures, valids = [], [], [], [], []
+    for b, (pred_idx, gt_idx) in enumerate(assignment):
+        pred_idx = pred_idx.to(device=device, dtype=torch.long)
+        gt_idx = gt_idx.to(device=device, dtype=torch.long)
+        if gt_future[b].dim() != 3 or gt_future[b].shape[1:] != traj.shape[-2:]:
+            raise ValueError(
+                f"motion loss: sample {b} gt_future is {tuple(gt_future[b].shape)}, the decoder predicts "
+                f"T_f x 2 = {tuple(traj.shape[-2:])}"
+            )
+        keep = torch.isin(gt_labels[b].to(device)[gt_idx], dyn)
+        pred_idx, gt_idx = pred_idx[keep], gt_idx[keep]
+        b_idx.append(torch.full_like(pred_idx, b))
+        q_idx.append(pred_idx)
+        centres.append(gt_boxes[b].to(device)[gt_idx, :2])
+        futures.append(gt_future[b].to(device)[gt_idx])
+        valids.append(gt_future_valid[b].to(device)[gt_idx].to(torch.bool))
+    bi, qi = torch.cat(b_idx), torch.cat(q_idx)
+    future = torch.cat(futures).to(traj.dtype).reshape(-1, *traj.shape[-2:])
+    return MatchedAgents(
+        traj=traj[bi, qi],
+        mode_logits=mode_logits[bi, qi],
+        centre=torch.cat(centres).to(traj.dtype).reshape(-1, 2),
+        future=future,
+        valid=torch.cat(valids).reshape(future.shape[:2]),
+    )
+
+
+def gt_offsets(centre: torch.Tensor, future: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """GT per-step offsets from the box centre.
+
+    Args:
+        centre: ``(N, 2)``; future: ``(N, T_f, 2)``; valid: ``(N, T_f)`` bool.
+
+    Returns:
+        ``offsets (N, T_f, 2)`` and ``offset_valid (N, T_f)`` (both ends valid).
+    """
+    prev = torch.cat([centre[:, None], future[:, :-1]], dim=1)
+    prev_valid = torch.cat([torch.ones_like(valid[:, :1]), valid[:, :-1]], dim=1)
+    return future - prev, valid & prev_valid
+
+
+def fde_winner(
+    traj: torch.Tensor, centre: torch.Tensor, future: torch.Tensor, valid: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mode with the smallest displacement at each agent's last valid step.
+
+    Args:
+        traj: ``(N, K, T_f, 2)`` offsets; centre ``(N, 2)``; future ``(N, T_f, 2)``; valid ``(N, T_f)``.
+
+    Returns:
+        ``winner (N,)`` long and ``has_target (N,)`` bool (the agent has a valid step; the
+        winner of one without is 0 and meaningless).
+    """
+    t_f = valid.shape[1]
+    steps = torch.arange(1, t_f + 1, device=valid.device)
+    last = (valid.long() * steps).argmax(dim=1)  # (N,) index of the last valid step
+    with torch.no_grad():
+        pred_rel = traj.detach().cumsum(dim=2)  # (N, K, T_f, 2) relative to the GT centre
+        rows = torch.arange(traj.shape[0], device=traj.device)
+        pred_last = pred_rel[rows, :, last]  # (N, K, 2)
+        gt_last = (future - centre[:, None])[rows, last]  # (N, 2)
+        fde = (pred_last - gt_last[:, None]).norm(dim=-1)  # (N, K)
+        winner = fde.argmin(dim=1) if fde.shape[1] > 0 else torch.zeros_like(last)
+    return winner, valid.any(dim=1)
+
+
+def winner_take_all_loss(
+    traj: torch.Tensor,
+    mode_logits: torch.Tensor,
+    assignment: Sequence[tuple[torch.Tensor, torch.Tensor]],
+    gt_boxes: Sequence[torch.Tensor],
+    gt_labels: Sequence[torch.Tensor],
+    gt_future: Sequence[torch.Tensor],
+    gt_future_valid: Sequence[torch.Tensor],
+    dynamic_labels: Sequence[int] = DYNAMIC_LABELS,
+) -> dict[str, torch.Tensor]:
+    """``{"mot_reg", "mode_cls"}`` scalars; see the module docstring and :func:`gather_matched` for shapes."""
+    m = gather_matched(traj, mode_logits, assignment, gt_boxes, gt_labels, gt_future, gt_future_valid, dynamic_labels)
+    pred = m.traj.float()
+    centre, future = m.centre.float(), m.future.float()
+    off, off_valid = gt_offsets(centre, future, m.valid)
+    winner, has_target = fde_winner(pred, centre, future, m.valid)
+    rows = torch.arange(pred.shape[0], device=pred.device)
+    best = pred[rows, winner]  # (N, T_f, 2)
+    l1 = (best - off).abs().sum(dim=-1) * off_valid.to(best.dtype)  # (N, T_f)
+    mot_reg = l1.sum() / off_valid.sum().clamp_min(1).to(best.dtype)
+    ce = F.cross_entropy(m.mode_logits.float(), winner, reduction="none") * has_target.to(best.dtype)
+    mode_cls = ce.sum() / has_target.sum().clamp_min(1).to(best.dtype)
+    return {"mot_reg": mot_reg, "mode_cls": mode_cls}
+
+
+def motion_loss(
+    traj: torch.Tensor,
+    mode_logits: torch.Tensor,
+    assignment: Sequence[tuple[torch.Tensor, torch.Tensor]],
+    batch: Batch,
+    dynamic_labels: Sequence[int] = DYNAMIC_LABELS,
+) -> dict[str, torch.Tensor]:
+    """:func:`winner_take_all_loss` with the GT taken from a :class:`~pipkit.data.types.Batch`.
+
+    Args:
+        traj: ``(B, N_A, K, T_f, 2)`` decoder offsets; mode_logits: ``(B, N_A, K)``.
+        assignment: the det loss's last-layer matching, per sample ``(pred_idx, gt_idx)``.
+        batch: holds ``gt_boxes``, ``gt_labels``, ``gt_future``, ``gt_future_valid``.
+    """
+    return winner_take_all_loss(
+        traj, mode_logits, assignment, batch.gt_boxes, batch.gt_labels, batch.gt_future, batch.gt_future_valid,
+        dynamic_labels,
+    )

@@ -1,0 +1,1 @@
+"""Interact + Predict: the Motion Interactor, map encoders, map filters, trajectory decoders."""

@@ -1,0 +1,83 @@
+"""The regression trajectory decoder: MLPs from each mode's query to offsets and a score.
+
+Input: the Motion Interactor's ``motion_queries (B, N_A, K, 2 * embed_dims)`` (concat of its
+self- and cross-attention halves). Output: ``traj (B, N_A, K, T_f, 2)`` per-step offsets in
+metres along the ego-frame axes (step t is pos_t - pos_{t-1}, pos_{-1} the agent centre) and
+``mode_logits (B, N_A, K)``. :func:`cumulate` turns offsets into absolute positions.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from pipkit.bases import TrajDecoder
+from pipkit.registry import register
+
+
+def cumulate(traj_offsets: torch.Tensor, start_xy: torch.Tensor) -> torch.Tensor:
+    """Absolute positions from per-step offsets.
+
+    Args:
+        traj_offsets: ``(..., T_f, 2)``, e.g. ``(B, N_A, K, T_f, 2)``.
+        start_xy: ``(..., 2)`` start of each trajectory; its leading dims are aligned from the
+            LEFT with those of ``traj_offsets[..., 0, :]`` and missing trailing ones broadcast,
+            so ``(B, N_A, 2)`` starts every mode of an agent at its centre.
+
+    Returns:
+        ``(..., T_f, 2)``: ``start + cumsum(offsets)``; step 0 is ``start + offset_0``.
+    """
+    lead = traj_offsets.dim() - 2
+    if start_xy.shape[-1] != 2 or start_xy.dim() - 1 > lead:
+        raise ValueError(f"cumulate: start_xy {tuple(start_xy.shape)} does not fit traj_offsets {tuple(traj_offsets.shape)}")
+    start = start_xy.reshape(*start_xy.shape[:-1], *([1] * (lead - (start_xy.dim() - 1))), 1, 2)
+    return traj_offsets.cumsum(dim=-2) + start
+
+
+def _mlp(in_dims: int, hidden_dims: int, out_dims: int, out_bias: bool = True) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Linear(in_dims, hidden_dims),
+        nn.LayerNorm(hidden_dims),
+        nn.ReLU(inplace=True),
+        nn.Linear(hidden_dims, hidden_dims),
+        nn.LayerNorm(hidden_dims),
+        nn.ReLU(inplace=True),
+        nn.Linear(hidden_dims, out_dims, bias=out_bias),
+    )
+
+
+@register("traj_decoder", "regression")
+class RegressionDecoder(TrajDecoder):
+    """Per-mode MLP regression of T_f offsets and a mode score.
+
+    Args:
+        embed_dims: C of the model; the input queries have ``2 * embed_dims`` channels
+            (the interactor's concat of self- and cross-attention outputs).
+        num_modes: K.
+        num_future_steps: T_f.
+        hidden_dims: width of both MLPs; None = ``2 * embed_dims``.
+    """
+
+    def __init__(
+        self, embed_dims: int, num_modes: int, num_future_steps: int, hidden_dims: int | None = None
+    ) -> None:
+        super().__init__()
+        self.in_dims = 2 * int(embed_dims)
+        self.num_modes = int(num_modes)
+        self.num_future_steps = int(num_future_steps)
+        hidden = int(hidden_dims) if hidden_dims is not None else self.in_dims
+        self.reg = _mlp(self.in_dims, hidden, self.num_future_steps * 2)
+        # no output bias: a bias shared by the K modes cancels in the softmax over modes
+        self.cls = _mlp(self.in_dims, hidden, 1, out_bias=False)
+
+    def forward(self, motion_queries: torch.Tensor) -> dict[str, torch.Tensor]:
+        """``motion_queries (B, N_A, K, 2C)`` -> ``traj (B, N_A, K, T_f, 2)``, ``mode_logits (B, N_A, K)``."""
+        if motion_queries.dim() != 4 or motion_queries.shape[-1] != self.in_dims:
+            raise ValueError(
+                f"regression decoder expects (B, N_A, K, {self.in_dims}) = 2 * embed_dims channels, "
+                f"got {tuple(motion_queries.shape)}"
+            )
+        if motion_queries.shape[2] != self.num_modes:
+            raise ValueError(f"regression decoder built for {self.num_modes} modes, got {motion_queries.shape[2]}")
+        traj = self.reg(motion_queries).unflatten(-1, (self.num_future_steps, 2))
+        return {"traj": traj, "mode_logits": self.cls(motion_queries).squeeze(-1)}
