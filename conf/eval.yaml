@@ -1,5 +1,6 @@
 # pipkit eval ckpt_path=PATH [overrides]
 defaults:
+  - _self_               # first, so that experiment/debug presets override these values
   - paths: default
   - data: synthetic
   - model: pip
@@ -8,7 +9,6 @@ defaults:
   - logger: csv
   - experiment: null
   - debug: null
-  - _self_
 
 task_name: eval
 seed: 42

@@ -1,11 +1,11 @@
 # pipkit predict ckpt_path=PATH [overrides]: writes per-sample predictions.
 defaults:
+  - _self_               # first, so that experiment/debug presets override these values
   - paths: default
   - data: synthetic
   - model: pip
   - trainer: cpu
   - experiment: null
-  - _self_
 
 task_name: predict
 seed: 42

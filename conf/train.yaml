@@ -1,5 +1,6 @@
 # pipkit train [overrides]   e.g.  pipkit train experiment=demo trainer=ddp_sim logger=wandb
 defaults:
+  - _self_               # first, so that experiment/debug presets override these values
   - paths: default
   - data: synthetic
   - model: pip
@@ -9,11 +10,23 @@ defaults:
   - callbacks: default
   - experiment: null
   - debug: null
-  - _self_
 
 task_name: train
 seed: 42
-ckpt_path: null          # resume from this checkpoint
+ckpt_path: null          # resume: a .ckpt path, or `last` (this run dir's, else the newest under paths.log_dir/train)
+predict_after_fit: false # after training, predict the val split and draw BEV pictures of it
+num_pictures: 4
+
+optim:
+  lr: 2.0e-4
+  weight_decay: 0.01
+  warmup_steps: 100
+  min_lr_ratio: 0.01
+  time_budget_s: null     # set: the cosine follows wall time over this budget (demo)
+
+postprocess:
+  max_agents: 100
+  max_map_elements: 50
 
 hydra:
   run:

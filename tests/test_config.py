@@ -117,3 +117,12 @@ def test_synthetic_data_config_lists_every_world_parameter() -> None:
     node = OmegaConf.to_container(compose("train").data.synthetic)
     fields = {f.name: f.default for f in dataclasses.fields(SynthConfig)}
     assert node == fields
+
+
+def test_experiment_overrides_top_level_values() -> None:
+    """An experiment preset wins over train.yaml's own values (train.yaml lists _self_ first)."""
+    base = compose("train")
+    demo = compose("train", ["experiment=demo"])
+    assert base.predict_after_fit is False and demo.predict_after_fit is True
+    assert demo.optim.lr != base.optim.lr
+    assert compose("train", ["experiment=demo", "optim.lr=0.5"]).optim.lr == 0.5

@@ -6,5 +6,6 @@ weights:
   map_reg: 0.4     # lambda_4
   mot_reg: 0.2     # lambda_5
   mode_cls: 0.5
+  map_dir: 0.0     # MapTR's direction loss (MapTR: 0.005); 0 = off
 focal_alpha: 0.25
 focal_gamma: 2.0

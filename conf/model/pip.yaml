@@ -15,6 +15,10 @@ embed_dims: 256          # C, shared by the queries
 num_agent_queries: 300   # N_A
 num_modes: 6             # K (= N_mode)
 num_future_steps: ${data.num_future_steps}   # T_f
+num_history_frames: ${data.num_history_frames}
+num_cameras: 6           # N_v
+map_range_m: ${data.map_range_m}
+num_heads: 8
 agent_wise_normalization: true
 motion_map_interaction: true
 interaction_pe: true

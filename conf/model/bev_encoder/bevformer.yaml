@@ -1,7 +1,11 @@
 name: bevformer
-bev_shape: [100, 100]                      # H_Q x W_Q BEV queries
+embed_dims: ${model.embed_dims}            # = backbone out_channels
+bev_shape: [200, 200]                      # H_Q x W_Q BEV queries (rows: ego x, columns: ego y)
 bev_range_m: [-51.2, 51.2, -51.2, 51.2]    # x_min, x_max, y_min, y_max, ego frame
-pillar_heights_m: [-1.0, 0.5, 2.0, 3.5]
-num_layers: 3
-num_points: 4            # deformable sampling points per head and level
-num_heads: 8
+pillar_heights_m: [-1.0, 0.5, 2.0, 3.5]    # ego z of the pillar points each cell is lifted to
+num_layers: 6
+num_points: 2            # sampling points per head, level and reference point (TSA: per frame, SCA: per height)
+num_heads: ${model.num_heads}
+num_levels: ${model.backbone.num_levels}
+dropout: 0.1
+history_grad: true       # false: history BEVs built without gradients, as BEVFormer (cheaper; see bench/bench_bev.py)

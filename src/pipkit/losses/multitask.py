@@ -1,0 +1,107 @@
+"""PIP's one multi-task loss.
+
+    L = λ1 det_cls + λ2 det_reg + λ3 map_cls + λ4 map_reg + λ5 mot_reg + λ_m mode_cls (+ map_dir)
+
+with the paper's defaults λ1..λ5 = 0.8, 0.1, 0.8, 0.4, 0.2 in ``loss.weights``. A task whose
+weights are all 0 is switched off: its terms are neither computed nor logged (the paper's
+multi-task ablation). A weighted task whose head the model lacks is a ConfigError at
+construction. The motion loss needs the detection matching, so detection is matched
+whenever motion is trained, even with zero detection weights.
+
+Returned keys: ``loss/<term>`` (unweighted), ``loss_weighted/<term>`` and ``loss/total``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+from torch import nn
+
+from pipkit.data.types import Batch
+from pipkit.errors import ConfigError
+from pipkit.losses.det_map import DetLoss, MapLoss
+from pipkit.losses.motion import motion_loss
+from pipkit.models.output import PIPOutput
+
+TASK_TERMS: dict[str, tuple[str, ...]] = {
+    "det": ("det_cls", "det_reg"),
+    "map": ("map_cls", "map_reg", "map_dir"),
+    "motion": ("mot_reg", "mode_cls"),
+}
+TERMS: tuple[str, ...] = tuple(t for terms in TASK_TERMS.values() for t in terms)
+
+
+class MultiTaskLoss(nn.Module):
+    """Weighted sum of the task losses of a :class:`~pipkit.models.pip.PIP` output.
+
+    Args:
+        weights: term -> weight, a subset of :data:`TERMS`; missing terms weigh 0.
+        model: the model it trains (to check that every weighted task has its head).
+        focal_alpha, focal_gamma: focal-loss parameters of the det and map classification.
+        det, map: extra arguments of :class:`DetLoss` / :class:`MapLoss`.
+    """
+
+    def __init__(
+        self,
+        weights: Mapping[str, float],
+        model: nn.Module,
+        focal_alpha: float = 0.25,
+        focal_gamma: float = 2.0,
+        det: Mapping[str, Any] | None = None,
+        map: Mapping[str, Any] | None = None,  # noqa: A002 - the config key
+    ) -> None:
+        super().__init__()
+        unknown = sorted(set(weights) - set(TERMS))
+        if unknown:
+            raise ConfigError(f"loss.weights has unknown terms {unknown}; known: {', '.join(TERMS)}")
+        bad = {k: v for k, v in weights.items() if not float(v) >= 0.0}
+        if bad:
+            raise ConfigError(f"loss.weights must be >= 0, got {bad}")
+        self.weights = {t: float(weights.get(t, 0.0)) for t in TERMS}
+        self.active = {task: any(self.weights[t] > 0 for t in terms) for task, terms in TASK_TERMS.items()}
+        heads = {"det": model.det_head is not None, "map": model.map_head is not None, "motion": model.has_motion}
+        for task, on in self.active.items():
+            if on and not heads[task]:
+                terms = [t for t in TASK_TERMS[task] if self.weights[t] > 0]
+                raise ConfigError(
+                    f"loss.weights {terms} are > 0 but the model has no {task} head; set them to 0 or add the head"
+                )
+        focal = {"focal_alpha": focal_alpha, "focal_gamma": focal_gamma}
+        need_det = self.active["det"] or self.active["motion"]
+        self.det_loss = DetLoss(**focal, **dict(det or {})) if need_det else None
+        map_args = {"with_dir": self.weights["map_dir"] > 0, **dict(map or {})}
+        self.map_loss = MapLoss(model.map_range_m, **focal, **map_args) if self.active["map"] else None
+
+    def forward(self, out: PIPOutput, batch: Batch) -> dict[str, torch.Tensor]:
+        terms: dict[str, torch.Tensor] = {}
+        assignment = None
+        if self.det_loss is not None:
+            det_terms, matches = self.det_loss(out.det_logits, out.det_boxes, batch.gt_boxes, batch.gt_labels)
+            assignment = [(m.pred_idx, m.gt_idx) for m in matches]
+            if self.active["det"]:
+                terms.update(det_terms)
+        if self.map_loss is not None:
+            map_terms, _ = self.map_loss(out.map_logits, out.map_pts, batch.gt_map_pts, batch.gt_map_labels)
+            terms.update(map_terms)
+        if self.active["motion"]:
+            terms.update(motion_loss(out.traj, out.mode_logits, assignment, batch))
+        return self.combine(terms)
+
+    def combine(self, terms: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Raw terms -> logged dict with the weighted terms and the total."""
+        result: dict[str, torch.Tensor] = {}
+        total = None
+        for name, value in terms.items():
+            weight = self.weights.get(name, 0.0)
+            if weight == 0.0:
+                continue
+            weighted = weight * value
+            result[f"loss/{name}"] = value
+            result[f"loss_weighted/{name}"] = weighted
+            total = weighted if total is None else total + weighted
+        if total is None:
+            raise ConfigError("every loss weight is 0: nothing to train")
+        result["loss/total"] = total
+        return result

@@ -1,0 +1,261 @@
+"""Image backbones: torchvision ResNets (never downloaded) with a small FPN-style neck.
+
+``resnet18`` and ``resnet50`` are registered :class:`pipkit.bases.Backbone` entries. The
+trunk is a torchvision ResNet built with ``weights=None``; ``pretrained`` names a *local*
+checkpoint (a torchvision-style state_dict, or a dict holding one under ``'state_dict'``)
+loaded into the trunk. The neck turns the last ``num_levels`` ResNet stages up to
+``max_stride`` into ``out_channels``-channel maps, finest first, with a top-down pathway:
+
+    strides = (max_stride / 2**(num_levels - 1), ..., max_stride)   e.g. (8, 16, 32)
+
+Stages coarser than ``max_stride`` are not built (``max_stride=16`` drops ``layer4``,
+about a quarter of ResNet-18's compute).
+"""
+
+from __future__ import annotations
+
+import re
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+import torchvision
+from torch import nn
+
+from pipkit.bases import Backbone
+from pipkit.errors import ConfigError
+from pipkit.registry import register
+
+STAGE_STRIDES: dict[str, int] = {"layer1": 4, "layer2": 8, "layer3": 16, "layer4": 32}
+"""Output stride of each ResNet stage."""
+
+
+class ResNetFPN(Backbone):
+    """A torchvision ResNet trunk and an FPN-style neck.
+
+    ``forward(imgs (N, 3, H, W)) -> [(N, out_channels, H / s, W / s) for s in strides]``,
+    finest first (sizes rounded up as the strided convolutions do), N = B * T_h * N_v.
+
+    Args:
+        depth: 18, 34, 50 or 101 (a torchvision ``resnet<depth>``).
+        pretrained: local checkpoint path for the trunk, or None (random init).
+        out_channels: C of every output level (the BEV encoder's ``embed_dims``).
+        num_levels: number of output maps (1 to 4).
+        max_stride: stride of the coarsest output, 16 or 32 (4 or 8 also allowed).
+        frozen_stages: -1 freezes nothing; 0 the stem; k >= 1 the stem and layer1..layer k
+            (no gradients, BatchNorm statistics fixed).
+        norm_eval: keep every trunk BatchNorm in eval mode while training (the usual setting
+            with a pretrained trunk and small per-GPU batches).
+    """
+
+    def __init__(
+        self,
+        depth: int = 18,
+        pretrained: str | None = None,
+        out_channels: int = 256,
+        num_levels: int = 3,
+        max_stride: int = 32,
+        frozen_stages: int = -1,
+        norm_eval: bool = False,
+    ) -> None:
+        super().__init__()
+        self.depth = int(depth)
+        self.strides = _level_strides(int(num_levels), int(max_stride))
+        self.out_channels = int(out_channels)
+        self.num_levels = len(self.strides)
+        self.frozen_stages = int(frozen_stages)
+        self.norm_eval = bool(norm_eval)
+        factory = getattr(torchvision.models, f"resnet{self.depth}", None)
+        if factory is None or self.depth not in (18, 34, 50, 101, 152):
+            raise ConfigError(f"backbone depth {depth} is not a torchvision ResNet (18, 34, 50, 101, 152)")
+        full = factory(weights=None)
+        self._full_keys = {k: tuple(v.shape) for k, v in full.state_dict().items()}
+        last = max(i for i, s in enumerate(STAGE_STRIDES.values(), start=1) if s <= max_stride)
+        self.stage_names = [f"layer{i}" for i in range(1, last + 1)]
+        self.trunk = nn.Module()  # the ResNet up to the coarsest stage used; keys as torchvision's
+        for name in ("conv1", "bn1", "relu", "maxpool", *self.stage_names):
+            setattr(self.trunk, name, getattr(full, name))
+        del full
+        used = self.stage_names[-self.num_levels :]
+        in_channels = [_stage_channels(getattr(self.trunk, n)) for n in used]
+        self.used_stages = used
+        self.lateral = nn.ModuleList(nn.Conv2d(c, self.out_channels, 1) for c in in_channels)
+        self.smooth = nn.ModuleList(
+            nn.Conv2d(self.out_channels, self.out_channels, 3, padding=1) for _ in in_channels
+        )
+        for conv in [*self.lateral, *self.smooth]:
+            nn.init.xavier_uniform_(conv.weight)
+            nn.init.zeros_(conv.bias)
+        self.pretrained = pretrained
+        if pretrained is not None:
+            load_trunk_checkpoint(self.trunk, pretrained, self._full_keys)
+        elif self.frozen_stages >= 0:
+            warnings.warn(
+                f"resnet{self.depth}: frozen_stages={self.frozen_stages} without a pretrained "
+                "checkpoint freezes randomly initialised layers",
+                UserWarning,
+                stacklevel=2,
+            )
+        self._freeze()
+
+    def _frozen_modules(self) -> list[nn.Module]:
+        if self.frozen_stages < 0:
+            return []
+        mods: list[nn.Module] = [self.trunk.conv1, self.trunk.bn1]
+        for i in range(1, min(self.frozen_stages, len(self.stage_names)) + 1):
+            mods.append(getattr(self.trunk, f"layer{i}"))
+        return mods
+
+    def _freeze(self) -> None:
+        for mod in self._frozen_modules():
+            mod.eval()
+            for p in mod.parameters():
+                p.requires_grad_(False)
+
+    def train(self, mode: bool = True) -> ResNetFPN:
+        """Set train/eval mode, keeping frozen stages (and, with ``norm_eval``, all BN) in eval."""
+        super().train(mode)
+        if mode:
+            for mod in self._frozen_modules():
+                mod.eval()
+            if self.norm_eval:
+                for mod in self.trunk.modules():
+                    if isinstance(mod, nn.modules.batchnorm._BatchNorm):
+                        mod.eval()
+        return self
+
+    def forward(self, imgs: torch.Tensor) -> list[torch.Tensor]:
+        """``imgs (N, 3, H, W)`` -> list of ``(N, out_channels, h_l, w_l)``, finest first."""
+        if imgs.dim() != 4 or imgs.shape[1] != 3:
+            raise ValueError(f"backbone expects images (N, 3, H, W), got {tuple(imgs.shape)}")
+        t = self.trunk
+        x = t.maxpool(t.relu(t.bn1(t.conv1(imgs))))
+        stage_out: dict[str, torch.Tensor] = {}
+        for name in self.stage_names:
+            x = getattr(t, name)(x)
+            stage_out[name] = x
+        laterals = [conv(stage_out[n]) for conv, n in zip(self.lateral, self.used_stages, strict=True)]
+        for i in range(len(laterals) - 2, -1, -1):  # top-down: coarse -> fine
+            up = F.interpolate(laterals[i + 1], size=laterals[i].shape[-2:], mode="nearest")
+            laterals[i] = laterals[i] + up
+        return [conv(x) for conv, x in zip(self.smooth, laterals, strict=True)]
+
+
+def _level_strides(num_levels: int, max_stride: int) -> tuple[int, ...]:
+    if max_stride not in STAGE_STRIDES.values():
+        raise ConfigError(f"backbone max_stride must be one of 4, 8, 16, 32, got {max_stride}")
+    strides = tuple(max_stride // 2**k for k in range(num_levels - 1, -1, -1))
+    if num_levels < 1 or strides[0] < 4:
+        raise ConfigError(
+            f"backbone num_levels={num_levels} with max_stride={max_stride} needs strides below 4 "
+            "(ResNet stages have strides 4, 8, 16, 32)"
+        )
+    return strides
+
+
+def _stage_channels(stage: nn.Sequential) -> int:
+    block = stage[-1]
+    last_bn = block.bn3 if hasattr(block, "bn3") else block.bn2
+    return int(last_bn.num_features)
+
+
+# --------------------------------------------------------------------------- checkpoints
+def _checkpoint_state_dict(path: Path) -> Mapping[str, Any]:
+    if not path.is_file():
+        raise ConfigError(f"backbone pretrained checkpoint {path}: no such file (nothing is ever downloaded)")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # corrupt or not a torch file
+        raise ConfigError(
+            f"backbone pretrained checkpoint {path}: cannot be read ({type(exc).__name__})"
+        ) from None
+    if isinstance(obj, Mapping) and isinstance(obj.get("state_dict"), Mapping):
+        obj = obj["state_dict"]
+    if not isinstance(obj, Mapping) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        raise ConfigError(f"backbone pretrained checkpoint {path}: not a state_dict of tensors")
+    return obj
+
+
+def _trunk_prefix(keys: list[str]) -> str | None:
+    """The shortest prefix p with ``p + 'conv1.weight'`` a key (the ResNet stem), or None."""
+    found = [k[: -len("conv1.weight")] for k in keys if re.search(r"(^|\.)conv1\.weight$", k)]
+    found = [p for p in found if p + "bn1.weight" in keys]
+    return min(found, key=len) if found else None
+
+
+def load_trunk_checkpoint(trunk: nn.Module, path: str | Path, full_keys: dict[str, tuple[int, ...]]) -> None:
+    """Load a local ResNet checkpoint into ``trunk`` (strict on what the trunk holds).
+
+    Keys may carry a prefix (``module.``, ``backbone.``, ``model.backbone.trunk.``, ...),
+    found from the stem's ``conv1.weight``. Keys of a full torchvision ResNet that the trunk
+    does not use (``fc.*``, stages beyond ``max_stride``) are ignored; a missing key, an
+    unknown key or a shape mismatch is a one-line :class:`ConfigError` naming the path and
+    the first bad keys. Missing ``num_batches_tracked`` buffers are tolerated.
+    """
+    path = Path(path).expanduser()
+    state = _checkpoint_state_dict(path)
+    keys = list(state)
+    prefix = _trunk_prefix(keys)
+    if prefix is None:
+        raise ConfigError(
+            f"backbone pretrained checkpoint {path}: no ResNet stem ('conv1.weight', 'bn1.weight') among "
+            f"its keys; first keys: {', '.join(keys[:3]) or '(none)'}"
+        )
+    sub = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+    own = trunk.state_dict()
+    unexpected = [k for k in sub if k not in full_keys]
+    missing = [k for k in own if k not in sub and not k.endswith("num_batches_tracked")]
+    shapes = [
+        f"{k} {tuple(sub[k].shape)} vs {tuple(own[k].shape)}"
+        for k in own
+        if k in sub and tuple(sub[k].shape) != tuple(own[k].shape)
+    ]
+    problems = []
+    if missing:
+        problems.append(f"missing keys {', '.join(missing[:3])}")
+    if unexpected:
+        problems.append(f"unexpected keys {', '.join(prefix + k for k in unexpected[:3])}")
+    if shapes:
+        problems.append(f"shape mismatch {'; '.join(shapes[:3])}")
+    if problems:
+        raise ConfigError(f"backbone pretrained checkpoint {path}: {'; '.join(problems)}")
+    trunk.load_state_dict({k: sub[k] for k in own if k in sub}, strict=False)
+
+
+# --------------------------------------------------------------------------- registered
+@register("backbone", "resnet18")
+class ResNet18(ResNetFPN):
+    """ResNet-18 trunk + FPN neck; see :class:`ResNetFPN` for the arguments."""
+
+    def __init__(
+        self,
+        pretrained: str | None = None,
+        out_channels: int = 256,
+        num_levels: int = 3,
+        max_stride: int = 32,
+        frozen_stages: int = -1,
+        norm_eval: bool = False,
+    ) -> None:
+        super().__init__(18, pretrained, out_channels, num_levels, max_stride, frozen_stages, norm_eval)
+
+
+@register("backbone", "resnet50")
+class ResNet50(ResNetFPN):
+    """ResNet-50 trunk + FPN neck; see :class:`ResNetFPN` for the arguments."""
+
+    def __init__(
+        self,
+        pretrained: str | None = None,
+        out_channels: int = 256,
+        num_levels: int = 3,
+        max_stride: int = 32,
+        frozen_stages: int = -1,
+        norm_eval: bool = False,
+    ) -> None:
+        super().__init__(50, pretrained, out_channels, num_levels, max_stride, frozen_stages, norm_eval)
+
+
+__all__ = ["ResNetFPN", "ResNet18", "ResNet50", "load_trunk_checkpoint", "STAGE_STRIDES"]

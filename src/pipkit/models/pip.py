@@ -1,0 +1,185 @@
+"""The PIP model: Perceive (backbone -> BEV -> det + map heads), Interact, Predict.
+
+Every part is a registry entry built from its config node; this module only wires them:
+
+    imgs (B, T_h, N_v, 3, H, W) -> backbone -> feats (B, T_h, N_v, C, h, w) per level
+    -> bev_encoder -> bev (B, C, H_bev, W_bev)
+    -> det_head -> agent queries + boxes,  map_head -> map instances
+    -> MotionInteractor (agent + mode queries, normalization, filtering, VectorNet, PE,
+       cross-attention) -> traj_decoder -> traj (B, N_A, K, T_f, 2), mode_logits
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+from pipkit import registry
+from pipkit.data.types import Batch
+from pipkit.errors import ConfigError, DataError
+from pipkit.models.output import PIPOutput
+
+MAP_SOURCES = ("predicted", "gt")
+
+
+class PIP(nn.Module):
+    """The whole model; see the module docstring.
+
+    Args:
+        backbone .. traj_decoder: config nodes (``name`` + arguments) of each registry kind;
+            ``det_head`` / ``map_head`` may be None to drop that task (the multi-task
+            ablation). Without a det head there are no agents and no motion output.
+        embed_dims: C of the queries.
+        num_agent_queries: N_A (read by the det head's config; kept here for the record).
+        num_modes: K.
+        num_future_steps: T_f.
+        map_range_m: (x_min, x_max, y_min, y_max) the map head covers (the data's range).
+        num_cameras, num_history_frames: what a batch must hold (checked on every batch).
+        agent_wise_normalization, interaction_pe, motion_map_interaction: the paper's
+            ablation switches of the Motion Interactor.
+        map_source: ``predicted`` (map queries) or ``gt`` (the HD-map ablation; a later issue).
+        num_heads: attention heads of the interactor.
+    """
+
+    def __init__(
+        self,
+        backbone: Mapping[str, Any],
+        bev_encoder: Mapping[str, Any],
+        det_head: Mapping[str, Any] | None,
+        map_head: Mapping[str, Any] | None,
+        map_encoder: Mapping[str, Any],
+        map_filter: Mapping[str, Any],
+        traj_decoder: Mapping[str, Any] | None,
+        embed_dims: int = 256,
+        num_agent_queries: int = 300,
+        num_modes: int = 6,
+        num_future_steps: int = 12,
+        map_range_m: Sequence[float] = (-30.0, 30.0, -15.0, 15.0),
+        num_cameras: int = 6,
+        num_history_frames: int = 3,
+        agent_wise_normalization: bool = True,
+        interaction_pe: bool = True,
+        motion_map_interaction: bool = True,
+        map_source: str = "predicted",
+        num_heads: int = 8,
+    ) -> None:
+        super().__init__()
+        if map_source not in MAP_SOURCES:
+            raise ConfigError(f"model.map_source must be one of {', '.join(MAP_SOURCES)}, got '{map_source}'")
+        if map_source == "gt":
+            raise ConfigError("model.map_source=gt (the HD-map ablation) is not available yet; use predicted")
+        self.num_cameras = int(num_cameras)
+        self.num_history_frames = int(num_history_frames)
+        self.num_modes = int(num_modes)
+        self.num_future_steps = int(num_future_steps)
+        self.map_source = map_source
+        self.map_range_m = tuple(float(v) for v in map_range_m)
+        self.backbone = registry.build("backbone", backbone)
+        self.bev_encoder = registry.build("bev_encoder", bev_encoder)
+        bev_range = tuple(self.bev_encoder.bev_range_m)
+        self.det_head = registry.build("det_head", det_head, bev_range_m=bev_range) if det_head else None
+        self.map_head = (
+            registry.build("map_head", map_head, bev_range_m=bev_range, map_range_m=self.map_range_m)
+            if map_head
+            else None
+        )
+        self.interactor = None
+        self.traj_decoder = None
+        if self.det_head is not None and traj_decoder:
+            from pipkit.models.motion.interactor import MotionInteractor
+
+            self.interactor = MotionInteractor(
+                embed_dims=embed_dims,
+                num_modes=num_modes,
+                num_heads=num_heads,
+                map_encoder=registry.build("map_encoder", map_encoder),
+                map_filter=registry.build("map_filter", map_filter),
+                agent_wise_normalization=agent_wise_normalization,
+                interaction_pe=interaction_pe,
+                motion_map_interaction=motion_map_interaction and self.map_head is not None,
+            )
+            self.traj_decoder = registry.build("traj_decoder", traj_decoder)
+
+    @property
+    def has_motion(self) -> bool:
+        return self.traj_decoder is not None
+
+    def check_batch(self, batch: Batch) -> None:
+        """Fail naming the field when a batch disagrees with the configuration."""
+        imgs = batch.imgs
+        if imgs.dim() != 6 or imgs.shape[3] != 3:
+            raise DataError(f"batch field imgs must be (B, T_h, N_v, 3, H, W), got {tuple(imgs.shape)}")
+        if imgs.shape[2] != self.num_cameras:
+            raise DataError(
+                f"batch field imgs holds {imgs.shape[2]} cameras, the model is configured for {self.num_cameras}"
+            )
+        if imgs.shape[1] != self.num_history_frames:
+            raise DataError(
+                f"batch field imgs holds {imgs.shape[1]} history frames, the model is configured for "
+                f"{self.num_history_frames} (data.num_history_frames)"
+            )
+        expected = {"img_from_ego": imgs.shape[:3] + (4, 4), "ego_from_past": imgs.shape[:2] + (4, 4)}
+        for name, shape in expected.items():
+            got = tuple(getattr(batch, name).shape)
+            if got != tuple(shape):
+                raise DataError(f"batch field {name} has shape {got}, expected {tuple(shape)}")
+
+    def encode(self, batch: Batch) -> torch.Tensor:
+        """Images -> the current frame's BEV (B, C, H_bev, W_bev)."""
+        b, t, v = batch.imgs.shape[:3]
+        if t > 1 and not getattr(self.bev_encoder, "history_grad", True):
+            # History frames feed only the (gradient-free) history BEVs: skip their backward.
+            with torch.no_grad():
+                past = self._features(batch.imgs[:, :-1])
+            current = self._features(batch.imgs[:, -1:])
+            feats = [torch.cat([p, c], dim=1) for p, c in zip(past, current)]
+        else:
+            feats = self._features(batch.imgs)
+        return self.bev_encoder(feats, batch.img_from_ego, batch.ego_from_past, tuple(batch.imgs.shape[-2:]))
+
+    def _features(self, imgs: torch.Tensor) -> list[torch.Tensor]:
+        """(B, T, N_v, 3, H, W) -> backbone levels (B, T, N_v, C, h, w)."""
+        b, t, v = imgs.shape[:3]
+        flat = imgs.flatten(0, 2).contiguous(memory_format=torch.channels_last)
+        return [f.contiguous().view(b, t, v, *f.shape[1:]) for f in self.backbone(flat)]
+
+    def forward(self, batch: Batch) -> PIPOutput:
+        self.check_batch(batch)
+        bev = self.encode(batch)
+        out = PIPOutput()
+        det = self.det_head(bev) if self.det_head is not None else None
+        maps = self.map_head(bev) if self.map_head is not None else None
+        if det is not None:
+            out.det_logits, out.det_boxes = det["det_logits"], det["det_boxes"]
+        if maps is not None:
+            out.map_logits, out.map_pts = maps["map_logits"], maps["map_pts"]
+        if self.has_motion:
+            self._predict_motion(out, det, maps)
+        return out
+
+    def _predict_motion(self, out: PIPOutput, det: dict, maps: dict | None) -> None:
+        agent_queries = det["agent_queries"]
+        agent_xy = det["det_boxes"][-1, ..., :2].detach()
+        b, n_a, c = agent_queries.shape
+        if maps is not None:
+            map_pts = maps["map_pts"][-1]
+            map_feats = maps["map_point_feats"]
+            map_scores = maps["map_logits"][-1].sigmoid().amax(dim=-1)
+        else:  # no map head: one empty instance that every filter drops
+            map_pts = agent_queries.new_zeros(b, 1, 2, 2)
+            map_feats = agent_queries.new_zeros(b, 1, 2, c)
+            map_scores = agent_queries.new_zeros(b, 1)
+        inter = self.interactor(
+            agent_queries=agent_queries,
+            agent_xy=agent_xy,
+            map_pts=map_pts,
+            map_point_feats=map_feats,
+            map_scores=map_scores,
+        )
+        dec = self.traj_decoder(inter["motion_queries"])
+        out.traj, out.mode_logits = dec["traj"], dec["mode_logits"]
+        out.motion_map_attn, out.motion_map_mask = inter["attn"], inter["mask"]
+        out.extras.update({k: v for k, v in dec.items() if k not in ("traj", "mode_logits")})

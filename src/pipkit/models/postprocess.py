@@ -1,0 +1,114 @@
+"""Raw PIPOutput -> per-sample Predictions (DESIGN.md, "Model contract").
+
+Predictions are in the current ego frame: boxes ``(x, y, z, w, l, h, yaw, vx, vy)``,
+trajectories as absolute future positions (per-step offsets cumulated and started at the
+predicted box centre), map polylines in metres. Everything is batched: no loop over agents.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from pipkit.models.output import PIPOutput
+
+
+@dataclass
+class Predictions:
+    """One sample's predictions (P agents, Q map elements, K modes, T_f steps).
+
+    Attributes:
+        boxes: ``(P, 9)`` x, y, z, w, l, h, yaw, vx, vy.
+        scores: ``(P,)`` max class probability.
+        labels: ``(P,)`` detection class.
+        trajs: ``(P, K, T_f, 2)`` absolute future x, y (None without a motion head).
+        mode_scores: ``(P, K)`` softmax over modes.
+        map_pts: ``(Q, N_P, 2)``; map_scores ``(Q,)``; map_labels ``(Q,)``.
+        query_index: ``(P,)`` which agent query each prediction came from (for attention maps).
+        meta: the sample's meta dict.
+    """
+
+    boxes: torch.Tensor
+    scores: torch.Tensor
+    labels: torch.Tensor
+    trajs: torch.Tensor | None
+    mode_scores: torch.Tensor | None
+    map_pts: torch.Tensor
+    map_scores: torch.Tensor
+    map_labels: torch.Tensor
+    query_index: torch.Tensor
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def to_numpy(self) -> dict[str, Any]:
+        """A plain dict of numpy arrays (the documented `pipkit predict` record)."""
+        out: dict[str, Any] = {}
+        for name, value in self.__dict__.items():
+            out[name] = value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else value
+        return out
+
+
+def decode_boxes(boxes10: torch.Tensor) -> torch.Tensor:
+    """(..., 10) x, y, z, w, l, h, sin, cos, vx, vy -> (..., 9) with yaw = atan2(sin, cos)."""
+    yaw = torch.atan2(boxes10[..., 6], boxes10[..., 7])
+    return torch.cat([boxes10[..., :6], yaw[..., None], boxes10[..., 8:10]], dim=-1)
+
+
+def cumulate(traj_offsets: torch.Tensor, start_xy: torch.Tensor) -> torch.Tensor:
+    """Per-step offsets ``(..., K, T_f, 2)`` + start ``(..., 2)`` -> absolute ``(..., K, T_f, 2)``."""
+    return traj_offsets.cumsum(dim=-2) + start_xy[..., None, None, :]
+
+
+def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """x (B, N, ...) gathered along N with idx (B, P) -> (B, P, ...)."""
+    shape = idx.shape + x.shape[2:]
+    expanded = idx.view(*idx.shape, *([1] * (x.dim() - 2))).expand(shape)
+    return x.gather(1, expanded)
+
+
+@torch.no_grad()
+def postprocess(
+    out: PIPOutput,
+    metas: list[dict[str, Any]],
+    max_agents: int = 100,
+    max_map_elements: int = 50,
+) -> list[Predictions]:
+    """Top ``max_agents`` agents and ``max_map_elements`` map elements of each sample, by score."""
+    batch = len(metas)
+    agents = _agents(out, max_agents, batch)
+    maps = _maps(out, max_map_elements, batch)
+    return [
+        Predictions(**{k: (v[i] if v is not None else None) for k, v in agents.items()},
+                    **{k: v[i] for k, v in maps.items()}, meta=metas[i])
+        for i in range(batch)
+    ]
+
+
+def _agents(out: PIPOutput, max_agents: int, batch: int) -> dict[str, torch.Tensor | None]:
+    if out.det_logits is None:
+        empty = torch.zeros(batch, 0)
+        return {"boxes": torch.zeros(batch, 0, 9), "scores": empty, "labels": empty.long(), "trajs": None,
+                "mode_scores": None, "query_index": empty.long()}
+    probs = out.det_logits[-1].sigmoid()  # (B, N_A, 10)
+    scores, labels = probs.max(dim=-1)
+    k = min(max_agents, scores.shape[1])
+    top_scores, idx = scores.topk(k, dim=1)
+    boxes = decode_boxes(_gather(out.det_boxes[-1], idx))
+    trajs = mode_scores = None
+    if out.traj is not None:
+        trajs = cumulate(_gather(out.traj, idx), boxes[..., :2])
+        mode_scores = _gather(out.mode_logits, idx).softmax(dim=-1)
+    return {"boxes": boxes, "scores": top_scores, "labels": labels.gather(1, idx), "trajs": trajs,
+            "mode_scores": mode_scores, "query_index": idx}
+
+
+def _maps(out: PIPOutput, max_elements: int, batch: int) -> dict[str, torch.Tensor]:
+    if out.map_logits is None:
+        return {"map_pts": torch.zeros(batch, 0, 2, 2), "map_scores": torch.zeros(batch, 0),
+                "map_labels": torch.zeros(batch, 0, dtype=torch.long)}
+    probs = out.map_logits[-1].sigmoid()
+    scores, labels = probs.max(dim=-1)
+    k = min(max_elements, scores.shape[1])
+    top, idx = scores.topk(k, dim=1)
+    return {"map_pts": _gather(out.map_pts[-1], idx), "map_scores": top, "map_labels": labels.gather(1, idx)}

@@ -1,0 +1,127 @@
+"""The LightningModule that trains PIP with the multi-task loss."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import lightning as L
+import torch
+
+from pipkit.data.types import Batch
+from pipkit.errors import PipkitError
+from pipkit.losses.multitask import MultiTaskLoss
+from pipkit.models.pip import PIP
+from pipkit.models.postprocess import Predictions, postprocess
+
+
+class NonFiniteLossError(PipkitError):
+    """A loss became NaN or inf; training stops and the last good checkpoint is kept."""
+
+
+class PIPModule(L.LightningModule):
+    """PIP + its loss + AdamW with a warm-up / cosine schedule by step.
+
+    Args:
+        model: the ``model`` config node as a dict (see :class:`pipkit.models.pip.PIP`).
+        loss: the ``loss`` config node (``weights`` and loss options).
+        optim: ``lr`` (2e-4), ``weight_decay`` (0.01), ``warmup_steps``, ``min_lr_ratio``, and
+            ``time_budget_s``: when set, the cosine follows elapsed wall time over that budget
+            instead of steps (for a demo that trains for a fixed time; pair it with
+            ``trainer.max_time``).
+        postprocess: ``max_agents``, ``max_map_elements`` for predictions.
+    """
+
+    def __init__(
+        self,
+        model: Mapping[str, Any],
+        loss: Mapping[str, Any],
+        optim: Mapping[str, Any] | None = None,
+        postprocess: Mapping[str, Any] | None = None,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.model = PIP(**dict(model))
+        self.criterion = MultiTaskLoss(model=self.model, **dict(loss))
+        self.optim_cfg = {"lr": 2e-4, "weight_decay": 0.01, "warmup_steps": 100, "min_lr_ratio": 0.01,
+                          "time_budget_s": None, **dict(optim or {})}
+        self.post_cfg = {"max_agents": 100, "max_map_elements": 50, **dict(postprocess or {})}
+
+    # ------------------------------------------------------------------ plumbing
+    def transfer_batch_to_device(self, batch: Any, device: torch.device, dataloader_idx: int) -> Any:
+        return batch.to(device) if isinstance(batch, Batch) else super().transfer_batch_to_device(
+            batch, device, dataloader_idx
+        )
+
+    def forward(self, batch: Batch):
+        return self.model(batch)
+
+    # ------------------------------------------------------------------ steps
+    def _step(self, batch: Batch, stage: str) -> torch.Tensor:
+        out = self.model(batch)
+        losses = self.criterion(out, batch)
+        self._check_finite(losses)
+        logged = {f"{stage}/{k}" if stage != "train" else k: v.detach() for k, v in losses.items()}
+        self.log_dict(logged, batch_size=len(batch), on_step=stage == "train", on_epoch=True,
+                      prog_bar=False, sync_dist=stage != "train")
+        self.log(f"{stage}/loss", losses["loss/total"].detach(), batch_size=len(batch), prog_bar=True,
+                 on_step=stage == "train", on_epoch=True, sync_dist=stage != "train")
+        return losses["loss/total"]
+
+    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
+        return self._step(batch, "train")
+
+    def validation_step(self, batch: Batch, batch_idx: int) -> None:
+        self._step(batch, "val")
+
+    def predict_step(self, batch: Batch, batch_idx: int, dataloader_idx: int = 0) -> list[Predictions]:
+        return postprocess(self.model(batch), batch.meta, **self.post_cfg)
+
+    def _check_finite(self, losses: Mapping[str, torch.Tensor]) -> None:
+        for name, value in losses.items():
+            if not torch.isfinite(value).all():
+                raise NonFiniteLossError(
+                    f"{name} is {value.item()} at step {self.global_step}; training stopped, "
+                    f"the last good checkpoint is kept"
+                )
+
+    # ------------------------------------------------------------------ optimizer
+    def configure_optimizers(self):
+        cfg = self.optim_cfg
+        decay, no_decay = [], []
+        for name, p in self.named_parameters():
+            if p.requires_grad:
+                (no_decay if p.dim() <= 1 or name.endswith(".bias") else decay).append(p)
+        optimizer = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": cfg["weight_decay"]}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=cfg["lr"],
+        )
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        warmup = min(int(cfg["warmup_steps"]), max(1, total // 10))
+        budget = cfg["time_budget_s"]
+        schedule = warmup_cosine(total, warmup, float(cfg["min_lr_ratio"]), float(budget) if budget else None)
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+
+def warmup_cosine(total_steps: int, warmup_steps: int, min_ratio: float, time_budget_s: float | None = None):
+    """LR multiplier by step: linear warm-up to 1, then cosine down to ``min_ratio``.
+
+    With ``time_budget_s`` the cosine's progress is the wall time since the first step after
+    warm-up over the budget (or the step fraction, whichever is further along).
+    """
+    clock: dict[str, float] = {}
+
+    def factor(step: int) -> float:
+        if step < warmup_steps:
+            return (step + 1) / warmup_steps
+        progress = (step - warmup_steps) / max(1, total_steps - warmup_steps)
+        if time_budget_s:
+            start = clock.setdefault("start", time.monotonic())
+            progress = max(progress, (time.monotonic() - start) / time_budget_s)
+        progress = min(1.0, progress)
+        return min_ratio + (1.0 - min_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    return factor

@@ -1,0 +1,64 @@
+"""BEV pictures of predictions against the GT (the demo's and the W&B panels)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from pipkit.data.types import Sample
+from pipkit.models.postprocess import Predictions
+from pipkit.viz.colors import TEXT_BGR
+from pipkit.viz.gt import BEVView, bev_canvas, draw_boxes, draw_ego, draw_map, draw_path
+
+# One colour per mode (BGR), brightest for the best-scored mode after sorting.
+MODE_COLORS_BGR: tuple[tuple[int, int, int], ...] = (
+    (0, 0, 255), (0, 165, 255), (0, 255, 255), (0, 255, 0), (255, 255, 0), (255, 0, 255),
+    (255, 128, 128), (128, 255, 128),
+)
+
+
+def _dim(canvas: np.ndarray, factor: float = 0.45) -> None:
+    canvas[:] = (canvas.astype(np.float32) * factor).astype(np.uint8)
+
+
+def gt_layer(sample: Sample, view: BEVView) -> np.ndarray:
+    """The GT drawn thin and dimmed, as the backdrop of a prediction panel."""
+    canvas = bev_canvas(view)
+    draw_map(canvas, view, sample.gt_map_pts.numpy(), sample.gt_map_labels.numpy(), thickness=3)
+    boxes = sample.gt_boxes.numpy()
+    for box, fut, valid in zip(boxes, sample.gt_future.numpy(), sample.gt_future_valid.numpy()):
+        draw_path(canvas, view, np.concatenate([box[None, :2], fut[valid]]), (200, 200, 200), 2, dots=False)
+    draw_boxes(canvas, view, boxes, sample.gt_labels.numpy(), thickness=3)
+    _dim(canvas)
+    return canvas
+
+
+def prediction_panel(
+    sample: Sample,
+    pred: Predictions,
+    view: BEVView | None = None,
+    score_threshold: float = 0.3,
+    map_score_threshold: float = 0.3,
+    max_modes: int = 6,
+) -> np.ndarray:
+    """GT (dimmed) under the predictions: map elements, boxes and each agent's modes by colour."""
+    view = view or BEVView()
+    canvas = gt_layer(sample, view)
+    keep_map = pred.map_scores.numpy() >= map_score_threshold
+    draw_map(canvas, view, pred.map_pts.numpy()[keep_map], pred.map_labels.numpy()[keep_map], thickness=1)
+    keep = pred.scores.numpy() >= score_threshold
+    boxes = pred.boxes.numpy()[keep]
+    if pred.trajs is not None:
+        trajs = pred.trajs.numpy()[keep]
+        mode_scores = pred.mode_scores.numpy()[keep]
+        for box, modes, scores in zip(boxes, trajs, mode_scores):
+            for rank, k in enumerate(np.argsort(-scores)[:max_modes]):
+                color = MODE_COLORS_BGR[rank % len(MODE_COLORS_BGR)]
+                draw_path(canvas, view, np.concatenate([box[None, :2], modes[k]]), color, 1, dots=False)
+    draw_boxes(canvas, view, boxes, pred.labels.numpy()[keep], thickness=1)
+    draw_ego(canvas, view)
+    text = f"pred: {int(keep.sum())} agents >= {score_threshold}, {int(keep_map.sum())} map >= {map_score_threshold}"
+    cv2.putText(canvas, text, (8, canvas.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, TEXT_BGR, 1, cv2.LINE_AA)
+    cv2.putText(canvas, "GT dimmed, predictions bright; modes red > orange > yellow > green ...", (8, 20),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, TEXT_BGR, 1, cv2.LINE_AA)
+    return canvas

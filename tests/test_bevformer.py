@@ -1,0 +1,357 @@
+"""BEVFormer encoder and BEV grid helpers: shapes, ego-motion alignment, camera projection and
+masking, gradients, config keys."""
+
+from __future__ import annotations
+
+import inspect
+import math
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from pipkit import registry
+from pipkit.config import compose
+from pipkit.errors import ConfigError
+from pipkit.models import backbones  # noqa: F401  (registers the backbones for the config test)
+from pipkit.models.bev import (
+    BEVFormerEncoder,
+    bev_cell_centers,
+    bev_reference_points,
+    cur_from_prev_poses,
+    ego_xy_to_cell,
+    warp_bev,
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors: one intra-op thread is as fast and immune to oversubscription on shared cores."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# A nuScenes-like rig (order CAM_FRONT, _FRONT_RIGHT, _FRONT_LEFT, _BACK, _BACK_LEFT, _BACK_RIGHT):
+# yaw of the optical axis (deg, ego frame), position (m), focal length (px) of the 1600x900 original.
+RIG = [
+    (0.0, (1.70, 0.00, 1.55), 1266.0),
+    (-55.0, (1.55, -0.49, 1.50), 1260.0),
+    (55.0, (1.52, 0.49, 1.51), 1257.0),
+    (180.0, (0.03, 0.00, 1.57), 800.0),
+    (110.0, (1.04, 0.48, 1.56), 1256.0),
+    (-110.0, (1.05, -0.48, 1.55), 1259.0),
+]
+FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT, BACK_RIGHT = range(6)
+
+
+def rig_img_from_ego(image_hw: tuple[int, int]) -> torch.Tensor:
+    """``(6, 4, 4)`` intrinsics @ cam_from_ego, camera frame x right, y down, z forward."""
+    h, w = image_hw
+    sx, sy = w / 1600.0, h / 900.0
+    out = []
+    for yaw_deg, pos, f in RIG:
+        yaw = math.radians(yaw_deg)
+        fwd = torch.tensor([math.cos(yaw), math.sin(yaw), 0.0])
+        right = torch.tensor([math.sin(yaw), -math.cos(yaw), 0.0])
+        down = torch.tensor([0.0, 0.0, -1.0])
+        cam_from_ego = torch.eye(4)
+        cam_from_ego[:3, :3] = torch.stack([right, down, fwd])
+        cam_from_ego[:3, 3] = -cam_from_ego[:3, :3] @ torch.tensor(pos)
+        k = torch.eye(4)
+        k[:3, :3] = torch.tensor([[f * sx, 0.0, 800.0 * sx], [0.0, f * sy, 450.0 * sy], [0.0, 0.0, 1.0]])
+        out.append(k @ cam_from_ego)
+    return torch.stack(out)
+
+
+def se2(x: float, y: float, yaw_deg: float) -> torch.Tensor:
+    """A planar rigid transform ``(4, 4)``."""
+    c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+    m = torch.eye(4)
+    m[:2, :2] = torch.tensor([[c, -s], [s, c]])
+    m[0, 3], m[1, 3] = x, y
+    return m
+
+
+def small_encoder(**kw) -> BEVFormerEncoder:
+    args = dict(
+        embed_dims=32,
+        bev_shape=(12, 16),
+        bev_range_m=(-24.0, 24.0, -32.0, 32.0),
+        num_layers=2,
+        num_points=2,
+        num_heads=4,
+        num_levels=2,
+        dropout=0.0,
+    )
+    args.update(kw)
+    return BEVFormerEncoder(**args)
+
+
+def make_inputs(
+    b: int, t_h: int, image_hw: tuple[int, int], strides: tuple[int, ...], c: int = 32, seed: int = 0
+):
+    """Random features, the rig for every frame, and an ego driving forward and turning."""
+    gen = torch.Generator().manual_seed(seed)
+    feats = [
+        torch.randn(b, t_h, 6, c, math.ceil(image_hw[0] / s), math.ceil(image_hw[1] / s), generator=gen)
+        for s in strides
+    ]
+    img_from_ego = rig_img_from_ego(image_hw).expand(b, t_h, 6, 4, 4).clone()
+    poses = [se2(-4.0 * (t_h - 1 - t), 0.3 * (t_h - 1 - t), -5.0 * (t_h - 1 - t)) for t in range(t_h)]
+    ego_from_past = torch.stack(poses).expand(b, t_h, 4, 4).clone()
+    return feats, img_from_ego, ego_from_past
+
+
+# --------------------------------------------------------------------------------- shapes
+@pytest.mark.parametrize(
+    ("t_h", "image_hw", "strides"),
+    [(1, (96, 176), (16, 32)), (3, (96, 176), (16, 32)), (1, (64, 112), (32,)), (3, (72, 120), (8, 16, 32))],
+)
+def test_output_shape_contract(t_h: int, image_hw: tuple[int, int], strides: tuple[int, ...]) -> None:
+    """(B, C, H_bev, W_bev) for T_h = 1 and 3, several image sizes and level counts, a non-square
+    grid over a non-symmetric range; the attributes of the BEVEncoder contract are exposed."""
+    enc = small_encoder(num_levels=len(strides), bev_range_m=(-20.0, 40.0, -16.0, 16.0)).eval()
+    feats, img_from_ego, ego_from_past = make_inputs(2, t_h, image_hw, strides)
+    with torch.no_grad():
+        out = enc(feats, img_from_ego, ego_from_past, image_hw)
+    assert out.shape == (2, 32, 12, 16)
+    assert torch.isfinite(out).all()
+    assert enc.bev_channels == 32 and enc.bev_shape == (12, 16)
+    assert enc.bev_range_m == (-20.0, 40.0, -16.0, 16.0)
+
+
+def test_level_and_channel_mismatch_are_config_errors() -> None:
+    """Features with another number of levels or channels than the encoder was built for are rejected."""
+    enc = small_encoder(num_levels=2)
+    feats, img_from_ego, ego_from_past = make_inputs(1, 1, (64, 96), (32,))
+    with pytest.raises(ConfigError, match="num_levels=2 but got 1"):
+        enc(feats, img_from_ego, ego_from_past, (64, 96))
+    feats, img_from_ego, ego_from_past = make_inputs(1, 1, (64, 96), (16, 32), c=16)
+    with pytest.raises(ConfigError, match="out_channels must equal"):
+        enc(feats, img_from_ego, ego_from_past, (64, 96))
+
+
+# ------------------------------------------------------------------------------ alignment
+@pytest.mark.parametrize(
+    "prev_from_cur",
+    [se2(5.0, 0.0, 30.0), se2(8.0, 3.0, -20.0)],
+    ids=["5m_forward_30deg_left", "8m_forward_3m_left_20deg_right"],
+)
+def test_warp_bev_keeps_a_world_point_in_place(prev_from_cur: torch.Tensor) -> None:
+    """A one-hot feature at the cell of a fixed world point, warped with the ego's motion, peaks at the
+    current-frame cell of the same world point (within a cell) and its centroid is there (0.3 cells)."""
+    shape, rng = (40, 48), (-40.0, 40.0, -48.0, 48.0)  # 2 m cells
+    cur_from_prev = torch.linalg.inv(prev_from_cur)
+    i0, j0 = 27, 19
+    prev = torch.zeros(1, 2, *shape)
+    prev[0, 1, i0, j0] = 1.0
+    point_prev = bev_cell_centers(shape, rng)[i0, j0]
+    point_cur = (cur_from_prev[:2, :2] @ point_prev) + cur_from_prev[:2, 3]
+    expected = ego_xy_to_cell(point_cur, shape, rng)  # continuous (row, col)
+    assert (expected - torch.tensor([i0, j0])).abs().max() > 2.0  # the motion moves the point
+
+    out = warp_bev(prev, cur_from_prev[None], rng)[0, 1]
+    assert out.shape == shape
+    peak = torch.tensor(divmod(int(out.argmax()), shape[1]), dtype=torch.float32)
+    assert torch.linalg.norm(peak - expected) < 1.0, (peak, expected)
+    rows, cols = torch.meshgrid(torch.arange(shape[0]), torch.arange(shape[1]), indexing="ij")
+    total = out.sum()
+    centroid = torch.stack([(out * rows).sum() / total, (out * cols).sum() / total])
+    assert torch.linalg.norm(centroid - expected) < 0.3, (centroid, expected)
+    assert float(total) == pytest.approx(1.0, abs=0.15)
+
+
+def test_warp_bev_identity_and_outside() -> None:
+    """The identity motion returns the BEV unchanged; a motion beyond the range leaves only zeros."""
+    shape, rng = (8, 10), (-8.0, 8.0, -10.0, 10.0)
+    prev = torch.randn(2, 3, *shape)
+    same = warp_bev(prev, torch.eye(4).expand(2, 4, 4), rng)
+    assert torch.allclose(same, prev, atol=1e-5)
+    far = warp_bev(prev, se2(100.0, 0.0, 0.0)[None].expand(2, 4, 4), rng)
+    assert far.abs().max() == 0.0
+
+
+def test_step_motions_from_ego_from_past_map_points_between_frames() -> None:
+    """cur_from_prev = inv(ego_from_past[t]) @ ego_from_past[t-1] takes a world point's coordinates
+    in frame t-1 to its coordinates in frame t (poses given in the current key frame)."""
+    poses = torch.stack([se2(-9.0, 1.0, -25.0), se2(-4.0, 0.2, -10.0), torch.eye(4)])[None]
+    world_in_key = torch.tensor([12.0, -5.0, 0.0, 1.0])
+    in_frame = [torch.linalg.inv(poses[0, t]) @ world_in_key for t in range(3)]
+    steps = cur_from_prev_poses(poses)
+    assert steps.shape == (1, 2, 4, 4)
+    for t in (1, 2):
+        assert torch.allclose(steps[0, t - 1] @ in_frame[t - 1], in_frame[t], atol=1e-4)
+
+
+def test_temporal_attention_samples_the_same_cell() -> None:
+    """With zero offsets and identity projections, temporal self-attention at each cell of a non-square
+    grid returns query + mean(prev, query) of that very cell: its reference points and value layout
+    agree (a transposed or shifted reference grid would mix cells)."""
+    enc = small_encoder(bev_shape=(6, 9))
+    tsa = enc.layers[0].tsa
+    with torch.no_grad():
+        for lin in (tsa.value_proj, tsa.output_proj):
+            lin.weight.copy_(torch.eye(32))
+            lin.bias.zero_()
+        tsa.sampling_offsets.bias.zero_()
+    query, prev = torch.randn(2, 54, 32), torch.randn(2, 54, 32)
+    ref_2d = bev_reference_points((6, 9))
+    with torch.no_grad():
+        out = tsa.eval()(query, torch.randn(2, 54, 32), prev, ref_2d, (6, 9))
+    assert torch.allclose(out, query + 0.5 * (prev + query), atol=1e-5)
+
+
+# ----------------------------------------------------------------------------- projection
+def cell_index(enc: BEVFormerEncoder, x: float, y: float) -> int:
+    row, col = ego_xy_to_cell(torch.tensor([x, y]), enc.bev_shape, enc.bev_range_m).round().long().tolist()
+    return row * enc.bev_shape[1] + col
+
+
+def test_pillar_projection_masks_cameras() -> None:
+    """With a nuScenes-like rig, the pillar of a cell 20 m ahead is seen by the front camera and not by
+    the back one (and vice versa for a cell behind); a cell 20 m to the left is seen by a left camera and
+    by no right one; the projected u of the front cell matches the pinhole formula."""
+    image_hw = (96, 176)
+    enc = small_encoder(bev_shape=(32, 32), bev_range_m=(-32.0, 32.0, -32.0, 32.0))
+    ref, visible = enc.project_pillars(rig_img_from_ego(image_hw)[None], image_hw)
+    assert ref.shape == (1, 6, 32 * 32, 4, 2) and visible.shape == (1, 6, 32 * 32, 4)
+    seen = visible.any(-1)[0]  # (N_v, Q)
+    ahead, behind, left = cell_index(enc, 21.0, 1.0), cell_index(enc, -21.0, 1.0), cell_index(enc, 1.0, 21.0)
+    assert seen[FRONT, ahead] and not seen[BACK, ahead]
+    assert seen[BACK, behind] and not seen[FRONT, behind]
+    assert (seen[FRONT_LEFT, left] or seen[BACK_LEFT, left]) and not seen[
+        [FRONT_RIGHT, BACK_RIGHT], left
+    ].any()
+    # cell centre (21, 1), seen from the front camera at x = 1.70, y = 0: u = cx - f * y / depth
+    f, cx = 1266.0 * 176 / 1600, 800.0 * 176 / 1600
+    assert float(ref[0, FRONT, ahead, 0, 0]) == pytest.approx((cx - f * 1.0 / (21.0 - 1.70)) / 176, abs=1e-4)
+    # a pillar point behind a camera is never visible in it, even where u, v would land in the image
+    assert not visible[0, BACK, ahead].any()
+
+
+def test_cross_attention_reads_only_the_cameras_that_see_a_cell() -> None:
+    """One layer, one frame: changing the back camera's features changes the BEV of a cell behind the
+    ego but not of a cell ahead of it; changing the front camera's changes the cell ahead."""
+    image_hw = (96, 176)
+    enc = small_encoder(bev_shape=(32, 32), bev_range_m=(-32.0, 32.0, -32.0, 32.0), num_layers=1).eval()
+    feats, img_from_ego, ego_from_past = make_inputs(1, 1, image_hw, (16, 32))
+    ahead, behind = cell_index(enc, 21.0, 1.0), cell_index(enc, -21.0, 1.0)
+
+    def bev_with(camera: int) -> torch.Tensor:
+        changed = [f.clone() for f in feats]
+        for f in changed:
+            f[:, :, camera] += 3.0 * torch.randn_like(f[:, :, camera])
+        with torch.no_grad():
+            return enc(changed, img_from_ego, ego_from_past, image_hw).flatten(2)[0]
+
+    with torch.no_grad():
+        base = enc(feats, img_from_ego, ego_from_past, image_hw).flatten(2)[0]  # (C, Q)
+    back, front = bev_with(BACK), bev_with(FRONT)
+    assert torch.allclose(back[:, ahead], base[:, ahead], atol=1e-5)
+    assert not torch.allclose(back[:, behind], base[:, behind], atol=1e-3)
+    assert not torch.allclose(front[:, ahead], base[:, ahead], atol=1e-3)
+    assert torch.allclose(front[:, behind], base[:, behind], atol=1e-5)
+
+
+def test_cross_attention_averages_over_the_cameras_that_see_a_cell() -> None:
+    """With identity projections, zero offsets and all-ones features, a cell's cross-attention output is
+    the mean, over the cameras that see it, of the fraction of its pillar points each camera sees (the
+    uniform initial weights): masked points add nothing, cameras that do not see it do not dilute it,
+    a cell seen by two cameras is not counted twice, and a cell no camera sees gets nothing. The
+    front-right camera is replaced by a copy of the front one, so that cells ahead are seen twice and
+    the front-right sector by no camera."""
+    image_hw, strides = (96, 176), (16, 32)
+    enc = small_encoder(bev_shape=(32, 32), bev_range_m=(-32.0, 32.0, -32.0, 32.0), num_layers=1).eval()
+    sca = enc.layers[0].sca
+    with torch.no_grad():
+        for lin in (sca.value_proj, sca.output_proj):
+            lin.weight.copy_(torch.eye(32))
+            lin.bias.zero_()
+        sca.sampling_offsets.bias.zero_()
+    rig = rig_img_from_ego(image_hw)
+    rig[FRONT_RIGHT] = rig[FRONT]
+    ref, visible = enc.project_pillars(rig[None], image_hw)  # (1, 6, Q, D, ...)
+    feats = [torch.ones(6, 32, math.ceil(image_hw[0] / s), math.ceil(image_hw[1] / s)) for s in strides]
+    q = ref.shape[2]
+    with torch.no_grad():
+        out = sca(torch.zeros(1, q, 32), torch.zeros(1, q, 32), feats, ref, visible)[0]  # (Q, C)
+    seen = visible.any(-1)[0]  # (N_v, Q)
+    frac = visible[0].float().mean(-1)  # (N_v, Q)
+    expected = (frac * seen).sum(0) / seen.sum(0).clamp(min=1)
+    coarse_wh = torch.tensor([math.ceil(image_hw[1] / strides[-1]), math.ceil(image_hw[0] / strides[-1])])
+    margin = 0.6 / coarse_wh  # (u, v): the bilinear support lies inside the coarsest level
+    clear = ((ref[0] > margin) & (ref[0] < 1 - margin)).all(-1) | ~visible[0]  # (N_v, Q, D)
+    usable = clear.all(-1).all(0)  # (Q,)
+    assert usable.sum() > 100 and (seen.sum(0)[usable] == 2).any() and (seen.sum(0)[usable] == 0).any()
+    assert torch.allclose(out[usable], expected[usable, None].expand(-1, 32), atol=1e-5)
+
+
+# ------------------------------------------------------------------------------ gradients
+def test_gradients_reach_every_parameter_and_the_features() -> None:
+    """T_h = 2 (so the temporal memory is used): every encoder parameter and the image features of
+    both frames get a nonzero gradient, and the history changes the output. Checked after one SGD
+    step: the offset/weight projections start at zero (as in BEVFormer), which holds back the
+    positional embedding's gradient on the very first step only."""
+    torch.manual_seed(0)
+    image_hw = (64, 112)
+    enc = small_encoder(bev_shape=(10, 12), bev_range_m=(-30.0, 30.0, -30.0, 30.0)).train()
+    feats, img_from_ego, ego_from_past = make_inputs(2, 2, image_hw, (16, 32))
+    feats = [f.requires_grad_(True) for f in feats]
+    opt = torch.optim.SGD(enc.parameters(), lr=0.1)
+    target = torch.randn(2, 32, 10, 12)
+    for _ in range(2):
+        opt.zero_grad()
+        for f in feats:
+            f.grad = None
+        out = enc(feats, img_from_ego, ego_from_past, image_hw)
+        (out * target).sum().backward()
+        opt.step()
+    for name, p in enc.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+    for f in feats:
+        for t in range(2):
+            assert f.grad[:, t].abs().sum() > 0
+    with torch.no_grad():
+        only_last = enc([f[:, 1:] for f in feats], img_from_ego[:, 1:], ego_from_past[:, 1:], image_hw)
+    assert not torch.allclose(only_last, out.detach(), atol=1e-4)
+
+
+def test_history_without_gradients_gives_the_same_bev() -> None:
+    """history_grad=False computes the same BEV, every parameter still gets a gradient through the
+    current frame, and the history frame's features get none."""
+    torch.manual_seed(0)
+    image_hw = (64, 112)
+    enc = small_encoder(bev_shape=(10, 12), bev_range_m=(-30.0, 30.0, -30.0, 30.0)).eval()
+    feats, img_from_ego, ego_from_past = make_inputs(1, 2, image_hw, (16, 32))
+    feats = [f.requires_grad_(True) for f in feats]
+    with torch.no_grad():
+        full = enc(feats, img_from_ego, ego_from_past, image_hw)
+    enc.history_grad = False
+    out = enc(feats, img_from_ego, ego_from_past, image_hw)
+    assert torch.allclose(out, full, atol=1e-6)
+    (out * torch.randn_like(out)).sum().backward()
+    assert all(p.grad is not None for p in enc.parameters())
+    for f in feats:
+        assert f.grad[:, 0].abs().sum() == 0 and f.grad[:, 1].abs().sum() > 0
+
+
+# --------------------------------------------------------------------------------- config
+def test_config_keys_are_the_constructor_arguments() -> None:
+    """conf/model/bev_encoder/bevformer.yaml has exactly the constructor's arguments; embed_dims and
+    num_levels follow the model and the backbone, and it builds through the registry."""
+    overrides = [
+        "model.embed_dims=32",
+        "model.bev_encoder.bev_shape=[8,8]",
+        "model.bev_encoder.num_layers=1",
+        "model.bev_encoder.num_heads=4",
+        "model.backbone.num_levels=3",
+    ]
+    cfg = compose("train", overrides)
+    node = OmegaConf.to_container(cfg.model.bev_encoder, resolve=True)
+    params = [p for p in inspect.signature(BEVFormerEncoder.__init__).parameters if p != "self"]
+    assert sorted(k for k in node if k != "name") == sorted(params)
+    assert node["num_levels"] == 3 and node["embed_dims"] == 32
+    enc = registry.build("bev_encoder", node)
+    assert isinstance(enc, BEVFormerEncoder) and enc.bev_channels == 32 and enc.bev_shape == (8, 8)

@@ -1,0 +1,178 @@
+"""The assembled PIP model, its multi-task loss and the LightningModule (tiny sizes)."""
+
+from __future__ import annotations
+
+import lightning as L
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from pipkit.config import compose
+from pipkit.data.types import Batch, Sample, collate_samples
+from pipkit.errors import ConfigError, DataError
+from pipkit.losses.multitask import MultiTaskLoss
+from pipkit.models.postprocess import postprocess
+from pipkit.tasks import build_module
+from pipkit.training.module import NonFiniteLossError
+
+H, W, T_H, N_V, T_F = 64, 112, 2, 6, 12
+TINY = [
+    "experiment=demo", f"data.image_size=[{H},{W}]", f"data.num_history_frames={T_H}",
+    "model.embed_dims=32", "model.num_agent_queries=12", "model.num_modes=3",
+    "model.bev_encoder.bev_shape=[16,16]", "model.map_head.num_instances=6", "model.map_head.num_points=8",
+    "model.det_head.num_layers=2", "model.map_head.num_layers=2",
+]
+
+
+def rig() -> torch.Tensor:
+    """img_from_ego of 6 cameras around the ego (yaw 0, -55, 55, 180, 110, -110 deg), (N_v, 4, 4)."""
+    mats = []
+    for yaw_deg in (0.0, -55.0, 55.0, 180.0, 110.0, -110.0):
+        yaw = torch.deg2rad(torch.tensor(yaw_deg))
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        ego_from_cam = torch.eye(4)
+        # camera x right, y down, z forward; forward = ego (c, s, 0)
+        ego_from_cam[:3, :3] = torch.stack([torch.stack([s, -c, 0 * c]), torch.tensor([0.0, 0.0, -1.0]),
+                                            torch.stack([c, s, 0 * c])], dim=1)
+        ego_from_cam[:3, 3] = torch.tensor([1.0, 0.0, 1.6])
+        k = torch.tensor([[60.0, 0, W / 2, 0], [0, 60.0, H / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+        mats.append(k @ torch.linalg.inv(ego_from_cam))
+    return torch.stack(mats)
+
+
+def sample(seed: int, num_agents: int = 3, num_map: int = 2) -> Sample:
+    g = torch.Generator().manual_seed(seed)
+    boxes = torch.zeros(num_agents, 9)
+    boxes[:, :2] = torch.rand(num_agents, 2, generator=g) * 30 - 15
+    boxes[:, 3:6] = torch.tensor([1.9, 4.5, 1.6])
+    boxes[:, 7] = 5.0
+    steps = torch.arange(1, T_F + 1, dtype=torch.float32)[:, None] * torch.tensor([2.5, 0.0])
+    return Sample(
+        imgs=torch.randn(T_H, N_V, 3, H, W, generator=g),
+        img_from_ego=rig().expand(T_H, N_V, 4, 4).clone(),
+        ego_from_past=torch.eye(4).expand(T_H, 4, 4).clone(),
+        gt_boxes=boxes,
+        gt_labels=torch.tensor([0, 8, 5, 1, 3][:num_agents], dtype=torch.long),
+        gt_future=boxes[:, None, :2] + steps[None],
+        gt_future_valid=torch.ones(num_agents, T_F, dtype=torch.bool),
+        gt_map_pts=torch.rand(num_map, 20, 2, generator=g) * 20 - 10,
+        gt_map_labels=torch.arange(num_map, dtype=torch.long) % 3,
+        meta={"sample_token": f"s{seed}"},
+    )
+
+
+@pytest.fixture(scope="module")
+def module():
+    torch.manual_seed(0)
+    return build_module(compose("train", TINY))
+
+
+def test_output_shapes_follow_the_contract(module) -> None:
+    """PIPOutput holds every documented field with the documented shape."""
+    batch = collate_samples([sample(0), sample(1)])
+    out = module.model(batch)
+    assert out.det_logits.shape == (2, 2, 12, 10) and out.det_boxes.shape == (2, 2, 12, 10)
+    assert out.map_logits.shape == (2, 2, 6, 3) and out.map_pts.shape == (2, 2, 6, 8, 2)
+    assert out.traj.shape == (2, 12, 3, T_F, 2) and out.mode_logits.shape == (2, 12, 3)
+    assert out.motion_map_attn.shape == (2, 12, 3, 6) and out.motion_map_mask.shape == (2, 12, 6)
+    preds = postprocess(out, batch.meta, max_agents=5, max_map_elements=4)
+    assert len(preds) == 2 and preds[0].boxes.shape == (5, 9) and preds[0].trajs.shape == (5, 3, T_F, 2)
+    # trajectories start from the predicted centre: first step = centre + first offset
+    first = preds[0].trajs[:, :, 0] - preds[0].boxes[:, None, :2]
+    assert torch.allclose(first, out.traj[0][preds[0].query_index][:, :, 0], atol=1e-5)
+
+
+def test_total_loss_reaches_every_trainable_parameter() -> None:
+    """The total loss gives a gradient to every trainable parameter.
+
+    Two set-up choices, both of which the untrained model needs: the map filter is
+    ``distance`` (the default score filter drops every map instance while the map head is
+    untrained, so VectorNet gets no gradient yet), and one optimizer step is taken first
+    (deformable attention zero-initializes its offset and weight projections, as Deformable
+    DETR does, so the gradient into the BEV positional embedding is exactly 0 at step 0).
+    """
+    torch.manual_seed(0)
+    module = build_module(compose("train", [*TINY, "model/map_filter=distance"]))
+    batch = collate_samples([sample(2), sample(3)])
+    opt = torch.optim.SGD(module.parameters(), lr=1e-2)
+    for _ in range(2):
+        opt.zero_grad()
+        losses = module.criterion(module.model(batch), batch)
+        losses["loss/total"].backward()
+        if _ == 0:
+            opt.step()
+    missing = [n for n, p in module.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.any())]
+    assert not missing, missing[:10]
+    assert {"loss/det_cls", "loss/det_reg", "loss/map_cls", "loss/map_reg", "loss/mot_reg", "loss/mode_cls",
+            "loss/total"} <= set(losses)
+
+
+def test_samples_without_agents_or_map_are_finite(module) -> None:
+    """A batch whose samples have no agents and no map elements trains without NaN."""
+    batch = collate_samples([sample(4, num_agents=0, num_map=0), sample(5, num_agents=0, num_map=0)])
+    losses = module.criterion(module.model(batch), batch)
+    assert all(torch.isfinite(v) for v in losses.values())
+    losses["loss/total"].backward()
+
+
+def test_batch_with_other_camera_count_names_the_field(module) -> None:
+    """A batch with 5 cameras when the model expects 6 fails naming imgs and both counts."""
+    batch = collate_samples([sample(6)])
+    bad = Batch(**{**batch.__dict__, "imgs": batch.imgs[:, :, :5], "img_from_ego": batch.img_from_ego[:, :, :5]})
+    with pytest.raises(DataError, match="imgs holds 5 cameras, the model is configured for 6"):
+        module.model(bad)
+
+
+def test_zero_weight_switches_a_task_off_and_missing_head_is_an_error() -> None:
+    """Weight 0 drops the task's terms; a weighted task without its head fails at construction."""
+    cfg = compose("train", [*TINY, "loss.weights.map_cls=0", "loss.weights.map_reg=0"])
+    module = build_module(cfg)
+    batch = collate_samples([sample(7)])
+    losses = module.criterion(module.model(batch), batch)
+    assert "loss/map_cls" not in losses and "loss/det_cls" in losses
+    tiny_no_map = [o for o in TINY if not o.startswith("model.map_head.")] + ["model.map_head=null"]
+    with pytest.raises(ConfigError, match="no map head"):
+        build_module(compose("train", tiny_no_map))
+    no_map = build_module(compose("train", [*tiny_no_map, "loss.weights.map_cls=0", "loss.weights.map_reg=0"]))
+    assert no_map.model.map_head is None and no_map.model(batch).traj is not None
+    with pytest.raises(ConfigError, match="unknown terms"):
+        MultiTaskLoss({"det_clss": 1.0}, no_map.model)
+
+
+def test_one_batch_overfit_halves_the_loss() -> None:
+    """Adam on one fixed batch drives the total loss down by at least half."""
+    torch.manual_seed(1)
+    module = build_module(compose("train", [*TINY, "optim.lr=2e-3"]))
+    batch = collate_samples([sample(8)])
+    opt = torch.optim.Adam(module.parameters(), lr=2e-3)
+    first = None
+    for _ in range(60):
+        opt.zero_grad()
+        loss = module.criterion(module.model(batch), batch)["loss/total"]
+        loss.backward()
+        opt.step()
+        first = first if first is not None else float(loss)
+    assert float(loss) < 0.5 * first, (first, float(loss))
+
+
+class _Samples(torch.utils.data.Dataset):
+    def __init__(self, samples: list[Sample]) -> None:
+        self.samples = samples
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def __getitem__(self, i: int) -> Sample:
+        return self.samples[i]
+
+
+def test_non_finite_loss_stops_training_naming_task_and_step(tmp_path) -> None:
+    """A NaN in the GT futures stops fit() with an error naming loss/mot_reg and the step."""
+    bad = sample(9)
+    bad.gt_future[0, 3] = float("nan")
+    loader = DataLoader(_Samples([sample(10), bad]), batch_size=1, collate_fn=collate_samples)
+    module = build_module(compose("train", TINY))
+    trainer = L.Trainer(max_steps=4, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        default_root_dir=tmp_path, accelerator="cpu")
+    with pytest.raises(NonFiniteLossError, match=r"loss/mot_reg is nan at step 1"):
+        trainer.fit(module, train_dataloaders=loader)
