@@ -26,6 +26,7 @@ demo: install
 	$(PIPKIT) prepare
 	@for i in 0 1 2; do $(PIPKIT) viz sample split=val index=$$i out=$(DEMO_DIR)/gt_val_$$i.png || exit 1; done
 	@echo "demo: GT pictures in $(DEMO_DIR)/"
+	$(PIPKIT) train experiment=demo
 
 test: install
 	$(PY) -m pytest -q
@@ -38,6 +39,8 @@ lint: install
 
 bench: install
 	$(PY) bench/bench_synth.py
+	$(PY) bench/bench_bev.py
+	$(PY) bench/bench_model.py
 
 clean:
 	rm -rf $(VENV) outputs multirun

@@ -24,3 +24,6 @@ hydra:
     subdir: ${hydra.job.num}
   job:
     chdir: false
+  job_logging:
+    root:
+      handlers: [file]   # the run's <task>.log; Lightning prints to the terminal itself

@@ -192,3 +192,75 @@ def test_installed_wheel_finds_its_config_anywhere(tmp_path: Path) -> None:
     wheel = next(wheel_dir.glob("pipkit-*.whl"))
     names = zipfile.ZipFile(wheel).namelist()
     assert "pipkit/conf/train.yaml" in names and "pipkit/conf/model/pip.yaml" in names
+
+
+TINY_MODEL = [
+    "experiment=demo", "data.image_size=[64,112]", "data.num_workers=0", "data.batch_size=2",
+    "model.embed_dims=32", "model.num_agent_queries=12", "model.num_modes=3",
+    "model.bev_encoder.bev_shape=[16,16]", "model.map_head.num_instances=6", "model.map_head.num_points=8",
+    "trainer.limit_val_batches=1", "trainer.num_sanity_val_steps=0", "trainer.log_every_n_steps=1",
+]
+
+
+def _global_step(ckpt: Path) -> int:
+    import torch
+
+    return int(torch.load(ckpt, map_location="cpu", weights_only=False)["global_step"])
+
+
+def test_train_resumes_from_last_checkpoint(tmp_path: Path, tiny_synth_root: Path) -> None:
+    """`pipkit train` writes last.ckpt and CSV logs; `ckpt_path=last` continues the step count."""
+    data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "predict_after_fit=false"]
+    first = pipkit("train", *data, "trainer.max_steps=2", "trainer.val_check_interval=2", cwd=tmp_path, timeout=600)
+    assert first.returncode == 0, first.stderr[-3000:]
+    (ckpt,) = (tmp_path / "outputs" / "train").glob("*/checkpoints/last.ckpt")
+    assert _global_step(ckpt) == 2
+    metrics = next((tmp_path / "outputs" / "train").glob("*/csv/version_0/metrics.csv")).read_text()
+    assert "loss/total" in metrics and "loss_weighted/mot_reg" in metrics and "val/loss" in metrics
+    second = pipkit("train", *data, "trainer.max_steps=4", "ckpt_path=last", cwd=tmp_path, timeout=600)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert f"resuming from {ckpt}" in second.stdout
+    ckpts = sorted((tmp_path / "outputs" / "train").glob("*/checkpoints/last.ckpt"))
+    assert len(ckpts) == 2 and _global_step(ckpts[-1]) == 4
+
+
+def test_train_fast_dev_run_predicts_and_draws(tmp_path: Path, tiny_synth_root: Path) -> None:
+    """debug=fdr runs one batch through fit and predict and writes a prediction picture."""
+    out = pipkit("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "debug=fdr",
+                 "num_pictures=1", cwd=tmp_path, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    (png,) = (tmp_path / "outputs" / "train").glob("*/pictures/val_000_*.png")
+    assert cv2.imread(str(png)).shape[:2] == (560, 560)
+    assert next((tmp_path / "outputs" / "train").glob("*/predictions.pkl")).stat().st_size > 0
+
+
+def test_train_ddp_sim_runs_two_gloo_processes(tmp_path: Path, tiny_synth_root: Path) -> None:
+    """trainer=ddp_sim trains with 2 CPU processes on gloo; one summary, one run directory."""
+    out = pipkit("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "trainer=ddp_sim",
+                 "trainer.max_steps=2", "predict_after_fit=false", cwd=tmp_path, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "[rank0]" in out.stderr and "[rank1]" in out.stderr  # torch's DDP reducer names both ranks
+    assert out.stdout.count("pipkit train") == 1  # rank 0 prints the summary, rank 1 does not
+    runs = list((tmp_path / "outputs" / "train").iterdir())
+    assert len(runs) == 1 and _global_step(runs[0] / "checkpoints" / "last.ckpt") == 2
+
+
+def test_predict_writes_documented_records(tmp_path: Path, tiny_synth_root: Path) -> None:
+    """`pipkit predict ckpt_path=...` writes one record per val sample with the documented fields."""
+    import pickle
+
+    data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL]
+    trained = pipkit("train", *data, "trainer.max_steps=1", "predict_after_fit=false", cwd=tmp_path, timeout=600)
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    (ckpt,) = (tmp_path / "outputs" / "train").glob("*/checkpoints/last.ckpt")
+    target = tmp_path / "preds.pkl"
+    out = pipkit("predict", *data, f"ckpt_path={ckpt}", f"out={target}", cwd=tmp_path, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    records = pickle.loads(target.read_bytes())
+    assert len(records) == 12
+    rec = records[0]
+    assert {"boxes", "scores", "labels", "trajs", "mode_scores", "map_pts", "map_scores", "map_labels",
+            "meta"} <= set(rec)
+    assert rec["boxes"].shape[1] == 9 and rec["trajs"].shape[1:] == (3, 12, 2)
+    missing = pipkit("predict", *data, f"ckpt_path={tmp_path / 'nope.ckpt'}", cwd=tmp_path)
+    assert_one_line_error(missing, "nope.ckpt")

@@ -36,9 +36,12 @@ model:
 optim:
   lr: 1.0e-3
   warmup_steps: 50
+  time_budget_s: 480      # the cosine follows wall time: ~8 min of training on 2 cores
 
 trainer:
-  max_epochs: 1
+  max_epochs: 4           # not reached on 2 cores: max_time ends the run
+  max_time: "00:00:09:00"
   log_every_n_steps: 10
+  limit_val_batches: 20
 
 predict_after_fit: true

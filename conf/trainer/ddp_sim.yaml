@@ -1,4 +1,6 @@
 # DDP simulated on a CPU: 2 processes with the gloo backend (tests, laptops).
+# find_unused_parameters: while the map head is untrained, the map filter drops every
+# instance and the map encoder gets no gradient in that step.
 defaults:
   - default
 accelerator: cpu
@@ -6,4 +8,4 @@ devices: 2
 strategy:
   _target_: lightning.pytorch.strategies.DDPStrategy
   process_group_backend: gloo
-  start_method: popen
+  find_unused_parameters: true

@@ -6,6 +6,7 @@ max_steps: -1
 max_time: null           # e.g. "00:00:10:00" (DD:HH:MM:SS)
 accelerator: cpu
 devices: 1
+strategy: auto
 precision: 32-true
 log_every_n_steps: 10
 check_val_every_n_epoch: 1

@@ -198,7 +198,8 @@ def train(cfg: DictConfig) -> None:
 
 
 def predict_and_draw(trainer, module, dm, out_dir: Path, num_pictures: int) -> list[Path]:
-    """Predict the val split, save the predictions and draw the first ``num_pictures``."""
+    """Predict the first ``num_pictures`` val samples, save the predictions and draw them."""
+    import math
     import pickle
 
     from pipkit.viz.gt import write_png
@@ -206,6 +207,8 @@ def predict_and_draw(trainer, module, dm, out_dir: Path, num_pictures: int) -> l
 
     dm.setup("predict")
     loader = dm.val_dataloader()
+    # Only the batches that the pictures need: `pipkit predict` writes a whole split.
+    trainer.limit_predict_batches = max(1, math.ceil(num_pictures / dm.batch_size))
     batches = trainer.predict(module, dataloaders=loader)
     preds = [p for batch in batches for p in batch]
     with open(out_dir / "predictions.pkl", "wb") as fh:

@@ -77,7 +77,7 @@ class PIP(nn.Module):
         self.num_future_steps = int(num_future_steps)
         self.map_source = map_source
         self.map_range_m = tuple(float(v) for v in map_range_m)
-        self.backbone = registry.build("backbone", backbone)
+        self.backbone = registry.build("backbone", backbone).to(memory_format=torch.channels_last)
         self.bev_encoder = registry.build("bev_encoder", bev_encoder)
         bev_range = tuple(self.bev_encoder.bev_range_m)
         self.det_head = registry.build("det_head", det_head, bev_range_m=bev_range) if det_head else None
@@ -135,7 +135,7 @@ class PIP(nn.Module):
             with torch.no_grad():
                 past = self._features(batch.imgs[:, :-1])
             current = self._features(batch.imgs[:, -1:])
-            feats = [torch.cat([p, c], dim=1) for p, c in zip(past, current)]
+            feats = [torch.cat([p, c], dim=1) for p, c in zip(past, current, strict=False)]
         else:
             feats = self._features(batch.imgs)
         return self.bev_encoder(feats, batch.img_from_ego, batch.ego_from_past, tuple(batch.imgs.shape[-2:]))

@@ -123,14 +123,14 @@ def camera_panel(sample: Sample, frame: int = -1, cam_width_px: int = 480) -> np
 
 def draw_map(canvas: np.ndarray, view: BEVView, pts: np.ndarray, labels: np.ndarray, thickness: int = 2) -> None:
     """Polylines (Q, N_P, 2) in their map-class colours."""
-    for line, label in zip(pts, labels):
+    for line, label in zip(pts, labels, strict=False):
         cv2.polylines(canvas, [view.to_px(line).round().astype(np.int32)], False, map_color(label), thickness,
                       cv2.LINE_AA)
 
 
 def draw_boxes(canvas: np.ndarray, view: BEVView, boxes: np.ndarray, labels: np.ndarray, thickness: int = 2) -> None:
     """Box footprints (M, >=7) with a heading tick, in class colours."""
-    for box, label in zip(boxes.astype(np.float64), labels):
+    for box, label in zip(boxes.astype(np.float64), labels, strict=False):
         color = det_color(label)
         footprint = view.to_px(box_corners(box[None])[0, :4, :2]).round().astype(np.int32)
         cv2.polylines(canvas, [footprint], True, color, thickness, cv2.LINE_AA)
@@ -168,7 +168,7 @@ def bev_panel(sample: Sample, view: BEVView | None = None) -> np.ndarray:
     draw_map(canvas, view, sample.gt_map_pts.numpy(), sample.gt_map_labels.numpy())
     boxes = sample.gt_boxes.numpy().astype(np.float64)
     labels = sample.gt_labels.numpy()
-    for box, label, fut, valid in zip(boxes, labels, sample.gt_future.numpy(), sample.gt_future_valid.numpy()):
+    for box, label, fut, valid in zip(boxes, labels, sample.gt_future.numpy(), sample.gt_future_valid.numpy(), strict=False):
         draw_path(canvas, view, np.concatenate([box[None, :2], fut[valid]], axis=0), det_color(label))
     draw_boxes(canvas, view, boxes, labels)
     draw_ego(canvas, view)

@@ -26,7 +26,7 @@ def gt_layer(sample: Sample, view: BEVView) -> np.ndarray:
     canvas = bev_canvas(view)
     draw_map(canvas, view, sample.gt_map_pts.numpy(), sample.gt_map_labels.numpy(), thickness=3)
     boxes = sample.gt_boxes.numpy()
-    for box, fut, valid in zip(boxes, sample.gt_future.numpy(), sample.gt_future_valid.numpy()):
+    for box, fut, valid in zip(boxes, sample.gt_future.numpy(), sample.gt_future_valid.numpy(), strict=False):
         draw_path(canvas, view, np.concatenate([box[None, :2], fut[valid]]), (200, 200, 200), 2, dots=False)
     draw_boxes(canvas, view, boxes, sample.gt_labels.numpy(), thickness=3)
     _dim(canvas)
@@ -51,7 +51,7 @@ def prediction_panel(
     if pred.trajs is not None:
         trajs = pred.trajs.numpy()[keep]
         mode_scores = pred.mode_scores.numpy()[keep]
-        for box, modes, scores in zip(boxes, trajs, mode_scores):
+        for box, modes, scores in zip(boxes, trajs, mode_scores, strict=False):
             for rank, k in enumerate(np.argsort(-scores)[:max_modes]):
                 color = MODE_COLORS_BGR[rank % len(MODE_COLORS_BGR)]
                 draw_path(canvas, view, np.concatenate([box[None, :2], modes[k]]), color, 1, dots=False)

@@ -1,0 +1,102 @@
+"""Parameters, FLOPs per sample and CPU inference latency of PIP configs; prints a table.
+
+    python bench/bench_model.py                      # demo and paper_r50
+    python bench/bench_model.py --latency-repeats 20
+
+FLOPs are counted by torch's FlopCounterMode on the meta device (no compute, any size;
+matmuls and convolutions only, as that counter does: grid_sample is not counted). Latency
+is measured at demo scale only: warm-up excluded, median and spread over repeats, batch 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from pipkit.config import compose
+from pipkit.data.types import Batch
+from pipkit.models.pip import PIP
+
+EXPERIMENTS = {"demo": ["experiment=demo"], "paper_r50": ["experiment=paper_r50"]}
+
+
+def build(overrides: list[str], device: str) -> tuple[PIP, dict]:
+    cfg = compose("train", overrides)
+    from omegaconf import OmegaConf
+
+    model_cfg = OmegaConf.to_container(cfg.model, resolve=True)
+    with torch.device(device):
+        model = PIP(**model_cfg)
+    return model.eval(), OmegaConf.to_container(cfg.data, resolve=True)
+
+
+def fake_batch(data: dict, device: str, batch_size: int = 1) -> Batch:
+    """A batch of the config's shapes; images random, cameras a plausible ring around the ego."""
+    h, w = data["image_size"]
+    t_h, n_v = data["num_history_frames"], 6
+    k = torch.tensor([[w * 0.7, 0.0, w / 2, 0.0], [0.0, w * 0.7, h / 2, 0.0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    rigs = []
+    for yaw in torch.deg2rad(torch.tensor([0.0, -55.0, 55.0, 180.0, 110.0, -110.0])):
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        cam_from_ego = torch.eye(4)
+        cam_from_ego[:3, :3] = torch.tensor([[s, -c, 0.0], [0.0, 0.0, -1.0], [c, s, 0.0]])
+        cam_from_ego[:3, 3] = -cam_from_ego[:3, :3] @ torch.tensor([1.0, 0.0, 1.6])
+        rigs.append(k @ cam_from_ego)
+    rig = torch.stack(rigs).to(device)
+    b = batch_size
+    return Batch(
+        imgs=torch.randn(b, t_h, n_v, 3, h, w, device=device),
+        img_from_ego=rig.expand(b, t_h, n_v, 4, 4).clone(),
+        ego_from_past=torch.eye(4, device=device).expand(b, t_h, 4, 4).clone(),
+        gt_boxes=[], gt_labels=[], gt_future=[], gt_future_valid=[], gt_map_pts=[], gt_map_labels=[],
+        meta=[{} for _ in range(b)],
+    )
+
+
+def flops_per_sample(overrides: list[str]) -> tuple[float, float]:
+    """(parameters in M, forward GFLOP per sample) on the meta device."""
+    model, data = build(overrides, "meta")
+    params = sum(p.numel() for p in model.parameters()) / 1e6
+    counter = FlopCounterMode(display=False)
+    with torch.no_grad(), counter:
+        model(fake_batch(data, "meta"))
+    return params, counter.get_total_flops() / 1e9
+
+
+def latency_ms(overrides: list[str], repeats: int, warmup: int = 2) -> list[float]:
+    model, data = build(overrides, "cpu")
+    batch = fake_batch(data, "cpu")
+    times = []
+    with torch.no_grad():
+        for i in range(warmup + repeats):
+            start = time.perf_counter()
+            model(batch)
+            if i >= warmup:
+                times.append((time.perf_counter() - start) * 1e3)
+    return times
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--latency-repeats", type=int, default=10)
+    args = parser.parse_args()
+    rows = []
+    for name, overrides in EXPERIMENTS.items():
+        params, gflop = flops_per_sample(overrides)
+        lat = latency_ms(overrides, args.latency_repeats) if name == "demo" else None
+        rows.append((name, params, gflop, lat))
+    print(f"threads: {torch.get_num_threads()}")
+    print("| experiment | params (M) | GFLOP / sample (fwd) | CPU latency / sample (ms): median | min-max |")
+    print("|---|---|---|---|---|")
+    for name, params, gflop, lat in rows:
+        med = f"{statistics.median(lat):.0f}" if lat else "-"
+        spread = f"{min(lat):.0f}-{max(lat):.0f}" if lat else "-"
+        print(f"| {name} | {params:.1f} | {gflop:.1f} | {med} | {spread} |")
+
+
+if __name__ == "__main__":
+    main()
