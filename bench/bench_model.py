@@ -3,8 +3,8 @@
     python bench/bench_model.py                      # demo and paper_r50
     python bench/bench_model.py --latency-repeats 20
 
-FLOPs are counted by torch's FlopCounterMode on the meta device (no compute, any size;
-matmuls and convolutions only, as that counter does: grid_sample is not counted). Latency
+FLOPs are counted by torch's FlopCounterMode over one real forward pass on the CPU, batch 1
+(matmuls and convolutions, as that counter does: grid_sample is not counted). Latency
 is measured at demo scale only: warm-up excluded, median and spread over repeats, batch 1.
 """
 
@@ -58,12 +58,12 @@ def fake_batch(data: dict, device: str, batch_size: int = 1) -> Batch:
 
 
 def flops_per_sample(overrides: list[str]) -> tuple[float, float]:
-    """(parameters in M, forward GFLOP per sample) on the meta device."""
-    model, data = build(overrides, "meta")
+    """(parameters in M, forward GFLOP per sample), one CPU forward pass."""
+    model, data = build(overrides, "cpu")
     params = sum(p.numel() for p in model.parameters()) / 1e6
     counter = FlopCounterMode(display=False)
-    with torch.no_grad(), counter:
-        model(fake_batch(data, "meta"))
+    with counter:  # FlopCounterMode tracks modules through autograd hooks: no no_grad here
+        model(fake_batch(data, "cpu"))
     return params, counter.get_total_flops() / 1e9
 
 

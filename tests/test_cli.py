@@ -264,3 +264,18 @@ def test_predict_writes_documented_records(tmp_path: Path, tiny_synth_root: Path
     assert rec["boxes"].shape[1] == 9 and rec["trajs"].shape[1:] == (3, 12, 2)
     missing = pipkit("predict", *data, f"ckpt_path={tmp_path / 'nope.ckpt'}", cwd=tmp_path)
     assert_one_line_error(missing, "nope.ckpt")
+
+
+def test_training_names_an_image_that_broke_after_prepare(tmp_path: Path, tiny_synth_root: Path) -> None:
+    """An image corrupted after prepare stops training with one line naming the file (from a worker)."""
+    root = linked_copy(tiny_synth_root, tmp_path / "root")
+    data = ["data=nuscenes", f"data.root={root}"]
+    assert pipkit("prepare", *data, cwd=tmp_path).returncode == 0
+    for path in (root / "samples").rglob("*.jpg"):  # every image: whichever the sampler draws first
+        own_file(root, path.relative_to(root)).write_bytes(b"not a jpeg")
+    model = [o.replace("data.num_workers=0", "data.num_workers=1") for o in TINY_MODEL]
+    out = pipkit("train", *data, *model, "trainer.max_steps=1", cwd=tmp_path, timeout=600)
+    assert out.returncode == 2, out.stderr[-2000:]
+    last = [ln for ln in out.stderr.splitlines() if ln.strip()][-1]  # Lightning's own warnings come before
+    assert last.startswith(f"pipkit: error: {root / 'samples'}") and last.endswith(".jpg: cannot read image"), last
+    assert "Traceback" not in out.stderr

@@ -28,6 +28,8 @@ class Command:
     config_name: str | None
     run: Callable
     summary: str
+    argv_hook: Callable[[list[str]], list[str]] | None = None
+    """Turns the command's own positional words into overrides (``viz sample`` -> ``what=sample``)."""
 
 
 def _tasks():  # imported lazily so that `pipkit --help` and `pipkit list` stay fast
@@ -50,7 +52,9 @@ COMMANDS: dict[str, Command] = {
     "predict": Command("predict", _hydra_task("predict"), "write per-sample predictions: ckpt_path=PATH"),
     "synth": Command("synth", _hydra_task("synth"), "write a synthetic nuScenes-format world (root=DIR seed=N)"),
     "prepare": Command("prepare", _hydra_task("prepare"), "read a nuScenes-format root once and cache its index"),
-    "viz": Command("viz", _hydra_task("viz"), "draw a sample's GT: `pipkit viz sample [split=val index=0]`"),
+    "viz": Command(
+        "viz", _hydra_task("viz"), "draw a sample's GT: `pipkit viz sample [split=val index=0]`", lambda a: _viz_mode(a)
+    ),
     "list": Command(None, lambda argv: _list(argv), "print the registry: `pipkit list [KIND]`"),
 }
 
@@ -96,8 +100,8 @@ def run_hydra_command(name: str, argv: Sequence[str]) -> None:
 
     command = COMMANDS[name]
     argv = list(argv)
-    if name == "viz":
-        argv = _viz_mode(argv)
+    if command.argv_hook is not None:
+        argv = command.argv_hook(argv)
     extra = config.searchpath_override(registry.config_dirs())
     parser = get_args_parser()
     args = parser.parse_args(extra + argv)
