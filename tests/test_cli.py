@@ -269,7 +269,7 @@ def test_predict_writes_documented_records(tmp_path: Path, tiny_synth_root: Path
 def test_training_names_an_image_that_broke_after_prepare(tmp_path: Path, tiny_synth_root: Path) -> None:
     """An image corrupted after prepare stops training with one line naming the file (from a worker)."""
     root = linked_copy(tiny_synth_root, tmp_path / "root")
-    data = ["data=nuscenes", f"data.root={root}"]
+    data = ["data=nuscenes", f"data.root={root}", "data.num_history_frames=2"]  # as experiment=demo
     assert pipkit("prepare", *data, cwd=tmp_path).returncode == 0
     for path in (root / "samples").rglob("*.jpg"):  # every image: whichever the sampler draws first
         own_file(root, path.relative_to(root)).write_bytes(b"not a jpeg")
@@ -279,3 +279,9 @@ def test_training_names_an_image_that_broke_after_prepare(tmp_path: Path, tiny_s
     last = [ln for ln in out.stderr.splitlines() if ln.strip()][-1]  # Lightning's own warnings come before
     assert last.startswith(f"pipkit: error: {root / 'samples'}") and last.endswith(".jpg: cannot read image"), last
     assert "Traceback" not in out.stderr
+    # Prepared afresh (another T_h), every sample is skipped: the split is empty, said in one line.
+    empty = pipkit("train", "data=nuscenes", f"data.root={root}", *model, "data.num_history_frames=1",
+                   "trainer.max_steps=1", cwd=tmp_path)
+    assert empty.returncode == 2, empty.stderr[-2000:]
+    last = [ln for ln in empty.stderr.splitlines() if ln.strip()][-1]
+    assert "split 'train' has no usable samples" in last and "corrupt_jpeg" in last, last

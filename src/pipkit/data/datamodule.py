@@ -19,7 +19,7 @@ from torch.utils.data import DataLoader
 from pipkit import registry
 from pipkit.data.index import Index, IndexConfig, Progress, build_index, index_path, load_index
 from pipkit.data.types import collate_samples
-from pipkit.errors import ConfigError
+from pipkit.errors import ConfigError, DataError
 
 DEFAULT_CACHE_DIR = "~/.cache/pipkit"
 
@@ -153,6 +153,12 @@ class PIPDataModule(L.LightningDataModule):
         }
 
     def _dataset(self, split: str, photometric_aug: bool):
+        if self.index is not None and split in self.index.splits and not self.index.splits[split]:
+            skipped = self.index.stats.get("skipped", {}) if isinstance(self.index.stats, dict) else {}
+            raise DataError(
+                f"{self.index.root}: split '{split}' has no usable samples (skipped: {skipped or 'none'}); "
+                "check the camera files and `pipkit prepare`'s counts"
+            )
         return registry.build(
             "dataset",
             self.dataset_cfg,
