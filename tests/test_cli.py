@@ -229,6 +229,7 @@ def test_train_fast_dev_run_predicts_and_draws(tmp_path: Path, tiny_synth_root: 
     out = pipkit("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "debug=fdr",
                  "num_pictures=1", cwd=tmp_path, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
+    assert "loss/total_epoch" in out.stdout  # the summary table survives predict()
     (png,) = (tmp_path / "outputs" / "train").glob("*/pictures/val_000_*.png")
     assert cv2.imread(str(png)).shape[:2] == (560, 560)
     assert next((tmp_path / "outputs" / "train").glob("*/predictions.pkl")).stat().st_size > 0

@@ -48,9 +48,7 @@ def synth(cfg: DictConfig) -> None:
     params = dict(_container(cfg.data.synthetic) or {})
     params["seed"] = cfg.seed
     synth_cfg = SynthConfig.from_dict(params)
-    root = Path(cfg.root).expanduser() if cfg.root else Path(cfg.paths.cache_dir).expanduser() / (
-        f"synth-{synth_cfg.cache_key()}"
-    )
+    root = Path(cfg.root).expanduser() if cfg.root else synth_cfg.cache_root(cfg.paths.cache_dir)
     console = Console(stderr=True)
     start = time.perf_counter()
     with _progress(console, "synth: scenes") as advance:
@@ -191,10 +189,11 @@ def train(cfg: DictConfig) -> None:
     wall_s = time.perf_counter() - start
     if trainer.global_rank != 0:
         return
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items()}  # predict() clears them
     pictures: list[Path] = []
     if cfg.predict_after_fit:
         pictures = predict_and_draw(trainer, module, dm, Path(cfg.paths.output_dir), int(cfg.num_pictures))
-    _train_summary(trainer, wall_s, Path(cfg.paths.output_dir), pictures)
+    _train_summary(trainer, metrics, wall_s, Path(cfg.paths.output_dir), pictures)
 
 
 def predict_and_draw(trainer, module, dm, out_dir: Path, num_pictures: int) -> list[Path]:
@@ -221,16 +220,16 @@ def predict_and_draw(trainer, module, dm, out_dir: Path, num_pictures: int) -> l
     return paths
 
 
-def _train_summary(trainer, wall_s: float, out_dir: Path, pictures: list[Path]) -> None:
+def _train_summary(trainer, metrics: dict[str, float], wall_s: float, out_dir: Path, pictures: list[Path]) -> None:
     from rich.console import Console
     from rich.table import Table
 
     table = Table(title="pipkit train")
     table.add_column("what")
     table.add_column("value", justify="right")
-    for key, value in sorted(trainer.callback_metrics.items()):
+    for key, value in sorted(metrics.items()):
         if key.endswith("_epoch") or key.startswith("val/"):
-            table.add_row(key, f"{float(value):.4f}")
+            table.add_row(key, f"{value:.4f}")
     table.add_row("steps", str(trainer.global_step))
     table.add_row("wall time (s)", f"{wall_s:.0f}")
     ckpt_cb = trainer.checkpoint_callback

@@ -111,7 +111,7 @@ class PIPDataModule(L.LightningDataModule):
 
     def synthetic_root(self) -> Path:
         """``cache_dir/synth-<SynthConfig.cache_key()>``."""
-        return self.cache_dir / f"synth-{self._synth_config().cache_key()}"
+        return self._synth_config().cache_root(self.cache_dir)
 
     def _ensure_synthetic(self) -> Path:
         """Generate the synthetic world unless it is there already; returns its root.

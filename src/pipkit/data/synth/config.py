@@ -11,6 +11,7 @@ import hashlib
 import json
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from pipkit.errors import ConfigError
@@ -116,6 +117,10 @@ class SynthConfig:
     def to_dict(self) -> dict[str, Any]:
         """The fields in declaration order."""
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    def cache_root(self, cache_dir: str | Path) -> Path:
+        """Where ``data=synthetic`` keeps this world: ``<cache_dir>/synth-<cache_key()>``."""
+        return Path(cache_dir).expanduser() / f"synth-{self.cache_key()}"
 
     def cache_key(self) -> str:
         """Short stable hash of every field and :data:`GENERATOR_VERSION`."""
