@@ -12,7 +12,7 @@ from typing import Any
 
 import torch
 
-from pipkit.models.output import PIPOutput
+from pipkit.models.output import PIPOutput, cumulate
 
 
 @dataclass
@@ -53,11 +53,6 @@ def decode_boxes(boxes10: torch.Tensor) -> torch.Tensor:
     """(..., 10) x, y, z, w, l, h, sin, cos, vx, vy -> (..., 9) with yaw = atan2(sin, cos)."""
     yaw = torch.atan2(boxes10[..., 6], boxes10[..., 7])
     return torch.cat([boxes10[..., :6], yaw[..., None], boxes10[..., 8:10]], dim=-1)
-
-
-def cumulate(traj_offsets: torch.Tensor, start_xy: torch.Tensor) -> torch.Tensor:
-    """Per-step offsets ``(..., K, T_f, 2)`` + start ``(..., 2)`` -> absolute ``(..., K, T_f, 2)``."""
-    return traj_offsets.cumsum(dim=-2) + start_xy[..., None, None, :]
 
 
 def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

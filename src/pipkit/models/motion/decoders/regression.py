@@ -12,26 +12,8 @@ import torch
 from torch import nn
 
 from pipkit.bases import TrajDecoder
+from pipkit.models.output import cumulate  # noqa: F401  (re-exported: decoders return offsets)
 from pipkit.registry import register
-
-
-def cumulate(traj_offsets: torch.Tensor, start_xy: torch.Tensor) -> torch.Tensor:
-    """Absolute positions from per-step offsets.
-
-    Args:
-        traj_offsets: ``(..., T_f, 2)``, e.g. ``(B, N_A, K, T_f, 2)``.
-        start_xy: ``(..., 2)`` start of each trajectory; its leading dims are aligned from the
-            LEFT with those of ``traj_offsets[..., 0, :]`` and missing trailing ones broadcast,
-            so ``(B, N_A, 2)`` starts every mode of an agent at its centre.
-
-    Returns:
-        ``(..., T_f, 2)``: ``start + cumsum(offsets)``; step 0 is ``start + offset_0``.
-    """
-    lead = traj_offsets.dim() - 2
-    if start_xy.shape[-1] != 2 or start_xy.dim() - 1 > lead:
-        raise ValueError(f"cumulate: start_xy {tuple(start_xy.shape)} does not fit traj_offsets {tuple(traj_offsets.shape)}")
-    start = start_xy.reshape(*start_xy.shape[:-1], *([1] * (lead - (start_xy.dim() - 1))), 1, 2)
-    return traj_offsets.cumsum(dim=-2) + start
 
 
 def _mlp(in_dims: int, hidden_dims: int, out_dims: int, out_bias: bool = True) -> nn.Sequential:
