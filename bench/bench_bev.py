@@ -28,17 +28,9 @@ from dataclasses import dataclass, field
 
 import torch
 
+from pipkit.geometry import rig_img_from_ego
 from pipkit.models.backbones import ResNet18, ResNet50
 from pipkit.models.bev import BEVFormerEncoder
-
-RIG = [
-    (0.0, 1.70, 0.0, 1266.0),
-    (-55.0, 1.55, -0.49, 1260.0),
-    (55.0, 1.52, 0.49, 1257.0),
-    (180.0, 0.03, 0.0, 800.0),
-    (110.0, 1.04, 0.48, 1256.0),
-    (-110.0, 1.05, -0.48, 1259.0),
-]
 
 
 @dataclass
@@ -140,21 +132,9 @@ CASES = [
 
 
 def rig(image_hw: tuple[int, int], n_v: int) -> torch.Tensor:
-    """``(n_v, 4, 4)`` img_from_ego of a nuScenes-like rig (camera x right, y down, z forward)."""
-    h, w = image_hw
-    out = []
-    for yaw_deg, x, y, f in (RIG * math.ceil(n_v / len(RIG)))[:n_v]:
-        c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
-        rot = torch.tensor([[s, -c, 0.0], [0.0, 0.0, -1.0], [c, s, 0.0]])
-        cam_from_ego = torch.eye(4)
-        cam_from_ego[:3, :3] = rot
-        cam_from_ego[:3, 3] = -rot @ torch.tensor([x, y, 1.5])
-        k = torch.eye(4)
-        k[:3, :3] = torch.tensor(
-            [[f * w / 1600, 0, 800 * w / 1600], [0, f * h / 900, 450 * h / 900], [0, 0, 1]]
-        )
-        out.append(k @ cam_from_ego)
-    return torch.stack(out)
+    """``(n_v, 4, 4)`` img_from_ego of the nuScenes-like rig, cameras repeated past 6."""
+    mats = torch.from_numpy(rig_img_from_ego(image_hw))
+    return mats[torch.arange(n_v) % len(mats)]
 
 
 def timed(

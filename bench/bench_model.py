@@ -19,6 +19,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from pipkit.config import compose
 from pipkit.data.types import Batch
+from pipkit.geometry import rig_img_from_ego
 from pipkit.models.pip import PIP
 
 EXPERIMENTS = {"demo": ["experiment=demo"], "paper_r50": ["experiment=paper_r50"]}
@@ -38,15 +39,7 @@ def fake_batch(data: dict, device: str, batch_size: int = 1) -> Batch:
     """A batch of the config's shapes; images random, cameras a plausible ring around the ego."""
     h, w = data["image_size"]
     t_h, n_v = data["num_history_frames"], 6
-    k = torch.tensor([[w * 0.7, 0.0, w / 2, 0.0], [0.0, w * 0.7, h / 2, 0.0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
-    rigs = []
-    for yaw in torch.deg2rad(torch.tensor([0.0, -55.0, 55.0, 180.0, 110.0, -110.0])):
-        c, s = torch.cos(yaw), torch.sin(yaw)
-        cam_from_ego = torch.eye(4)
-        cam_from_ego[:3, :3] = torch.tensor([[s, -c, 0.0], [0.0, 0.0, -1.0], [c, s, 0.0]])
-        cam_from_ego[:3, 3] = -cam_from_ego[:3, :3] @ torch.tensor([1.0, 0.0, 1.6])
-        rigs.append(k @ cam_from_ego)
-    rig = torch.stack(rigs).to(device)
+    rig = torch.from_numpy(rig_img_from_ego((h, w))).to(device)
     b = batch_size
     return Batch(
         imgs=torch.randn(b, t_h, n_v, 3, h, w, device=device),

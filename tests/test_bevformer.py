@@ -13,6 +13,8 @@ from omegaconf import OmegaConf
 from pipkit import registry
 from pipkit.config import compose
 from pipkit.errors import ConfigError
+from pipkit.geometry import NUSCENES_LIKE_RIG
+from pipkit.geometry import rig_img_from_ego as _rig
 from pipkit.models import backbones  # noqa: F401  (registers the backbones for the config test)
 from pipkit.models.bev import (
     BEVFormerEncoder,
@@ -33,36 +35,13 @@ def _one_thread():
     torch.set_num_threads(before)
 
 
-# A nuScenes-like rig (order CAM_FRONT, _FRONT_RIGHT, _FRONT_LEFT, _BACK, _BACK_LEFT, _BACK_RIGHT):
-# yaw of the optical axis (deg, ego frame), position (m), focal length (px) of the 1600x900 original.
-RIG = [
-    (0.0, (1.70, 0.00, 1.55), 1266.0),
-    (-55.0, (1.55, -0.49, 1.50), 1260.0),
-    (55.0, (1.52, 0.49, 1.51), 1257.0),
-    (180.0, (0.03, 0.00, 1.57), 800.0),
-    (110.0, (1.04, 0.48, 1.56), 1256.0),
-    (-110.0, (1.05, -0.48, 1.55), 1259.0),
-]
+RIG = NUSCENES_LIKE_RIG  # yaw (deg), position (m), focal (px) of the 1600x900 original
 FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT, BACK_RIGHT = range(6)
 
 
 def rig_img_from_ego(image_hw: tuple[int, int]) -> torch.Tensor:
     """``(6, 4, 4)`` intrinsics @ cam_from_ego, camera frame x right, y down, z forward."""
-    h, w = image_hw
-    sx, sy = w / 1600.0, h / 900.0
-    out = []
-    for yaw_deg, pos, f in RIG:
-        yaw = math.radians(yaw_deg)
-        fwd = torch.tensor([math.cos(yaw), math.sin(yaw), 0.0])
-        right = torch.tensor([math.sin(yaw), -math.cos(yaw), 0.0])
-        down = torch.tensor([0.0, 0.0, -1.0])
-        cam_from_ego = torch.eye(4)
-        cam_from_ego[:3, :3] = torch.stack([right, down, fwd])
-        cam_from_ego[:3, 3] = -cam_from_ego[:3, :3] @ torch.tensor(pos)
-        k = torch.eye(4)
-        k[:3, :3] = torch.tensor([[f * sx, 0.0, 800.0 * sx], [0.0, f * sy, 450.0 * sy], [0.0, 0.0, 1.0]])
-        out.append(k @ cam_from_ego)
-    return torch.stack(out)
+    return torch.from_numpy(_rig(image_hw))
 
 
 def se2(x: float, y: float, yaw_deg: float) -> torch.Tensor:

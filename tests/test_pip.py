@@ -10,6 +10,7 @@ from torch.utils.data import DataLoader
 from pipkit.config import compose
 from pipkit.data.types import Batch, Sample, collate_samples
 from pipkit.errors import ConfigError, DataError
+from pipkit.geometry import rig_img_from_ego
 from pipkit.losses.multitask import MultiTaskLoss
 from pipkit.models.postprocess import postprocess
 from pipkit.tasks import build_module
@@ -25,19 +26,8 @@ TINY = [
 
 
 def rig() -> torch.Tensor:
-    """img_from_ego of 6 cameras around the ego (yaw 0, -55, 55, 180, 110, -110 deg), (N_v, 4, 4)."""
-    mats = []
-    for yaw_deg in (0.0, -55.0, 55.0, 180.0, 110.0, -110.0):
-        yaw = torch.deg2rad(torch.tensor(yaw_deg))
-        c, s = torch.cos(yaw), torch.sin(yaw)
-        ego_from_cam = torch.eye(4)
-        # camera x right, y down, z forward; forward = ego (c, s, 0)
-        ego_from_cam[:3, :3] = torch.stack([torch.stack([s, -c, 0 * c]), torch.tensor([0.0, 0.0, -1.0]),
-                                            torch.stack([c, s, 0 * c])], dim=1)
-        ego_from_cam[:3, 3] = torch.tensor([1.0, 0.0, 1.6])
-        k = torch.tensor([[60.0, 0, W / 2, 0], [0, 60.0, H / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
-        mats.append(k @ torch.linalg.inv(ego_from_cam))
-    return torch.stack(mats)
+    """img_from_ego of a nuScenes-like 6-camera rig at the test image size, (N_v, 4, 4)."""
+    return torch.from_numpy(rig_img_from_ego((H, W)))
 
 
 def sample(seed: int, num_agents: int = 3, num_map: int = 2) -> Sample:

@@ -57,3 +57,36 @@ def quat_from_yaw(yaw_rad: float) -> list[float]:
 def wrap_angle(angle_rad: np.ndarray | float) -> np.ndarray | float:
     """Wrap angles to [-pi, pi)."""
     return (np.asarray(angle_rad) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+# A nuScenes-like camera rig, in pipkit's camera order (CAM_FRONT, _FRONT_RIGHT, _FRONT_LEFT,
+# _BACK, _BACK_LEFT, _BACK_RIGHT): optical-axis yaw (deg, ego frame), position (m, ego frame)
+# and focal length (px) of the 1600x900 original images.
+NUSCENES_LIKE_RIG: tuple[tuple[float, tuple[float, float, float], float], ...] = (
+    (0.0, (1.70, 0.00, 1.55), 1266.0),
+    (-55.0, (1.55, -0.49, 1.50), 1260.0),
+    (55.0, (1.52, 0.49, 1.51), 1257.0),
+    (180.0, (0.03, 0.00, 1.57), 800.0),
+    (110.0, (1.04, 0.48, 1.56), 1256.0),
+    (-110.0, (1.05, -0.48, 1.55), 1259.0),
+)
+
+
+def rig_img_from_ego(image_hw: tuple[int, int], rig=NUSCENES_LIKE_RIG) -> np.ndarray:
+    """``(N_v, 4, 4)`` intrinsics @ cam_from_ego of a level camera rig, scaled to ``image_hw``.
+
+    Camera frame x right, y down, z forward; for tests and benchmarks that need plausible
+    calibrations without a dataset.
+    """
+    h, w = image_hw
+    sx, sy = w / 1600.0, h / 900.0
+    mats = []
+    for yaw_deg, position_m, focal_px in rig:
+        yaw = np.radians(yaw_deg)
+        cam_from_ego = np.eye(4)
+        cam_from_ego[:3, :3] = [[np.sin(yaw), -np.cos(yaw), 0.0], [0.0, 0.0, -1.0], [np.cos(yaw), np.sin(yaw), 0.0]]
+        cam_from_ego[:3, 3] = -cam_from_ego[:3, :3] @ np.asarray(position_m)
+        k = np.eye(4)
+        k[:3, :3] = [[focal_px * sx, 0.0, 800.0 * sx], [0.0, focal_px * sy, 450.0 * sy], [0.0, 0.0, 1.0]]
+        mats.append(k @ cam_from_ego)
+    return np.stack(mats).astype(np.float32)
