@@ -160,7 +160,18 @@ def test_configs_build_through_the_registry() -> None:
     assert mp(torch.randn(1, 32, 8, 8))["map_pts"].shape == (1, 1, 3, cfg.model.map_head.num_points, 2)
 
 
-@pytest.mark.parametrize("bad", [{"embed_dims": 30}, {"num_layers": 0}])
+def test_velocity_scale_multiplies_only_the_velocity_columns() -> None:
+    """velocity_scale_mps=5 returns 5x the velocity of the same weights at 1.0; every other column is equal."""
+    torch.manual_seed(0)
+    raw, scaled = small_det(), small_det(velocity_scale_mps=5.0)
+    scaled.load_state_dict(raw.state_dict())
+    bev = torch.randn(1, C, 16, 8)
+    a, b = raw(bev)["det_boxes"], scaled(bev)["det_boxes"]
+    assert torch.allclose(b[..., 8:10], 5.0 * a[..., 8:10], atol=1e-6)
+    assert torch.equal(a[..., :8], b[..., :8])
+
+
+@pytest.mark.parametrize("bad", [{"embed_dims": 30}, {"num_layers": 0}, {"velocity_scale_mps": 0.0}])
 def test_bad_arguments_are_refused(bad: dict) -> None:
     """Non-positive sizes and embed_dims not divisible by the heads / 4 raise a ValueError at construction."""
     with pytest.raises(ValueError):

@@ -88,7 +88,7 @@ def cell_uv(cell_index: torch.Tensor, bev_shape: Sequence[int]) -> torch.Tensor:
 
 
 def decode_boxes(
-    reg: torch.Tensor, reference_uv: torch.Tensor, bev_range_m: Sequence[float]
+    reg: torch.Tensor, reference_uv: torch.Tensor, bev_range_m: Sequence[float], velocity_scale_mps: float = 1.0
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Raw regression -> decoded boxes.
 
@@ -97,6 +97,7 @@ def decode_boxes(
             offsets in logit space of the normalized reference.
         reference_uv: ``(..., 2)`` normalized reference points (ego order).
         bev_range_m: (x_min, x_max, y_min, y_max).
+        velocity_scale_mps: the decoded velocity is ``reg[..., 8:10] * velocity_scale_mps``.
 
     Returns:
         ``(boxes (..., 10) (x, y, z, w, l, h, sin, cos, vx, vy), centre_uv (..., 2))``, the
@@ -105,7 +106,8 @@ def decode_boxes(
     centre_uv = (reg[..., :2] + inverse_sigmoid(reference_uv)).sigmoid()
     xy = normalized_to_metres(centre_uv, bev_range_m)
     sizes = reg[..., 3:6].clamp(-LOG_SIZE_CLAMP, LOG_SIZE_CLAMP).exp()
-    boxes = torch.cat([xy, reg[..., 2:3], sizes, reg[..., 6:10]], dim=-1)
+    velocity = reg[..., 8:10] * velocity_scale_mps if velocity_scale_mps != 1.0 else reg[..., 8:10]
+    boxes = torch.cat([xy, reg[..., 2:3], sizes, reg[..., 6:8], velocity], dim=-1)
     return boxes, centre_uv
 
 
@@ -125,6 +127,10 @@ class DETRDetHead(DetHead):
         dropout: in attention and FFN.
         query_init: ``"learned"`` or ``"heatmap"`` (see the module docstring).
         nms_kernel: max-pool window of the heatmap peak selection.
+        velocity_scale_mps: the velocity outputs are in units of this many m/s (1.0:
+            BEVFormer's raw m/s). Box outputs are otherwise O(1); with Adam each weight moves
+            about ``lr`` per step whatever the loss scale, so raw velocities of 5-15 m/s take
+            thousands of steps to leave 0. A scale near the typical speed lets the demo learn them.
     """
 
     def __init__(
@@ -140,6 +146,7 @@ class DETRDetHead(DetHead):
         dropout: float = 0.1,
         query_init: str = "learned",
         nms_kernel: int = 3,
+        velocity_scale_mps: float = 1.0,
     ) -> None:
         super().__init__()
         if query_init not in QUERY_INITS:
@@ -156,6 +163,9 @@ class DETRDetHead(DetHead):
         self.num_classes = num_classes
         self.bev_range_m = tuple(float(v) for v in bev_range_m)
         self.query_init, self.nms_kernel = query_init, nms_kernel
+        if not velocity_scale_mps > 0:
+            raise ValueError(f"velocity_scale_mps must be positive, got {velocity_scale_mps}")
+        self.velocity_scale_mps = float(velocity_scale_mps)
         if query_init == "learned":
             self.query_embedding = nn.Embedding(num_queries, 2 * embed_dims)  # (positional, content)
             self.reference_logits = nn.Parameter(torch.empty(num_queries, 2))
@@ -211,7 +221,7 @@ class DETRDetHead(DetHead):
         for layer, cls_branch, reg_branch in zip(self.layers, self.cls_branches, self.reg_branches, strict=True):
             query_pos = pos_embed + self.ref_pos_mlp(sine_embedding(reference, self.embed_dims // 2))
             query = layer(query, query_pos, reference, bev)
-            boxes, centre_uv = decode_boxes(reg_branch(query), reference, self.bev_range_m)
+            boxes, centre_uv = decode_boxes(reg_branch(query), reference, self.bev_range_m, self.velocity_scale_mps)
             all_logits.append(cls_branch(query))
             all_boxes.append(boxes)
             reference = centre_uv.detach()
