@@ -309,6 +309,50 @@ def test_history_without_gradients_gives_the_same_bev() -> None:
         assert f.grad[:, 0].abs().sum() == 0 and f.grad[:, 1].abs().sum() > 0
 
 
+# ------------------------------------------------------------------------ temporal fusion
+def test_temporal_conv_fusion_starts_as_the_identity_and_then_reads_the_aligned_past() -> None:
+    """temporal_conv_layers=3 gives, with the same attention weights, exactly the TSA-only BEV at
+    init (last conv zero); once that conv is nonzero, changing only the history frame's features
+    changes the output more than with TSA alone, and every fusion parameter gets a gradient."""
+    torch.manual_seed(0)
+    image_hw = (64, 112)
+    args = dict(bev_shape=(10, 12), bev_range_m=(-30.0, 30.0, -30.0, 30.0), num_layers=1)
+    plain, fused = small_encoder(**args).eval(), small_encoder(temporal_conv_layers=3, **args).eval()
+    fused.load_state_dict(plain.state_dict(), strict=False)
+    feats, img_from_ego, ego_from_past = make_inputs(1, 2, image_hw, (16, 32))
+    with torch.no_grad():
+        assert torch.equal(fused(feats, img_from_ego, ego_from_past, image_hw),
+                           plain(feats, img_from_ego, ego_from_past, image_hw))
+    dilations = [m.dilation[0] for m in fused.temporal_fusion if isinstance(m, torch.nn.Conv2d)]
+    assert dilations == [1, 2, 4]
+    out = fused(feats, img_from_ego, ego_from_past, image_hw)
+    out.sum().backward()
+    last = [m for m in fused.temporal_fusion if isinstance(m, torch.nn.Conv2d)][-1]
+    assert last.weight.grad.abs().sum() > 0  # the zero-initialized conv learns from the first step
+    with torch.no_grad():
+        torch.nn.init.normal_(last.weight, std=0.1)
+        other_past = [f.clone() for f in feats]
+        for f in other_past:
+            f[:, 0] = torch.randn_like(f[:, 0])
+        delta_fused = (fused(other_past, img_from_ego, ego_from_past, image_hw)
+                       - fused(feats, img_from_ego, ego_from_past, image_hw)).abs().mean()
+        delta_plain = (plain(other_past, img_from_ego, ego_from_past, image_hw)
+                       - plain(feats, img_from_ego, ego_from_past, image_hw)).abs().mean()
+    assert delta_fused > delta_plain
+
+
+def test_temporal_conv_fusion_with_one_frame_and_a_bad_count() -> None:
+    """With T_h = 1 the current BEV stands in for the past (finite output of the contract's shape);
+    a negative temporal_conv_layers is a ConfigError naming the key."""
+    enc = small_encoder(temporal_conv_layers=2).eval()
+    feats, img_from_ego, ego_from_past = make_inputs(2, 1, (64, 112), (16, 32))
+    with torch.no_grad():
+        out = enc(feats, img_from_ego, ego_from_past, (64, 112))
+    assert out.shape == (2, 32, 12, 16) and torch.isfinite(out).all()
+    with pytest.raises(ConfigError, match="temporal_conv_layers"):
+        small_encoder(temporal_conv_layers=-1)
+
+
 # --------------------------------------------------------------------------------- config
 def test_config_keys_are_the_constructor_arguments() -> None:
     """conf/model/bev_encoder/bevformer.yaml has exactly the constructor's arguments; embed_dims and

@@ -9,3 +9,4 @@ num_heads: ${model.num_heads}
 num_levels: ${model.backbone.num_levels}
 dropout: 0.1
 history_grad: true       # false: history BEVs built without gradients, as BEVFormer (cheaper; see bench/bench_bev.py)
+temporal_conv_layers: 0   # BEVDet4D-style concat fusion of the aligned previous BEV: n dilated 3x3 convs (0: TSA only, as BEVFormer)

@@ -268,6 +268,12 @@ class BEVFormerEncoder(BEVEncoder):
             without gradients as BEVFormer does (False: only the current frame's pass is
             differentiated; cheaper in time and much cheaper in memory, and the history
             frames' image features get no gradient).
+        temporal_conv_layers: 0 (BEVFormer): the history reaches the BEV through TSA only.
+            n > 0 adds BEVDet4D-style fusion after the current frame's layers: concat(current BEV,
+            aligned previous BEV) -> n 3x3 convolutions (dilations 1, 2, 4, ...; receptive field
+            +-(2**n - 1) cells) -> added to the current BEV (last conv zero-initialized, so it
+            starts as the identity). A cell then compares where things are now with where they
+            were, which is what velocity is; TSA alone learns that slowly.
     """
 
     def __init__(
@@ -282,6 +288,7 @@ class BEVFormerEncoder(BEVEncoder):
         num_levels: int = 1,
         dropout: float = 0.1,
         history_grad: bool = True,
+        temporal_conv_layers: int = 0,
     ) -> None:
         super().__init__()
         self.history_grad = bool(history_grad)
@@ -309,6 +316,9 @@ class BEVFormerEncoder(BEVEncoder):
             BEVFormerLayer(c, self.num_heads, self.num_levels, int(num_points), d, float(dropout))
             for _ in range(int(num_layers))
         )
+        if int(temporal_conv_layers) < 0:
+            raise ConfigError(f"bevformer: temporal_conv_layers must be >= 0, got {temporal_conv_layers}")
+        self.temporal_fusion = _temporal_fusion(c, int(temporal_conv_layers)) if temporal_conv_layers else None
 
     def query_pos(self) -> torch.Tensor:
         """Learned positional embedding of every cell, row-major: ``(H_bev * W_bev, C)``."""
@@ -382,6 +392,7 @@ class BEVFormerEncoder(BEVEncoder):
         pos = self.query_pos().to(dtype).unsqueeze(0).expand(b, -1, -1)
         queries = self.bev_queries.to(dtype).unsqueeze(0).expand(b, -1, -1)
         prev: torch.Tensor | None = None
+        aligned: torch.Tensor | None = None  # the previous frame's BEV in the current frame, (B, Q, C)
         bev = queries
         for t in range(t_h):
             track = torch.is_grad_enabled() and (self.history_grad or t == t_h - 1)
@@ -399,8 +410,25 @@ class BEVFormerEncoder(BEVEncoder):
                     bev = layer(
                         bev, pos, prev, ref_2d, self.bev_shape, level_feats, ref_cam[:, t], visible[:, t]
                     )
-            prev = bev
-        return bev.transpose(1, 2).reshape(b, self.embed_dims, h, w)
+            aligned, prev = prev, bev
+        grid = bev.transpose(1, 2).reshape(b, self.embed_dims, h, w)
+        if self.temporal_fusion is not None:
+            past = grid if aligned is None else aligned.transpose(1, 2).reshape(b, self.embed_dims, h, w)
+            grid = grid + self.temporal_fusion(torch.cat([grid, past], dim=1))
+        return grid
+
+
+def _temporal_fusion(channels: int, num_layers: int) -> nn.Sequential:
+    """(B, 2C, H, W) -> (B, C, H, W): ``num_layers`` 3x3 convs, dilations 1, 2, 4, ..., the last zero-initialized."""
+    layers: list[nn.Module] = []
+    for i in range(num_layers):
+        dilation = 2**i
+        layers.append(nn.Conv2d(2 * channels if i == 0 else channels, channels, 3, padding=dilation, dilation=dilation))
+        if i < num_layers - 1:
+            layers += [nn.GroupNorm(math.gcd(32, channels), channels), nn.ReLU(inplace=True)]
+    nn.init.zeros_(layers[-1].weight)
+    nn.init.zeros_(layers[-1].bias)
+    return nn.Sequential(*layers)
 
 
 __all__ = ["BEVFormerEncoder", "BEVFormerLayer", "SpatialCrossAttention", "TemporalSelfAttention"]
