@@ -16,6 +16,7 @@ from pipkit.models.motion.decoders import RegressionDecoder, cumulate
 from pipkit.models.motion.filters import NoFilter, ScoreDistanceFilter, ScoreFilter
 from pipkit.models.motion.interactor import MotionInteractor, _MapCrossAttention, masked_softmax
 from pipkit.models.motion.vectornet import VectorNetEncoder
+from pipkit.models.output import MotionContext
 
 C, K, H, T_F = 16, 4, 2, 6
 B, N_A, N_I, N_P = 2, 5, 7, 4
@@ -216,6 +217,38 @@ def test_regression_decoder_shapes_and_input_check() -> None:
     assert out["traj"].shape == (B, N_A, K, T_F, 2) and out["mode_logits"].shape == (B, N_A, K)
     with pytest.raises(ValueError, match="2 \\* embed_dims"):
         dec(torch.randn(B, N_A, K, C))
+
+
+def test_offset_scale_multiplies_the_offsets_not_the_mode_scores() -> None:
+    """offset_scale_m=3 gives 3x the offsets of the same weights at 1.0 and the same mode logits; 0 is refused."""
+    torch.manual_seed(0)
+    raw = RegressionDecoder(embed_dims=C, num_modes=K, num_future_steps=T_F)
+    scaled = RegressionDecoder(embed_dims=C, num_modes=K, num_future_steps=T_F, offset_scale_m=3.0)
+    scaled.load_state_dict(raw.state_dict())
+    q = torch.randn(B, N_A, K, 2 * C)
+    a, b = raw(q), scaled(q)
+    assert torch.allclose(b["traj"], 3.0 * a["traj"], atol=1e-6)
+    assert torch.equal(a["mode_logits"], b["mode_logits"])
+    with pytest.raises(ValueError, match="offset_scale_m"):
+        RegressionDecoder(embed_dims=C, num_modes=K, num_future_steps=T_F, offset_scale_m=0.0)
+
+
+def test_velocity_prior_adds_the_constant_velocity_step_to_every_mode() -> None:
+    """velocity_prior: with the offset MLP's last layer zeroed, every mode's step t is v * 0.5 s, so
+    the cumulated path is the constant-velocity one; without a velocity in the context it is an error."""
+    dec = RegressionDecoder(embed_dims=C, num_modes=K, num_future_steps=T_F, velocity_prior=True, step_s=0.5)
+    torch.nn.init.zeros_(dec.reg[-1].weight)
+    torch.nn.init.zeros_(dec.reg[-1].bias)
+    velocity = torch.randn(B, N_A, 2) * 5
+    ctx = MotionContext(agent_xy=torch.zeros(B, N_A, 2), map_pts=torch.zeros(B, 1, 2, 2),
+                        map_mask=torch.zeros(B, N_A, 1, dtype=torch.bool), map_scores=torch.zeros(B, 1),
+                        agent_velocity_mps=velocity)
+    traj = dec(torch.randn(B, N_A, K, 2 * C), ctx)["traj"]
+    assert torch.allclose(traj, (0.5 * velocity)[:, :, None, None, :].expand(B, N_A, K, T_F, 2))
+    final = cumulate(traj, torch.zeros(B, N_A, 2))[..., -1, :]
+    assert torch.allclose(final, (velocity * 0.5 * T_F)[:, :, None].expand(B, N_A, K, 2), atol=1e-5)
+    with pytest.raises(ValueError, match="agent_velocity_mps"):
+        dec(torch.randn(B, N_A, K, 2 * C), None)
 
 
 def test_cumulate_hand_case_and_broadcast_of_the_start() -> None:

@@ -188,7 +188,10 @@ class PIP(nn.Module):
             map_scores=map_scores,
             map_valid=map_valid,
         )
-        context = MotionContext(agent_xy=agent_xy, map_pts=map_pts, map_mask=inter["mask"], map_scores=map_scores)
+        context = MotionContext(
+            agent_xy=agent_xy, map_pts=map_pts, map_mask=inter["mask"], map_scores=map_scores,
+            agent_velocity_mps=det["det_boxes"][-1, ..., 8:10].detach(),
+        )
         dec = self.traj_decoder(inter["motion_queries"], context)
         out.traj, out.mode_logits = dec["traj"], dec["mode_logits"]
         out.motion_map_attn, out.motion_map_mask = inter["attn"], inter["mask"]

@@ -38,15 +38,35 @@ class RegressionDecoder(TrajDecoder):
         num_modes: K.
         num_future_steps: T_f.
         hidden_dims: width of both MLPs; None = ``2 * embed_dims``.
+        offset_scale_m: the offsets are the MLP's output times this (metres per unit; 1.0:
+            raw metres). Steps of a moving car are 3-8 m; an output layer started near 0 reaches
+            that slowly under Adam, a scale near the typical step lets a short run learn it.
+        velocity_prior: add the constant-velocity step ``context.agent_velocity_mps * step_s``
+            to every step of every mode, so the MLP regresses the residual from a
+            constant-velocity path (off: the MLP's offsets alone, as PIP).
+        step_s: time between future steps (2 Hz key frames: 0.5 s); used by ``velocity_prior``.
     """
 
     def __init__(
-        self, embed_dims: int, num_modes: int, num_future_steps: int, hidden_dims: int | None = None
+        self,
+        embed_dims: int,
+        num_modes: int,
+        num_future_steps: int,
+        hidden_dims: int | None = None,
+        offset_scale_m: float = 1.0,
+        velocity_prior: bool = False,
+        step_s: float = 0.5,
     ) -> None:
         super().__init__()
         self.in_dims = 2 * int(embed_dims)
         self.num_modes = int(num_modes)
         self.num_future_steps = int(num_future_steps)
+        if not offset_scale_m > 0:
+            raise ValueError(f"offset_scale_m must be positive, got {offset_scale_m}")
+        self.offset_scale_m = float(offset_scale_m)
+        if not step_s > 0:
+            raise ValueError(f"step_s must be positive, got {step_s}")
+        self.velocity_prior, self.step_s = bool(velocity_prior), float(step_s)
         hidden = int(hidden_dims) if hidden_dims is not None else self.in_dims
         self.reg = _mlp(self.in_dims, hidden, self.num_future_steps * 2)
         # no output bias: a bias shared by the K modes cancels in the softmax over modes
@@ -55,7 +75,8 @@ class RegressionDecoder(TrajDecoder):
     def forward(self, motion_queries: torch.Tensor, context: MotionContext | None = None) -> dict[str, torch.Tensor]:
         """``motion_queries (B, N_A, K, 2C)`` -> ``traj (B, N_A, K, T_f, 2)``, ``mode_logits (B, N_A, K)``.
 
-        ``context`` is not used: the queries already carry the map through the interactor."""
+        ``context`` is used only by ``velocity_prior`` (its ``agent_velocity_mps``): the queries
+        already carry the map through the interactor."""
         if motion_queries.dim() != 4 or motion_queries.shape[-1] != self.in_dims:
             raise ValueError(
                 f"regression decoder expects (B, N_A, K, {self.in_dims}) = 2 * embed_dims channels, "
@@ -63,5 +84,9 @@ class RegressionDecoder(TrajDecoder):
             )
         if motion_queries.shape[2] != self.num_modes:
             raise ValueError(f"regression decoder built for {self.num_modes} modes, got {motion_queries.shape[2]}")
-        traj = self.reg(motion_queries).unflatten(-1, (self.num_future_steps, 2))
+        traj = self.reg(motion_queries).unflatten(-1, (self.num_future_steps, 2)) * self.offset_scale_m
+        if self.velocity_prior:
+            if context is None or context.agent_velocity_mps is None:
+                raise ValueError("regression decoder with velocity_prior=true needs MotionContext.agent_velocity_mps")
+            traj = traj + (context.agent_velocity_mps * self.step_s)[:, :, None, None, :].to(traj)
         return {"traj": traj, "mode_logits": self.cls(motion_queries).squeeze(-1)}
