@@ -1,0 +1,124 @@
+"""What a trained checkpoint perceives of each agent, against the GT it is matched to.
+
+    python bench/diagnose_agents.py CKPT                        # val split, 40 samples
+    python bench/diagnose_agents.py CKPT --split train --samples 80
+    python bench/diagnose_agents.py CKPT --override data.num_history_frames=3
+
+Every sample's last-layer detections are Hungarian-matched to its GT (the loss's matching,
+no score threshold), and the matched *dynamic* agents (every class but barrier and
+traffic_cone) with a complete 6 s future are kept. For them the table gives mean and median
+of: centre error (m), heading error (rad, and modulo pi), velocity error (m/s), predicted and
+GT speed, the norm of the predicted (sin, cos), and the final displacement (m) after
+``T_f`` steps of the model's best mode, of standing still, and of constant velocity with the
+predicted and with the GT velocity, every path started at the GT centre (so perception of the
+position does not enter the FDE columns). The same for the agents faster than 5 m/s, with the
+cosine between predicted and GT velocity.
+
+Read it as: ``speed_pred`` near 0 while ``cos_velocity`` is high means the direction is
+perceived but not the magnitude (an L1 loss predicts the median speed, 0 when most similar
+agents stand); ``|sin,cos|`` near 0 means the heading is not perceived at all.
+The data config is composed from ``experiment=demo`` plus ``--override``; the model comes from
+the checkpoint. A fixed seed picks the samples, so two checkpoints see the same ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import torch
+
+from pipkit.config import compose
+from pipkit.data.classes import DYNAMIC_LABELS
+from pipkit.losses.matching import match_detections
+from pipkit.models.output import cumulate
+from pipkit.tasks import build_datamodule, load_checkpoint_model
+
+FAST_MPS = 5.0
+
+
+def _wrap(angle: torch.Tensor) -> torch.Tensor:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def agent_rows(out, batch, b: int, step_s: float) -> dict[str, torch.Tensor] | None:
+    """Per matched dynamic agent of sample ``b`` with a full future: one value per column."""
+    match = match_detections(out.det_logits[-1, b], out.det_boxes[-1, b], batch.gt_boxes[b], batch.gt_labels[b])
+    labels = batch.gt_labels[b][match.gt_idx]
+    full = batch.gt_future_valid[b][match.gt_idx].all(-1)
+    dynamic = torch.isin(labels, torch.tensor(DYNAMIC_LABELS))
+    keep = full & dynamic
+    if not keep.any():
+        return None
+    q, g = match.pred_idx[keep], match.gt_idx[keep]
+    pred, gt = out.det_boxes[-1, b, q], batch.gt_boxes[b][g]
+    start, future = gt[:, :2], batch.gt_future[b][g]
+    horizon_s = step_s * future.shape[1]
+    heading_err = _wrap(torch.atan2(pred[:, 6], pred[:, 7]) - gt[:, 6]).abs()
+    rows = {
+        "centre_err_m": (pred[:, :2] - gt[:, :2]).norm(dim=-1),
+        "heading_err_rad": heading_err,
+        "heading_err_mod_pi": torch.minimum(heading_err, math.pi - heading_err),
+        "|sin,cos|": pred[:, 6:8].norm(dim=-1),
+        "velocity_err_mps": (pred[:, 8:10] - gt[:, 7:9]).norm(dim=-1),
+        "speed_pred_mps": pred[:, 8:10].norm(dim=-1),
+        "speed_gt_mps": gt[:, 7:9].norm(dim=-1),
+        "cos_velocity": torch.nn.functional.cosine_similarity(pred[:, 8:10], gt[:, 7:9], dim=-1),
+        "fde_stand_m": (future[:, -1] - start).norm(dim=-1),
+        "fde_cv_pred_m": (start + pred[:, 8:10] * horizon_s - future[:, -1]).norm(dim=-1),
+        "fde_cv_gt_m": (start + gt[:, 7:9] * horizon_s - future[:, -1]).norm(dim=-1),
+    }
+    if out.traj is not None:
+        paths = cumulate(out.traj[b, q], start)  # (n, K, T_f, 2)
+        rows["minfde_model_m"] = (paths[:, :, -1] - future[:, None, -1]).norm(dim=-1).min(-1).values
+    return rows
+
+
+def table(rows: dict[str, list[torch.Tensor]], title: str) -> str:
+    lines = [f"{title}", f"{'column':22s} {'mean':>8s} {'median':>8s} {'n':>5s}"]
+    for name, parts in rows.items():
+        x = torch.cat(parts) if parts else torch.zeros(0)
+        if len(x):
+            lines.append(f"{name:22s} {x.mean().item():8.2f} {x.median().item():8.2f} {len(x):5d}")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("ckpt")
+    parser.add_argument("--split", default="val", choices=("train", "val"))
+    parser.add_argument("--samples", type=int, default=40)
+    parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    cfg = compose("train", ["experiment=demo", "data.num_workers=0", "data.batch_size=2", *args.override])
+    dm = build_datamodule(cfg)
+    dm.setup("fit")
+    model, _, _ = load_checkpoint_model(args.ckpt)
+    torch.manual_seed(0)
+    loader = dm.dataloader(args.split, shuffle=True)
+    step_s = 0.5
+    every: dict[str, list[torch.Tensor]] = {}
+    fast: dict[str, list[torch.Tensor]] = {}
+    seen = 0
+    with torch.no_grad():
+        for batch in loader:
+            out = model(batch)
+            for b in range(len(batch.gt_boxes)):
+                rows = agent_rows(out, batch, b, step_s)
+                if rows is None:
+                    continue
+                quick = rows["speed_gt_mps"] > FAST_MPS
+                for name, value in rows.items():
+                    every.setdefault(name, []).append(value)
+                    fast.setdefault(name, []).append(value[quick])
+            seen += len(batch.gt_boxes)
+            if seen >= args.samples:
+                break
+    print(table(every, f"matched dynamic agents, {args.split}, {seen} samples ({args.ckpt})"))
+    print()
+    print(table(fast, f"of them faster than {FAST_MPS:g} m/s"))
+
+
+if __name__ == "__main__":
+    main()
