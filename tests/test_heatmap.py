@@ -132,3 +132,40 @@ def test_postprocess_fuses_the_peak_score_by_geometric_mean() -> None:
     pred = postprocess(out, [{}], max_agents=2)[0]
     assert pred.scores.tolist() == pytest.approx([0.4, math.sqrt(0.009)], rel=1e-4)
     assert pred.labels.tolist() == [3, 3] and pred.query_index.tolist() == [0, 1]
+
+
+def test_dense_velocity_loss_reads_the_centre_cell_of_each_in_range_gt() -> None:
+    """det_vel_map is the L1 (m/s, summed over vx, vy) at each in-range GT centre's cell / their number:
+    a map holding (1, -2) at (21, 5) and 0 elsewhere gives |1-3| + |-2-(-2)| = 2 for a car at (11, -5)
+    moving (3, -2) m/s, 0 for an exact map, and a box outside the range is not counted."""
+    vel_map = torch.zeros(1, 2, 32, 16)
+    vel_map[0, :, 21, 5] = torch.tensor([1.0, -2.0])
+    car = box(11.0, -5.0)
+    car[7:9] = [3.0, -2.0]
+    outside = box(50.0, 0.0)
+    outside[7:9] = [9.0, 9.0]
+    loss = DetLoss(bev_range_m=BEV_RANGE).velocity_map_loss(vel_map, [torch.tensor([car, outside])])
+    assert loss.item() == pytest.approx(2.0)
+    vel_map[0, :, 21, 5] = torch.tensor([3.0, -2.0])
+    assert DetLoss(bev_range_m=BEV_RANGE).velocity_map_loss(vel_map, [torch.tensor([car])]).item() == 0.0
+    empty = DetLoss(bev_range_m=BEV_RANGE).velocity_map_loss(vel_map.requires_grad_(True), [torch.zeros(0, 9)])
+    assert empty.item() == 0.0 and empty.requires_grad
+
+
+def test_dense_velocity_head_output_gradients_and_its_requirement() -> None:
+    """dense_velocity adds det_velocity_map (B, 2, H, W) in m/s (times velocity_scale_mps); det_vel_map sends
+    gradient to every parameter of its conv head; it needs query_init=heatmap."""
+    torch.manual_seed(0)
+    head = heatmap_head(dense_velocity=True, velocity_scale_mps=5.0)
+    out = head(torch.randn(2, C, 32, 16))
+    assert out["det_velocity_map"].shape == (2, 2, 32, 16)
+    gt_boxes = [torch.tensor([box(11.0, -5.0)]), torch.tensor([box(3.0, 3.0)])]
+    gt_labels = [torch.tensor([0]), torch.tensor([3])]
+    losses, _ = DetLoss(bev_range_m=BEV_RANGE)(out["det_logits"], out["det_boxes"], gt_boxes, gt_labels,
+                                               out["det_heatmap"], out["det_velocity_map"])
+    assert set(losses) == {"det_cls", "det_reg", "det_heatmap", "det_vel_map"}
+    losses["det_vel_map"].backward()
+    silent = [n for n, p in head.velocity_map_head.named_parameters() if p.grad is None or not p.grad.any()]
+    assert not silent, silent
+    with pytest.raises(ValueError, match="dense_velocity"):
+        heatmap_head(query_init="learned", dense_velocity=True)

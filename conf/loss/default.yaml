@@ -8,5 +8,6 @@ weights:
   mode_cls: 0.5
   map_dir: 0.0     # MapTR's direction loss (MapTR: 0.005); 0 = off
   det_heatmap: 1.0 # BEV centre heatmap; used only with model.det_head.query_init=heatmap
+  det_vel_map: 0.2 # dense BEV velocity at GT centres; used only with model.det_head.dense_velocity=true
 focal_alpha: 0.25
 focal_gamma: 2.0

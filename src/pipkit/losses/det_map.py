@@ -17,6 +17,8 @@ The returned terms are **unweighted**; the multi-task loss applies ``loss.weight
 - ``det_heatmap`` (only for heads that pick queries from a BEV heatmap): CenterNet's Gaussian
   focal loss between the heatmap logits and :func:`pipkit.losses.heatmap.center_heatmap_targets`
   / number of in-range GT centres.
+- ``det_vel_map`` (only for heads with ``dense_velocity``): CenterPoint-style dense velocity, L1
+  (m/s, summed over vx, vy) at the cell of each in-range GT centre / their number.
 - ``map_cls``: sigmoid focal loss over all instances and the 3 classes / num GT elements.
 - ``map_reg``: L1 between the matched points and the GT points (resampled to N_P and put in the
   matched, permutation-equivalent order), in coordinates **normalized to [0, 1] by
@@ -55,6 +57,7 @@ from pipkit.losses.matching import (
     normalize_pts,
 )
 from pipkit.losses.normalize import global_count
+from pipkit.models.bev.grid import ego_xy_to_cell
 
 DEFAULT_CODE_WEIGHTS: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
 
@@ -138,6 +141,24 @@ class DetLoss(nn.Module):
         num_peaks = global_count(targets.eq(1.0).sum(), heatmap_logits.device)
         return gaussian_focal_loss(heatmap_logits.float(), targets, num_peaks=num_peaks)
 
+    def velocity_map_loss(self, velocity_map: torch.Tensor, gt_boxes: list[torch.Tensor]) -> torch.Tensor:
+        """``det_vel_map``: L1 (summed over vx, vy, m/s) of ``velocity_map (B, 2, H, W)`` at the cell of
+        every in-range GT centre with a finite velocity / their number."""
+        if self.bev_range_m is None:
+            raise ValueError("DetLoss needs bev_range_m to train a dense velocity map")
+        h, w = velocity_map.shape[-2:]
+        preds, targets = [], []
+        for i, g in enumerate(gt_boxes):
+            g = g.to(velocity_map.device).float()
+            cell = torch.floor(ego_xy_to_cell(g[:, :2], (h, w), self.bev_range_m) + 0.5).long()
+            keep = (cell[:, 0] >= 0) & (cell[:, 0] < h) & (cell[:, 1] >= 0) & (cell[:, 1] < w)
+            keep &= torch.isfinite(g[:, 7:9]).all(dim=1)
+            preds.append(velocity_map[i, :, cell[keep, 0], cell[keep, 1]].T)
+            targets.append(g[keep, 7:9])
+        pred, target = torch.cat(preds), torch.cat(targets)
+        count = global_count(pred.shape[0], velocity_map.device)
+        return (pred.float() - target).abs().sum() / count + 0.0 * velocity_map.sum()
+
     def layer_loss(
         self,
         logits: torch.Tensor,
@@ -175,6 +196,7 @@ class DetLoss(nn.Module):
         gt_boxes: list[torch.Tensor],
         gt_labels: list[torch.Tensor],
         det_heatmap: torch.Tensor | None = None,
+        det_velocity_map: torch.Tensor | None = None,
     ) -> tuple[dict[str, torch.Tensor], list[DetMatch]]:
         """Losses of every layer, reduced over layers.
 
@@ -184,6 +206,7 @@ class DetLoss(nn.Module):
             gt_boxes: B tensors ``(M_b, 9)`` (x, y, z, w, l, h, yaw, vx, vy).
             gt_labels: B tensors ``(M_b,)`` long.
             det_heatmap: ``(B, C, H, W)`` heatmap logits, if the head has one.
+            det_velocity_map: ``(B, 2, H, W)`` dense velocity (m/s), if the head has one.
 
         Returns:
             ``({"det_cls", "det_reg"[, "det_heatmap"]} scalars, the last layer's per-sample
@@ -198,6 +221,8 @@ class DetLoss(nn.Module):
         terms = _reduce_layers(per_layer, self.layer_reduction)
         if det_heatmap is not None:
             terms["det_heatmap"] = self.heatmap_loss(det_heatmap, gt_boxes, gt_labels)
+        if det_velocity_map is not None:
+            terms["det_vel_map"] = self.velocity_map_loss(det_velocity_map, gt_boxes)
         return terms, matches
 
 

@@ -32,12 +32,12 @@ from pipkit.losses.motion import motion_loss
 from pipkit.models.output import PIPOutput
 
 TASK_TERMS: dict[str, tuple[str, ...]] = {
-    "det": ("det_cls", "det_reg", "det_heatmap"),
+    "det": ("det_cls", "det_reg", "det_heatmap", "det_vel_map"),
     "map": ("map_cls", "map_reg", "map_dir"),
     "motion": ("mot_reg", "mode_cls"),
 }
 TERMS: tuple[str, ...] = tuple(t for terms in TASK_TERMS.values() for t in terms)
-AUXILIARY_TERMS: frozenset[str] = frozenset({"det_heatmap"})
+AUXILIARY_TERMS: frozenset[str] = frozenset({"det_heatmap", "det_vel_map"})
 """Terms that train a part of a task but do not switch the task on: with det_cls = det_reg = 0
 detection is off whatever the det_heatmap weight (the multi-task ablation needs no extra key)."""
 
@@ -105,7 +105,8 @@ class MultiTaskLoss(nn.Module):
         assignment = None
         if self.det_loss is not None:
             det_terms, matches = self.det_loss(
-                out.det_logits, out.det_boxes, batch.gt_boxes, batch.gt_labels, out.det_heatmap
+                out.det_logits, out.det_boxes, batch.gt_boxes, batch.gt_labels, out.det_heatmap,
+                out.det_velocity_map,
             )
             assignment = [(m.pred_idx, m.gt_idx) for m in matches]
             if self.active["det"]:

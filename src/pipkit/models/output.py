@@ -42,6 +42,7 @@ class PIPOutput:
     det_boxes: torch.Tensor | None = None
     det_heatmap: torch.Tensor | None = None
     det_query_scores: torch.Tensor | None = None
+    det_velocity_map: torch.Tensor | None = None
     map_logits: torch.Tensor | None = None
     map_pts: torch.Tensor | None = None
     map_logits_aux: torch.Tensor | None = None

@@ -147,6 +147,7 @@ class DETRDetHead(DetHead):
         query_init: str = "learned",
         nms_kernel: int = 3,
         velocity_scale_mps: float = 1.0,
+        dense_velocity: bool = False,
     ) -> None:
         super().__init__()
         if query_init not in QUERY_INITS:
@@ -177,6 +178,18 @@ class DETRDetHead(DetHead):
                 nn.Conv2d(embed_dims, num_classes, 1),
             )
             self.class_embedding = nn.Embedding(num_classes, embed_dims)
+        if dense_velocity and query_init != "heatmap":
+            raise ValueError("dense_velocity needs query_init='heatmap' (it is trained at the heatmap's GT centres)")
+        self.velocity_map_head = (
+            nn.Sequential(
+                nn.Conv2d(embed_dims, embed_dims, 3, padding=1),
+                nn.GroupNorm(math.gcd(32, embed_dims), embed_dims),
+                nn.ReLU(inplace=True),
+                nn.Conv2d(embed_dims, 2, 1),
+            )
+            if dense_velocity
+            else None
+        )
         self.ref_pos_mlp = mlp(embed_dims, embed_dims, embed_dims, 2)
         self.layers = nn.ModuleList(
             DecoderLayer(embed_dims, num_heads, num_points, 2 * embed_dims, dropout) for _ in range(num_layers)
@@ -213,6 +226,8 @@ class DETRDetHead(DetHead):
             (each query's peak probability, no gradient).
         """
         extra: dict[str, torch.Tensor] = {}
+        if self.velocity_map_head is not None:
+            extra["det_velocity_map"] = self.velocity_map_head(bev) * self.velocity_scale_mps
         if self.query_init == "heatmap":
             pos_embed, query, reference, extra["det_heatmap"], extra["det_query_scores"] = self._heatmap_queries(bev)
         else:
