@@ -23,6 +23,8 @@ class PIPOutput:
             queries from a heatmap (``query_init="heatmap"``); None otherwise.
         det_query_scores: ``(B, N_A)`` such a head's heatmap probability at each query's peak (no
             gradient); :func:`~pipkit.models.postprocess.postprocess` fuses it into the scores.
+        det_velocity_map: ``(B, 2, H_bev, W_bev)`` dense BEV velocity (m/s, ego frame) of a head
+            with ``dense_velocity``, trained at the GT centres (``det_vel_map``); None otherwise.
         map_logits: ``(L_map, B, N_I, 3)`` class logits.
         map_pts: ``(L_map, B, N_I, N_P, 2)`` points, ego frame, metres.
         map_logits_aux: ``(L_map, B, N_aux, 3)`` logits of a map head's one-to-many auxiliary
