@@ -147,16 +147,18 @@ class DetLoss(nn.Module):
         if self.bev_range_m is None:
             raise ValueError("DetLoss needs bev_range_m to train a dense velocity map")
         h, w = velocity_map.shape[-2:]
-        preds, targets = [], []
-        for i, g in enumerate(gt_boxes):
-            g = g.to(velocity_map.device).float()
-            cell = torch.floor(ego_xy_to_cell(g[:, :2], (h, w), self.bev_range_m) + 0.5).long()
-            keep = (cell[:, 0] >= 0) & (cell[:, 0] < h) & (cell[:, 1] >= 0) & (cell[:, 1] < w)
-            keep &= torch.isfinite(g[:, 7:9]).all(dim=1)
-            preds.append(velocity_map[i, :, cell[keep, 0], cell[keep, 1]].T)
-            targets.append(g[keep, 7:9])
-        pred, target = torch.cat(preds), torch.cat(targets)
-        count = global_count(pred.shape[0], velocity_map.device)
+        device = velocity_map.device
+        boxes = torch.cat([g.reshape(-1, 9).to(device).float() for g in gt_boxes]) if gt_boxes else None
+        if boxes is None:
+            boxes = velocity_map.new_zeros(0, 9)
+        sizes = torch.tensor([g.reshape(-1, 9).shape[0] for g in gt_boxes], dtype=torch.long, device=device)
+        sample = torch.repeat_interleave(torch.arange(len(gt_boxes), device=device), sizes)
+        cell = torch.floor(ego_xy_to_cell(boxes[:, :2], (h, w), self.bev_range_m) + 0.5).long()
+        keep = (cell[:, 0] >= 0) & (cell[:, 0] < h) & (cell[:, 1] >= 0) & (cell[:, 1] < w)
+        keep &= torch.isfinite(boxes[:, 7:9]).all(dim=1)
+        pred = velocity_map[sample[keep], :, cell[keep, 0], cell[keep, 1]]  # (N, 2)
+        target = boxes[keep, 7:9]
+        count = global_count(pred.shape[0], device)
         return (pred.float() - target).abs().sum() / count + 0.0 * velocity_map.sum()
 
     def layer_loss(

@@ -272,8 +272,8 @@ class BEVFormerEncoder(BEVEncoder):
             n > 0 adds BEVDet4D-style fusion after the current frame's layers: concat(current BEV,
             aligned previous BEV) -> n 3x3 convolutions (dilations 1, 2, 4, ...; receptive field
             +-(2**n - 1) cells) -> added to the current BEV (last conv zero-initialized, so it
-            starts as the identity). A cell then compares where things are now with where they
-            were, which is what velocity is; TSA alone learns that slowly.
+            starts as the identity), so a cell can compare where things are now with where they
+            were.
     """
 
     def __init__(

@@ -128,9 +128,13 @@ class DETRDetHead(DetHead):
         query_init: ``"learned"`` or ``"heatmap"`` (see the module docstring).
         nms_kernel: max-pool window of the heatmap peak selection.
         velocity_scale_mps: the velocity outputs are in units of this many m/s (1.0:
-            BEVFormer's raw m/s). Box outputs are otherwise O(1); with Adam each weight moves
-            about ``lr`` per step whatever the loss scale, so raw velocities of 5-15 m/s take
-            thousands of steps to leave 0. A scale near the typical speed lets the demo learn them.
+            BEVFormer's raw m/s). Under Adam an output moves about ``lr`` per step whatever the
+            loss scale, so a larger unit reaches 5-15 m/s in fewer steps. On the demo it did not
+            make velocity learn, because velocity is not perceived there (README, "Why the
+            trajectories do not follow yet").
+        dense_velocity: with ``query_init="heatmap"``, a CenterPoint-style conv head also
+            predicts a BEV velocity map ``det_velocity_map (B, 2, H_bev, W_bev)`` (m/s), trained
+            at the GT centres (loss term ``det_vel_map``).
     """
 
     def __init__(

@@ -39,8 +39,8 @@ class RegressionDecoder(TrajDecoder):
         num_future_steps: T_f.
         hidden_dims: width of both MLPs; None = ``2 * embed_dims``.
         offset_scale_m: the offsets are the MLP's output times this (metres per unit; 1.0:
-            raw metres). Steps of a moving car are 3-8 m; an output layer started near 0 reaches
-            that slowly under Adam, a scale near the typical step lets a short run learn it.
+            raw metres). Steps of a moving car are 3-8 m; under Adam an output started near 0
+            moves about ``lr`` per step, so a larger unit reaches them in fewer steps.
         velocity_prior: add the constant-velocity step ``context.agent_velocity_mps * step_s``
             to every step of every mode, so the MLP regresses the residual from a
             constant-velocity path (off: the MLP's offsets alone, as PIP).
