@@ -107,12 +107,15 @@ def _viz_sample(cfg: DictConfig) -> None:
     print(path)
 
 
-def _viz_predictor(cfg: DictConfig):
+def _viz_predictor(cfg: DictConfig, needs_motion: str | None = None):
     """(model, postprocess config) of ``cfg.ckpt_path``, with the data following its model's
-    history length and horizon (so that its batches fit); None without a checkpoint."""
+    history length and horizon (so that its batches fit); None without a checkpoint.
+    ``needs_motion`` names a command that refuses a model without a motion head."""
     if not cfg.get("ckpt_path"):
         return None
     model, post_cfg, _ = load_checkpoint_model(resolve_ckpt(cfg.ckpt_path, cfg))
+    if needs_motion and not model.has_motion:
+        raise PipkitError(f"{needs_motion}: the checkpoint's model has no motion head")
     cfg.data.num_history_frames = model.num_history_frames
     cfg.data.num_future_steps = model.num_future_steps
     return model, post_cfg
@@ -164,10 +167,8 @@ def _viz_attention(cfg: DictConfig) -> None:
     from pipkit.viz.figures import attention_panel
     from pipkit.viz.gt import write_png
 
-    predictor = _viz_predictor(cfg)
+    predictor = _viz_predictor(cfg, needs_motion="viz attention")
     model = predictor[0]
-    if not model.has_motion:
-        raise PipkitError("viz attention: the checkpoint's model has no motion head")
     dataset = _viz_dataset(cfg)
     sample = dataset[_sample_position(dataset, cfg)]
     pred, out = _predict_sample(predictor, sample)
@@ -192,10 +193,8 @@ def _viz_modes(cfg: DictConfig) -> None:
     from pipkit.viz.figures import mode_endpoints, modes_grid
     from pipkit.viz.gt import write_png
 
-    predictor = _viz_predictor(cfg)
+    predictor = _viz_predictor(cfg, needs_motion="viz modes")
     model = predictor[0]
-    if not model.has_motion:
-        raise PipkitError("viz modes: the checkpoint's model has no motion head")
     dataset = _viz_dataset(cfg)
     n = int(cfg.num_samples)
     if n < 1:

@@ -46,7 +46,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pipkit.losses.focal import gaussian_focal_loss, sigmoid_focal_loss
-from pipkit.losses.heatmap import center_heatmap_targets
+from pipkit.losses.heatmap import center_heatmap_targets, centre_cells
 from pipkit.losses.matching import (
     DetMatch,
     MapMatch,
@@ -57,7 +57,6 @@ from pipkit.losses.matching import (
     normalize_pts,
 )
 from pipkit.losses.normalize import global_count
-from pipkit.models.bev.grid import ego_xy_to_cell
 
 DEFAULT_CODE_WEIGHTS: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
 
@@ -153,8 +152,7 @@ class DetLoss(nn.Module):
             boxes = velocity_map.new_zeros(0, 9)
         sizes = torch.tensor([g.reshape(-1, 9).shape[0] for g in gt_boxes], dtype=torch.long, device=device)
         sample = torch.repeat_interleave(torch.arange(len(gt_boxes), device=device), sizes)
-        cell = torch.floor(ego_xy_to_cell(boxes[:, :2], (h, w), self.bev_range_m) + 0.5).long()
-        keep = (cell[:, 0] >= 0) & (cell[:, 0] < h) & (cell[:, 1] >= 0) & (cell[:, 1] < w)
+        cell, keep = centre_cells(boxes[:, :2], (h, w), self.bev_range_m)
         keep &= torch.isfinite(boxes[:, 7:9]).all(dim=1)
         pred = velocity_map[sample[keep], :, cell[keep, 0], cell[keep, 1]]  # (N, 2)
         target = boxes[keep, 7:9]

@@ -30,6 +30,14 @@ def gaussian_radius(length_cells: torch.Tensor, width_cells: torch.Tensor, min_o
     return torch.minimum(torch.minimum(r1, r2), r3)
 
 
+def centre_cells(xy: torch.Tensor, grid_hw: Sequence[int], bev_range_m: Sequence[float]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The cell holding each ego point ``xy (N, 2)``: ``(row, col) (N, 2)`` long and ``inside (N,)`` bool."""
+    h, w = int(grid_hw[0]), int(grid_hw[1])
+    cell = torch.floor(ego_xy_to_cell(xy, (h, w), bev_range_m) + 0.5).long()
+    inside = (cell[:, 0] >= 0) & (cell[:, 0] < h) & (cell[:, 1] >= 0) & (cell[:, 1] < w)
+    return cell, inside
+
+
 def center_heatmap_targets(
     gt_boxes: Sequence[torch.Tensor],
     gt_labels: Sequence[torch.Tensor],
@@ -60,9 +68,7 @@ def center_heatmap_targets(
     labels = torch.cat([lab.reshape(-1) for lab in gt_labels]).long().to(boxes.device)
     sample = torch.cat([torch.full((g.reshape(-1, g.shape[-1]).shape[0],), b, dtype=torch.long, device=boxes.device)
                         for b, g in enumerate(gt_boxes)])
-    cell = ego_xy_to_cell(boxes[:, :2], (h, w), bev_range_m)
-    centre = torch.floor(cell + 0.5).long()  # (N, 2) row, col
-    inside = (centre[:, 0] >= 0) & (centre[:, 0] < h) & (centre[:, 1] >= 0) & (centre[:, 1] < w)
+    centre, inside = centre_cells(boxes[:, :2], (h, w), bev_range_m)  # (N, 2) row, col
     inside &= torch.isfinite(boxes).all(dim=1) & (labels >= 0) & (labels < c)
     if not bool(inside.any()):
         return targets.view(len(gt_boxes), c, h, w)

@@ -11,18 +11,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from pipkit.data.classes import CAMERAS
 from pipkit.data.types import Sample
 from pipkit.errors import PipkitError
 from pipkit.models.postprocess import Predictions
 from pipkit.viz.colors import BACKGROUND_BGR, TEXT_BGR
 from pipkit.viz.gt import (
-    CAMERA_GRID,
     BEVView,
-    box_corners,
-    denormalize,
+    camera_grid,
     draw_boxes,
-    draw_boxes_in_camera,
     draw_ego,
     draw_path,
 )
@@ -47,28 +43,11 @@ def _beside(left: np.ndarray, right: np.ndarray) -> np.ndarray:
 def camera_panel_pred(sample: Sample, pred: Predictions, score_threshold: float = 0.3,
                       cam_width_px: int = 480) -> np.ndarray:
     """The current frame's 6 views (2 x 3): GT boxes dim and thin, predicted boxes bright."""
-    imgs = sample.imgs[-1].numpy()
-    img_from_ego = sample.img_from_ego[-1].numpy().astype(np.float64)
-    height, width = imgs.shape[-2:]
-    scale = cam_width_px / width
-    cam_h = int(round(height * scale))
-    gt = sample.gt_boxes.numpy().astype(np.float64)
-    gt_corners = box_corners(gt) if len(gt) else np.zeros((0, 8, 3))
     keep = pred.scores.numpy() >= score_threshold
-    boxes = pred.boxes.numpy().astype(np.float64)[keep]
-    pred_corners = box_corners(boxes) if len(boxes) else np.zeros((0, 8, 3))
-    rows = []
-    for names in CAMERA_GRID:
-        tiles = []
-        for name in names:
-            v = CAMERAS.index(name)
-            tile = cv2.resize(denormalize(imgs[v]), (cam_width_px, cam_h), interpolation=cv2.INTER_LINEAR)
-            draw_boxes_in_camera(tile, gt_corners, sample.gt_labels.numpy(), img_from_ego[v], scale, 1, 0.5)
-            draw_boxes_in_camera(tile, pred_corners, pred.labels.numpy()[keep], img_from_ego[v], scale, 2, 1.0)
-            cv2.putText(tile, name, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, TEXT_BGR, 2, cv2.LINE_AA)
-            tiles.append(tile)
-        rows.append(np.concatenate(tiles, axis=1))
-    return np.concatenate(rows, axis=0)
+    return camera_grid(sample, -1, cam_width_px, [
+        (sample.gt_boxes.numpy(), sample.gt_labels.numpy(), 1, 0.5),
+        (pred.boxes.numpy()[keep], pred.labels.numpy()[keep], 2, 1.0),
+    ])
 
 
 def render_prediction(sample: Sample, pred: Predictions, score_threshold: float = 0.3,

@@ -98,29 +98,38 @@ def draw_boxes_in_camera(
             cv2.line(canvas, tuple(int(v) for v in ua), tuple(int(v) for v in ub), color, thickness, cv2.LINE_AA)
 
 
-def camera_panel(sample: Sample, frame: int = -1, cam_width_px: int = 480) -> np.ndarray:
-    """The 6 views of one history frame (default: current) in a 2 x 3 grid, with GT boxes."""
+BoxLayer = tuple[np.ndarray, np.ndarray, int, float]
+"""Boxes drawn into every camera: ``(boxes (M, >=7) ego frame, labels (M,), thickness px, brightness)``."""
+
+
+def camera_grid(sample: Sample, frame: int, cam_width_px: int, layers: list[BoxLayer]) -> np.ndarray:
+    """The 6 views of one history frame in a 2 x 3 grid, each box layer drawn in order into every view."""
     imgs = sample.imgs[frame].numpy()
     img_from_ego = sample.img_from_ego[frame].numpy().astype(np.float64)
     height, width = imgs.shape[-2:]
     scale = cam_width_px / width
     cam_h = int(round(height * scale))
-    boxes = sample.gt_boxes.numpy().astype(np.float64)
-    corners = box_corners(boxes) if len(boxes) else np.zeros((0, 8, 3))
-    if frame not in (-1, len(sample.imgs) - 1):  # GT lives in the current frame
-        corners = np.zeros((0, 8, 3))
-    labels = sample.gt_labels.numpy()
+    drawn = [(box_corners(b.astype(np.float64)) if len(b) else np.zeros((0, 8, 3)), labels, thickness, brightness)
+             for b, labels, thickness, brightness in layers]
     rows = []
     for names in CAMERA_GRID:
         tiles = []
         for name in names:
             v = CAMERAS.index(name)
             tile = cv2.resize(denormalize(imgs[v]), (cam_width_px, cam_h), interpolation=cv2.INTER_LINEAR)
-            draw_boxes_in_camera(tile, corners, labels, img_from_ego[v], scale)
+            for corners, labels, thickness, brightness in drawn:
+                draw_boxes_in_camera(tile, corners, labels, img_from_ego[v], scale, thickness, brightness)
             cv2.putText(tile, name, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, TEXT_BGR, 2, cv2.LINE_AA)
             tiles.append(tile)
         rows.append(np.concatenate(tiles, axis=1))
     return np.concatenate(rows, axis=0)
+
+
+def camera_panel(sample: Sample, frame: int = -1, cam_width_px: int = 480) -> np.ndarray:
+    """The 6 views of one history frame (default: current) in a 2 x 3 grid, with GT boxes."""
+    current = frame in (-1, len(sample.imgs) - 1)  # GT lives in the current frame
+    layers = [(sample.gt_boxes.numpy(), sample.gt_labels.numpy(), 2, 1.0)] if current else []
+    return camera_grid(sample, frame, cam_width_px, layers)
 
 
 def draw_map(canvas: np.ndarray, view: BEVView, pts: np.ndarray, labels: np.ndarray, thickness: int = 2) -> None:
