@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pickle
+
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
@@ -42,7 +44,8 @@ def _worker(rank: int, port: int, sizes: list[int], queue) -> None:
     try:
         mean = float(global_count(sizes[rank]))
         g_traj, g_logits = grads(agents(rank, sizes[rank]))
-        queue.put((rank, mean, g_traj, g_logits))
+        # pickled by value: a tensor put as is travels as a shared-memory handle that dies with this process
+        queue.put(pickle.dumps((rank, mean, g_traj, g_logits)))
     finally:
         dist.destroy_process_group()
 
@@ -61,7 +64,7 @@ def test_two_ranks_weigh_agents_like_one_process_over_the_union() -> None:
     procs = [ctx.Process(target=_worker, args=(r, port, sizes, queue)) for r in range(2)]
     for p in procs:
         p.start()
-    results = sorted(queue.get(timeout=120) for _ in procs)
+    results = sorted(pickle.loads(queue.get(timeout=120)) for _ in procs)
     for p in procs:
         p.join(timeout=60)
         assert p.exitcode == 0

@@ -509,7 +509,8 @@ def _ddp_worker(rank: int, port: int, queue) -> None:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")  # the empty rank computes before any update
                     out[protocol, name] = m.compute()
-        queue.put((rank, out))
+        # pickled by value: a tensor put as is travels as a shared-memory handle that dies with this process
+        queue.put(pickle.dumps((rank, out)))
     finally:
         dist.destroy_process_group()
 
@@ -523,7 +524,7 @@ def test_two_gloo_ranks_equal_one_process() -> None:
     procs = [ctx.Process(target=_ddp_worker, args=(r, port, queue)) for r in range(2)]
     for p in procs:
         p.start()
-    results = dict(queue.get(timeout=120) for _ in procs)
+    results = dict(pickle.loads(queue.get(timeout=120)) for _ in procs)
     for p in procs:
         p.join(timeout=60)
         assert p.exitcode == 0
