@@ -68,6 +68,25 @@ def test_index_records_have_documented_shapes(built) -> None:
         assert rec["history_valid"][-1]
 
 
+def test_history_stride_skips_key_frames_going_back(built, tiny_synth_root, tmp_path) -> None:
+    """history_stride=2: each record's history frames are every second key frame going back, so its
+    frames are the stride-1 index's frames 0, 2, 4 back of the same sample (padding repeats the
+    earliest usable one at the start of a scene); a stride of 0 is a ConfigError naming the field."""
+    by_token = {r["sample_token"]: r for r in load_index(built[0]).samples}
+    path, _ = build_index(IndexConfig(root=str(tiny_synth_root), num_history_frames=2, history_stride=2), tmp_path)
+    previous = {r["sample_token"]: r["frame_tokens"][-2] for r in by_token.values() if r["history_valid"][-2]}
+    checked = 0
+    for rec in load_index(path).samples:
+        if not rec["history_valid"][0]:
+            continue
+        one_back = previous[rec["sample_token"]]
+        assert rec["frame_tokens"] == [previous[one_back], rec["sample_token"]]
+        checked += 1
+    assert checked > 0
+    with pytest.raises(ConfigError, match="history_stride"):
+        IndexConfig(root=str(tiny_synth_root), history_stride=0)
+
+
 def test_future_matches_the_agents_later_boxes(built) -> None:
     """GT future step 1 of an agent equals its box centre in the next key frame, carried into
     the current ego frame through the two ego poses; fails if boxes or futures are in a wrong

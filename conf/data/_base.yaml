@@ -1,6 +1,7 @@
 # Shared by every data option: the loader and what a Sample holds (see DESIGN.md).
 name: nuscenes                  # dataset registry entry
 num_history_frames: 3           # T_h key frames incl. the current one, at 2 Hz
+history_stride: 1               # key frames between history frames (1: adjacent, 0.5 s apart)
 num_future_steps: 12            # T_f steps at 2 Hz = 6 s
 map_range_m: [-30.0, 30.0, -15.0, 15.0]   # x_min, x_max, y_min, y_max in the ego frame (x forward)
 map_num_points: 20              # N_P points per GT map element

@@ -32,6 +32,7 @@ def build_datamodule(cfg: DictConfig, lightning: bool = True):
         root=data.get("root"),
         version=data["version"],
         num_history_frames=data["num_history_frames"],
+        history_stride=data.get("history_stride", 1),
         num_future_steps=data["num_future_steps"],
         map_range_m=data["map_range_m"],
         map_num_points=data["map_num_points"],

@@ -12,8 +12,9 @@ Conventions:
   has no LIDAR_TOP. ``cam_from_ego`` maps that frame's ego coordinates into the camera,
   including the ego motion between the LIDAR_TOP and the camera timestamps
   (``cam_from_ego = cam_from_egocam @ egocam_from_global @ global_from_ego``).
-- **History padding.** History frames are the current and the T_h-1 previous key frames,
-  oldest first. At the start of a scene, or where an earlier frame has a missing or corrupt
+- **History padding.** History frames are the current and T_h-1 earlier key frames, every
+  ``history_stride``-th one going back (stride 1: the previous T_h-1; stride 3 at 2 Hz: 1.5 s
+  apart), oldest first. At the start of a scene, or where an earlier frame has a missing or corrupt
   camera file, the earliest usable frame is repeated (``history_valid`` marks the real
   frames). A sample whose *own* camera file is missing or corrupt is skipped and counted.
 - **Velocity.** The devkit's ``box_velocity`` (global frame, m/s) rotated into the current
@@ -74,6 +75,9 @@ class IndexConfig:
         root: the nuScenes-format dataset root.
         version: table folder, e.g. ``v1.0-trainval`` or ``v1.0-mini``.
         num_history_frames: T_h key frames including the current one.
+        history_stride: key frames between consecutive history frames (1: adjacent, 0.5 s at
+            2 Hz). Larger strides make agents move farther between the frames the BEV encoder
+            compares.
         num_future_steps: T_f future key frames (2 Hz; 12 = 6 s).
         map_range_m: ``(x_min, x_max, y_min, y_max)`` of the map patch, ego frame, metres.
         map_num_points: N_P points per map element.
@@ -85,6 +89,7 @@ class IndexConfig:
     num_future_steps: int = 12
     map_range_m: tuple[float, float, float, float] = (-30.0, 30.0, -15.0, 15.0)
     map_num_points: int = 20
+    history_stride: int = 1
 
     def __post_init__(self) -> None:
         if not isinstance(self.root, (str, os.PathLike)) or not str(self.root):
@@ -93,6 +98,7 @@ class IndexConfig:
         if not isinstance(self.version, str) or not self.version:
             raise ConfigError(f"version must be a non-empty string, got {self.version!r}")
         _check_int("num_history_frames", self.num_history_frames, 1)
+        _check_int("history_stride", self.history_stride, 1)
         _check_int("num_future_steps", self.num_future_steps, 1)
         _check_int("map_num_points", self.map_num_points, 2)
         object.__setattr__(self, "map_range_m", _check_range(self.map_range_m))
@@ -413,6 +419,15 @@ def _future(nusc, ann: dict, ego_from_global: np.ndarray, pos_in_scene: dict[str
     return future, valid
 
 
+def _key_frames_back(nusc, sample: dict, steps: int) -> dict | None:
+    """The sample ``steps`` key frames before ``sample`` in its scene, or None past the start."""
+    for _ in range(steps):
+        if not sample["prev"]:
+            return None
+        sample = nusc.get("sample", sample["prev"])
+    return sample
+
+
 def _history(nusc, sample: dict, cfg: IndexConfig, root: Path, check: _JpegCheck):
     """The T_h frames of ``sample``, oldest first, padded by repeating the earliest usable one.
 
@@ -430,9 +445,10 @@ def _history(nusc, sample: dict, cfg: IndexConfig, root: Path, check: _JpegCheck
                 return None, problem
             break
         frames.append((current["token"], pose, names, intr, cam_from_ego))
-        if not current["prev"]:
+        earlier = _key_frames_back(nusc, current, cfg.history_stride)
+        if earlier is None:
             break
-        current = nusc.get("sample", current["prev"])
+        current = earlier
     valid = [True] * len(frames) + [False] * (cfg.num_history_frames - len(frames))
     frames += [frames[-1]] * (cfg.num_history_frames - len(frames))
     return frames[::-1], np.asarray(valid[::-1], bool)

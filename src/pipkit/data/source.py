@@ -39,7 +39,7 @@ class PIPData:
         dataset: registry name of the dataset (``nuscenes``), or a mapping with ``name`` and
             extra dataset arguments.
         root: nuScenes-format root (ignored when ``synthetic`` is given).
-        version, num_history_frames, num_future_steps, map_range_m, map_num_points: the
+        version, num_history_frames, history_stride, num_future_steps, map_range_m, map_num_points: the
             :class:`~pipkit.data.index.IndexConfig` fields.
         cache_dir: where index caches (and synthetic worlds) are written.
         image_size: ``(H, W)`` of the network input images.
@@ -58,6 +58,7 @@ class PIPData:
         root: str | None = None,
         version: str = "v1.0-trainval",
         num_history_frames: int = 3,
+        history_stride: int = 1,
         num_future_steps: int = 12,
         map_range_m: Sequence[float] = (-30.0, 30.0, -15.0, 15.0),
         map_num_points: int = 20,
@@ -80,6 +81,7 @@ class PIPData:
         self.version = version
         self.index_params = {
             "num_history_frames": num_history_frames,
+            "history_stride": history_stride,
             "num_future_steps": num_future_steps,
             "map_range_m": tuple(map_range_m),
             "map_num_points": map_num_points,
