@@ -358,6 +358,27 @@ def test_history_grad_off_gives_the_same_bev_without_history_gradients() -> None
     assert torch.equal(a, b) and not ipm.history_grad
 
 
+@pytest.mark.parametrize("name", sorted(ENCODERS))
+def test_forward_with_history_warps_the_previous_frames_own_bev(name: str) -> None:
+    """The default forward_with_history (lss, ipm): the BEV is forward's; the history is the encoder's BEV of
+    frame T_h-2 alone warped by its pose: with the ego 4 m back and 2 m to the left then, the previous BEV's
+    cell of ego point (x, y) lands at the current cell of (x - 4, y + 2); with T_h = 1 it is the BEV itself."""
+    torch.manual_seed(0)
+    enc = small(name).eval()
+    feats, img_from_ego, _ = make_inputs(1, 2, (64, 112), 8)
+    ego_from_past = torch.stack([se2(-4.0, 2.0, 0.0), torch.eye(4)])[None]
+    with torch.no_grad():
+        bev, history = enc.forward_with_history(feats, img_from_ego, ego_from_past, (64, 112))
+        assert torch.equal(bev, enc(feats, img_from_ego, ego_from_past, (64, 112)))
+        prev = enc([f[:, :1] for f in feats], img_from_ego[:, :1], torch.eye(4)[None, None], (64, 112))
+        one = [f[:, 1:] for f in feats]
+        single = enc.forward_with_history(one, img_from_ego[:, 1:], ego_from_past[:, 1:], (64, 112))
+    r0, c0 = cell_of(9.0, -5.0)
+    r1, c1 = cell_of(5.0, -3.0)
+    assert torch.allclose(history[0, :, r1, c1], prev[0, :, r0, c0], atol=1e-4)
+    assert torch.equal(single[0], single[1])
+
+
 # ------------------------------------------------------------------------------ end to end
 @pytest.mark.parametrize("name", sorted(ENCODERS))
 def test_tiny_pip_trains_a_step_with_the_encoder(name: str) -> None:

@@ -353,6 +353,30 @@ def test_temporal_conv_fusion_with_one_frame_and_a_bad_count() -> None:
         small_encoder(temporal_conv_layers=-1)
 
 
+def test_return_history_is_the_previous_frames_own_bev_aligned_to_the_current_frame() -> None:
+    """return_history=True gives (bev, history_bev): the BEV is the one without the flag; with the
+    previous ego pose equal to the current one (an identity warp) history_bev is exactly the BEV the
+    encoder makes of the previous frame alone; with T_h = 1 the history is the current frame's own
+    (unfused) BEV; forward_with_history is the same pair."""
+    torch.manual_seed(0)
+    image_hw = (64, 112)
+    enc = small_encoder(num_layers=1, temporal_conv_layers=2).eval()
+    with torch.no_grad():
+        [m for m in enc.temporal_fusion if isinstance(m, torch.nn.Conv2d)][-1].weight.normal_(std=0.1)
+    feats, img_from_ego, ego_from_past = make_inputs(1, 2, image_hw, (16, 32))
+    ego_from_past[:, 0] = torch.eye(4)
+    with torch.no_grad():
+        bev, history = enc(feats, img_from_ego, ego_from_past, image_hw, return_history=True)
+        assert torch.equal(bev, enc(feats, img_from_ego, ego_from_past, image_hw))
+        first = [f[:, :1] for f in feats]
+        alone = enc(first, img_from_ego[:, :1], ego_from_past[:, 1:], image_hw, return_history=True)[1]
+    assert torch.allclose(history, alone, atol=1e-5)
+    assert not torch.allclose(history, bev, atol=1e-3)
+    with torch.no_grad():
+        pair = enc.forward_with_history(feats, img_from_ego, ego_from_past, image_hw)
+    assert torch.equal(pair[0], bev) and torch.equal(pair[1], history)
+
+
 # --------------------------------------------------------------------------------- config
 def test_config_keys_are_the_constructor_arguments() -> None:
     """conf/model/bev_encoder/bevformer.yaml has exactly the constructor's arguments; embed_dims and

@@ -32,7 +32,28 @@ class BEVEncoder(nn.Module):
     coordinates into the (resized) images of frame t. Exposes ``bev_channels``,
     ``bev_shape`` (H_bev, W_bev) and ``bev_range_m`` (x_min, x_max, y_min, y_max); row i
     of the grid covers ego x increasing with i, column j ego y increasing with j.
+
+    :meth:`forward_with_history` also gives the previous frame's BEV aligned to the current ego
+    frame, for heads that compare the two frames.
     """
+
+    def forward_with_history(self, feats, img_from_ego, ego_from_past, image_size_hw):
+        """``(bev, history_bev)``, both ``(B, C, H_bev, W_bev)``: the current frame's BEV and the
+        previous frame's, warped into the current ego frame. By default the previous frame's BEV
+        is this encoder's BEV of that frame alone (one more pass, without gradients); with T_h = 1
+        it is the current BEV. An encoder that already builds it (bevformer) returns its own."""
+        import torch
+
+        from pipkit.models.bev.grid import warp_bev
+
+        bev = self(feats, img_from_ego, ego_from_past, image_size_hw)
+        if feats[0].shape[1] == 1:
+            return bev, bev
+        with torch.no_grad():
+            own_pose = torch.eye(4, dtype=ego_from_past.dtype, device=ego_from_past.device)
+            prev = self([f[:, -2:-1] for f in feats], img_from_ego[:, -2:-1],
+                        own_pose.expand(ego_from_past.shape[0], 1, 4, 4), image_size_hw)
+            return bev, warp_bev(prev, ego_from_past[:, -2], self.bev_range_m)
 
 
 class DetHead(nn.Module):
@@ -42,7 +63,12 @@ class DetHead(nn.Module):
     -> dict`` with per-layer ``det_logits (L, B, N_A, 10)`` and ``det_boxes (L, B, N_A,
     10)`` (x, y, z, w, l, h in metres, sin, cos of the yaw, vx, vy in m/s; ego frame) and
     the last layer's ``agent_queries (B, N_A, C)`` that the Motion Interactor starts from.
+
+    A head whose ``needs_history_bev`` is True is called ``forward(bev, history_bev)`` with the
+    encoder's aligned previous-frame BEV (:meth:`BEVEncoder.forward_with_history`).
     """
+
+    needs_history_bev: bool = False
 
 
 class MapHead(nn.Module):

@@ -105,10 +105,9 @@ def staged_forward(model, batch: Batch, post_cfg: Mapping[str, Any], device: tor
     _sync(device)
     start = time.perf_counter()
     feats = timed("backbone", lambda: model._features(batch.imgs))
-    bev = timed("bev_encoder", lambda: model.bev_encoder(feats, batch.img_from_ego, batch.ego_from_past,
-                                                         tuple(batch.imgs.shape[-2:])))
+    bev, history_bev = timed("bev_encoder", lambda: model.bev_from_features(feats, batch))
     out = PIPOutput()
-    det = timed("det_head", lambda: model.det_head(bev) if model.det_head is not None else None)
+    det = timed("det_head", lambda: model.run_det_head(bev, history_bev))
     maps = timed("map_head", lambda: model.map_head(bev) if model.map_head is not None else None)
     if det is not None:
         out.det_logits, out.det_boxes = det["det_logits"], det["det_boxes"]

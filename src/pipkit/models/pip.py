@@ -105,6 +105,11 @@ class PIP(nn.Module):
             self.traj_decoder = registry.build("traj_decoder", traj_decoder)
 
     @property
+    def wants_history_bev(self) -> bool:
+        """Whether the det head compares the current BEV with the aligned previous one."""
+        return bool(getattr(self.det_head, "needs_history_bev", False))
+
+    @property
     def has_motion(self) -> bool:
         return self.traj_decoder is not None
 
@@ -130,6 +135,10 @@ class PIP(nn.Module):
 
     def encode(self, batch: Batch) -> torch.Tensor:
         """Images -> the current frame's BEV (B, C, H_bev, W_bev)."""
+        return self.encode_with_history(batch)[0]
+
+    def encode_with_history(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Images -> (current BEV, the aligned previous-frame BEV when the det head needs it, else None)."""
         b, t, v = batch.imgs.shape[:3]
         if t > 1 and not getattr(self.bev_encoder, "history_grad", True):
             # History frames feed only the (gradient-free) history BEVs: skip their backward.
@@ -139,7 +148,20 @@ class PIP(nn.Module):
             feats = [torch.cat([p, c], dim=1) for p, c in zip(past, current, strict=False)]
         else:
             feats = self._features(batch.imgs)
-        return self.bev_encoder(feats, batch.img_from_ego, batch.ego_from_past, tuple(batch.imgs.shape[-2:]))
+        return self.bev_from_features(feats, batch)
+
+    def bev_from_features(self, feats: list[torch.Tensor], batch: Batch) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Backbone levels -> (BEV, aligned history BEV or None), see :meth:`encode_with_history`."""
+        args = (feats, batch.img_from_ego, batch.ego_from_past, tuple(batch.imgs.shape[-2:]))
+        if self.wants_history_bev:
+            return self.bev_encoder.forward_with_history(*args)
+        return self.bev_encoder(*args), None
+
+    def run_det_head(self, bev: torch.Tensor, history_bev: torch.Tensor | None) -> dict | None:
+        """The det head's outputs (None without one), given the history BEV when it needs it."""
+        if self.det_head is None:
+            return None
+        return self.det_head(bev, history_bev) if self.wants_history_bev else self.det_head(bev)
 
     def _features(self, imgs: torch.Tensor) -> list[torch.Tensor]:
         """(B, T, N_v, 3, H, W) -> backbone levels (B, T, N_v, C, h, w)."""
@@ -149,9 +171,9 @@ class PIP(nn.Module):
 
     def forward(self, batch: Batch) -> PIPOutput:
         self.check_batch(batch)
-        bev = self.encode(batch)
+        bev, history_bev = self.encode_with_history(batch)
         out = PIPOutput()
-        det = self.det_head(bev) if self.det_head is not None else None
+        det = self.run_det_head(bev, history_bev)
         maps = self.map_head(bev) if self.map_head is not None else None
         if det is not None:
             out.det_logits, out.det_boxes = det["det_logits"], det["det_boxes"]

@@ -254,6 +254,9 @@ class BEVFormerLayer(nn.Module):
 class BEVFormerEncoder(BEVEncoder):
     """BEVFormer encoder; see the module docstring and :class:`pipkit.bases.BEVEncoder`.
 
+    It builds the previous frame's aligned BEV anyway (for temporal self-attention), so
+    :meth:`forward_with_history` returns that one (``forward(..., return_history=True)``).
+
     Args:
         embed_dims: C of the queries, the image features (the backbone's ``out_channels``) and the BEV.
         bev_shape: (H_bev, W_bev) queries.
@@ -320,6 +323,10 @@ class BEVFormerEncoder(BEVEncoder):
             raise ConfigError(f"bevformer: temporal_conv_layers must be >= 0, got {temporal_conv_layers}")
         self.temporal_fusion = _temporal_fusion(c, int(temporal_conv_layers)) if temporal_conv_layers else None
 
+    def forward_with_history(self, feats, img_from_ego, ego_from_past, image_size_hw):
+        """``(bev, history_bev)``: see :meth:`forward` with ``return_history=True``."""
+        return self(feats, img_from_ego, ego_from_past, image_size_hw, return_history=True)
+
     def query_pos(self) -> torch.Tensor:
         """Learned positional embedding of every cell, row-major: ``(H_bev * W_bev, C)``."""
         h, w = self.bev_shape
@@ -368,7 +375,8 @@ class BEVFormerEncoder(BEVEncoder):
         img_from_ego: torch.Tensor,
         ego_from_past: torch.Tensor,
         image_size_hw: Sequence[int],
-    ) -> torch.Tensor:
+        return_history: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """The current frame's BEV.
 
         Args:
@@ -376,9 +384,13 @@ class BEVFormerEncoder(BEVEncoder):
             img_from_ego: ``(B, T_h, N_v, 4, 4)``, frame t's ego -> its (resized) images.
             ego_from_past: ``(B, T_h, 4, 4)``, each frame's ego pose in the current ego frame.
             image_size_hw: (H, W) of the images.
+            return_history: also return the previous frame's BEV aligned to the current ego
+                frame (the one temporal self-attention saw; the current frame's own BEV before
+                fusion when T_h = 1), for heads that compare the two frames.
 
         Returns:
-            ``(B, C, H_bev, W_bev)`` in the current ego frame.
+            ``(B, C, H_bev, W_bev)`` in the current ego frame, or ``(bev, history_bev)``, both
+            ``(B, C, H_bev, W_bev)``, with ``return_history``.
         """
         self._check_inputs(feats, img_from_ego, ego_from_past)
         b, t_h, n_v = feats[0].shape[:3]
@@ -412,10 +424,10 @@ class BEVFormerEncoder(BEVEncoder):
                     )
             aligned, prev = prev, bev
         grid = bev.transpose(1, 2).reshape(b, self.embed_dims, h, w)
+        past = grid if aligned is None else aligned.transpose(1, 2).reshape(b, self.embed_dims, h, w)
         if self.temporal_fusion is not None:
-            past = grid if aligned is None else aligned.transpose(1, 2).reshape(b, self.embed_dims, h, w)
             grid = grid + self.temporal_fusion(torch.cat([grid, past], dim=1))
-        return grid
+        return (grid, past) if return_history else grid
 
 
 def _temporal_fusion(channels: int, num_layers: int) -> nn.Sequential:
