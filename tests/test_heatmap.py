@@ -169,3 +169,50 @@ def test_dense_velocity_head_output_gradients_and_its_requirement() -> None:
     assert not silent, silent
     with pytest.raises(ValueError, match="dense_velocity"):
         heatmap_head(query_init="learned", dense_velocity=True)
+
+
+def test_velocity_history_head_reads_the_aligned_previous_bev_and_is_required_both_ways() -> None:
+    """velocity_history=true: the dense velocity head takes concat(bev, history_bev) through dilated
+    convs (1, 2, 4), so changing only history_bev changes det_velocity_map but not the boxes' other
+    columns; the head needs_history_bev, refuses a call without it, and a plain head refuses one with
+    it; both options need dense_velocity."""
+    torch.manual_seed(0)
+    head = heatmap_head(dense_velocity=True, velocity_history=True).eval()
+    assert head.needs_history_bev and not heatmap_head().needs_history_bev
+    dilations = [m.dilation[0] for m in head.velocity_map_head if isinstance(m, torch.nn.Conv2d)]
+    assert dilations == [1, 2, 4, 1]
+    bev = torch.randn(1, C, 32, 16)
+    with torch.no_grad():
+        a, b = head(bev, torch.randn(1, C, 32, 16)), head(bev, torch.randn(1, C, 32, 16))
+    assert (a["det_velocity_map"] - b["det_velocity_map"]).abs().mean() > 1e-4
+    assert torch.equal(a["det_boxes"], b["det_boxes"])
+    with pytest.raises(ValueError, match="history_bev is required"):
+        head(bev)
+    with pytest.raises(ValueError, match="only taken with velocity_history"):
+        heatmap_head()(bev, bev)
+    for option in ("velocity_history", "velocity_from_map"):
+        with pytest.raises(ValueError, match=f"{option} needs dense_velocity"):
+            heatmap_head(**{option: True})
+
+
+def test_velocity_from_map_reads_the_dense_map_at_each_box_centre() -> None:
+    """velocity_from_map=true: with the query's own velocity output zeroed, every layer's box velocity is
+    the dense map at its centre: a map that is (x, y) of each cell centre in metres (a linear field, so
+    bilinear sampling is exact inside the grid) gives each box velocity == its own (x, y); the map gets
+    gradient through the boxes."""
+    torch.manual_seed(0)
+    head = heatmap_head(dense_velocity=True, velocity_from_map=True)
+    for branch in head.reg_branches:
+        with torch.no_grad():
+            branch[-1].weight[8:10] = 0.0
+            branch[-1].bias[8:10] = 0.0
+    rows = normalized_to_metres(cell_uv(torch.arange(32 * 16), (32, 16)), BEV_RANGE)  # (H*W, 2) ego x, y
+    field = rows.T.reshape(1, 2, 32, 16).requires_grad_(True)
+    head.velocity_map_head.register_forward_hook(lambda m, i, o: field)
+    out = head(torch.randn(1, C, 32, 16))
+    boxes = out["det_boxes"]  # (L, 1, N, 10)
+    inside = ((boxes[..., 0].abs() < 31.0) & (boxes[..., 1].abs() < 15.0))
+    assert inside.any()
+    assert torch.allclose(boxes[..., 8:10][inside], boxes[..., :2][inside], atol=1e-4)
+    boxes[..., 8:10].sum().backward()
+    assert field.grad is not None and field.grad.abs().sum() > 0

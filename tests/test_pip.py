@@ -83,7 +83,8 @@ def test_total_loss_reaches_every_trainable_parameter(query_init: str) -> None:
     DETR does, so the gradient into the BEV positional embedding is exactly 0 at step 0).
     """
     torch.manual_seed(0)
-    module = build_module(compose("train", [*TINY, "model/map_filter=distance", f"model.det_head.query_init={query_init}"]))
+    module = build_module(compose("train", [*TINY, "model/map_filter=distance", "model/det_head=detr",
+                                            f"model.det_head.query_init={query_init}"]))
     batch = collate_samples([sample(2), sample(3)])
     opt = torch.optim.SGD(module.parameters(), lr=1e-2)
     for _ in range(2):
@@ -216,3 +217,27 @@ def test_a_decoder_s_own_loss_terms_are_weighted_and_named() -> None:
     assert torch.allclose(losses["loss_weighted/toy"], 0.5 * losses["loss/toy"])
     with pytest.raises(ConfigError, match="toy"):
         MultiTaskLoss({**weights, "bogus": 1.0}, module.model)
+
+
+@pytest.mark.parametrize("encoder", ["bevformer", "lss"])
+def test_velocity_history_hands_the_aligned_previous_bev_to_the_det_head(encoder: str) -> None:
+    """det_head.velocity_history=true: PIP hands the encoder's aligned previous-frame BEV to the det head,
+    so the dense velocity map changes when only the history frame's images do, and the total loss
+    reaches the velocity head; with bevformer and with lss (the default forward_with_history)."""
+    torch.manual_seed(0)
+    opts = ["model/det_head=detr", "model.det_head.dense_velocity=true", "model.det_head.velocity_history=true",
+            "model.det_head.velocity_from_map=true", f"model/bev_encoder={encoder}"]
+    module = build_module(compose("train", [*TINY, *opts]))
+    module.eval()
+    batch = collate_samples([sample(4), sample(5)])
+    other = collate_samples([sample(4), sample(5)])
+    other.imgs[:, 0] = torch.randn_like(other.imgs[:, 0])
+    with torch.no_grad():
+        a, b = module.model(batch), module.model(other)
+    assert a.det_velocity_map.shape == (2, 2, 16, 16)
+    assert (a.det_velocity_map - b.det_velocity_map).abs().mean() > 1e-5
+    module.train()
+    losses = module.criterion(module.model(batch), batch)
+    losses["loss/total"].backward()
+    head = module.model.det_head.velocity_map_head
+    assert all(p.grad is not None and p.grad.any() for p in head.parameters())

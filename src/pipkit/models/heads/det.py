@@ -111,6 +111,29 @@ def decode_boxes(
     return boxes, centre_uv
 
 
+def sample_bev(grid: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Bilinear values of ``grid (B, D, H, W)`` at normalized ego points ``uv (B, N, 2)`` (u along
+    the rows, ego x; v along the columns, ego y; cell centres at (i + 0.5) / H) -> ``(B, N, D)``;
+    points outside the grid read the border."""
+    xy = torch.stack([uv[..., 1], uv[..., 0]], dim=-1) * 2 - 1  # grid_sample: x = column, y = row
+    out = F.grid_sample(grid, xy.unsqueeze(2).to(grid.dtype), mode="bilinear", padding_mode="border",
+                        align_corners=False)
+    return out.squeeze(-1).transpose(1, 2)
+
+
+def _velocity_map_head(embed_dims: int, num_convs: int) -> nn.Sequential:
+    """(B, C or 2C, H, W) -> (B, 2, H, W): ``num_convs`` 3x3 convs (dilations 1, 2, 4, ...; the first
+    takes 2C channels when there is more than one, i.e. with the history BEV) with GroupNorm and
+    ReLU, then a 1x1 conv to (vx, vy)."""
+    c = embed_dims
+    layers: list[nn.Module] = []
+    for i in range(num_convs):
+        c_in = 2 * c if (i == 0 and num_convs > 1) else c
+        layers += [nn.Conv2d(c_in, c, 3, padding=2**i, dilation=2**i), nn.GroupNorm(math.gcd(32, c), c),
+                   nn.ReLU(inplace=True)]
+    return nn.Sequential(*layers, nn.Conv2d(c, 2, 1))
+
+
 @register("det_head", "detr")
 class DETRDetHead(DetHead):
     """DETR detection head with iterative reference-point refinement; see the module docstring.
@@ -135,6 +158,13 @@ class DETRDetHead(DetHead):
         dense_velocity: with ``query_init="heatmap"``, a CenterPoint-style conv head also
             predicts a BEV velocity map ``det_velocity_map (B, 2, H_bev, W_bev)`` (m/s), trained
             at the GT centres (loss term ``det_vel_map``).
+        velocity_history: the dense velocity head also sees the encoder's previous-frame BEV
+            aligned to the current ego frame (BEVDet4D-style: concat -> 3x3 convs with
+            dilations 1, 2, 4, so it reaches +-7 cells), so a cell can compare where things are
+            with where they were; the head then ``needs_history_bev``. Needs ``dense_velocity``.
+        velocity_from_map: each box's velocity is the dense velocity map at the box centre
+            (bilinear) plus the query's own velocity output (CenterPoint reads velocity from the
+            dense head at the peak). Needs ``dense_velocity``.
     """
 
     def __init__(
@@ -152,6 +182,8 @@ class DETRDetHead(DetHead):
         nms_kernel: int = 3,
         velocity_scale_mps: float = 1.0,
         dense_velocity: bool = False,
+        velocity_history: bool = False,
+        velocity_from_map: bool = False,
     ) -> None:
         super().__init__()
         if query_init not in QUERY_INITS:
@@ -184,15 +216,13 @@ class DETRDetHead(DetHead):
             self.class_embedding = nn.Embedding(num_classes, embed_dims)
         if dense_velocity and query_init != "heatmap":
             raise ValueError("dense_velocity needs query_init='heatmap' (it is trained at the heatmap's GT centres)")
+        for name, on in (("velocity_history", velocity_history), ("velocity_from_map", velocity_from_map)):
+            if on and not dense_velocity:
+                raise ValueError(f"{name} needs dense_velocity=true")
+        self.needs_history_bev = bool(velocity_history)
+        self.velocity_from_map = bool(velocity_from_map)
         self.velocity_map_head = (
-            nn.Sequential(
-                nn.Conv2d(embed_dims, embed_dims, 3, padding=1),
-                nn.GroupNorm(math.gcd(32, embed_dims), embed_dims),
-                nn.ReLU(inplace=True),
-                nn.Conv2d(embed_dims, 2, 1),
-            )
-            if dense_velocity
-            else None
+            _velocity_map_head(embed_dims, 3 if velocity_history else 1) if dense_velocity else None
         )
         self.ref_pos_mlp = mlp(embed_dims, embed_dims, embed_dims, 2)
         self.layers = nn.ModuleList(
@@ -216,11 +246,13 @@ class DETRDetHead(DetHead):
         for branch in self.reg_branches:
             nn.init.zeros_(branch[-1].bias)
 
-    def forward(self, bev: torch.Tensor) -> dict[str, torch.Tensor]:
+    def forward(self, bev: torch.Tensor, history_bev: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Detect agents.
 
         Args:
             bev: ``(B, C, H_bev, W_bev)``.
+            history_bev: ``(B, C, H_bev, W_bev)``, the previous frame's BEV aligned to the
+                current ego frame; required with ``velocity_history``, refused without.
 
         Returns:
             dict with ``det_logits (L, B, N_A, num_classes)``, ``det_boxes (L, B, N_A, 10)``
@@ -230,8 +262,13 @@ class DETRDetHead(DetHead):
             (each query's peak probability, no gradient).
         """
         extra: dict[str, torch.Tensor] = {}
+        if (history_bev is not None) != self.needs_history_bev:
+            raise ValueError("detr: history_bev is " + ("required (velocity_history=true)" if self.needs_history_bev
+                                                        else "only taken with velocity_history=true"))
         if self.velocity_map_head is not None:
-            extra["det_velocity_map"] = self.velocity_map_head(bev) * self.velocity_scale_mps
+            vel_in = bev if history_bev is None else torch.cat([bev, history_bev], dim=1)
+            extra["det_velocity_map"] = self.velocity_map_head(vel_in) * self.velocity_scale_mps
+        velocity_map = extra["det_velocity_map"] if self.velocity_from_map else None
         if self.query_init == "heatmap":
             pos_embed, query, reference, extra["det_heatmap"], extra["det_query_scores"] = self._heatmap_queries(bev)
         else:
@@ -241,6 +278,8 @@ class DETRDetHead(DetHead):
             query_pos = pos_embed + self.ref_pos_mlp(sine_embedding(reference, self.embed_dims // 2))
             query = layer(query, query_pos, reference, bev)
             boxes, centre_uv = decode_boxes(reg_branch(query), reference, self.bev_range_m, self.velocity_scale_mps)
+            if velocity_map is not None:
+                boxes = torch.cat([boxes[..., :8], boxes[..., 8:10] + sample_bev(velocity_map, centre_uv)], dim=-1)
             all_logits.append(cls_branch(query))
             all_boxes.append(boxes)
             reference = centre_uv.detach()
@@ -271,4 +310,4 @@ class DETRDetHead(DetHead):
         return pos_embed, content, cell_uv(cells, (h, w)).to(bev.dtype), heatmap, peak_scores
 
 
-__all__ = ["BOX_CODE_SIZE", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "heatmap_peaks"]
+__all__ = ["BOX_CODE_SIZE", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "heatmap_peaks", "sample_bev"]
