@@ -251,6 +251,28 @@ def test_velocity_prior_adds_the_constant_velocity_step_to_every_mode() -> None:
         dec(torch.randn(B, N_A, K, 2 * C), None)
 
 
+def test_velocity_input_lets_offsets_and_scores_depend_on_the_agents_velocity() -> None:
+    """velocity_input: the same queries with another agent velocity give other offsets and mode scores
+    (without it they do not depend on the velocity); the MLPs take 2C + 3 inputs; no velocity is an error."""
+    torch.manual_seed(0)
+    dec = RegressionDecoder(embed_dims=C, num_modes=K, num_future_steps=T_F, velocity_input=True)
+    plain = RegressionDecoder(embed_dims=C, num_modes=K, num_future_steps=T_F)
+    assert dec.reg[0].in_features == 2 * C + 3 and dec.cls[0].in_features == 2 * C + 3
+
+    def ctx(velocity: torch.Tensor) -> MotionContext:
+        return MotionContext(agent_xy=torch.zeros(B, N_A, 2), map_pts=torch.zeros(B, 1, 2, 2),
+                             map_mask=torch.zeros(B, N_A, 1, dtype=torch.bool), map_scores=torch.zeros(B, 1),
+                             agent_velocity_mps=velocity)
+
+    q = torch.randn(B, N_A, K, 2 * C)
+    slow, fast = ctx(torch.zeros(B, N_A, 2)), ctx(torch.full((B, N_A, 2), 6.0))
+    a, b = dec(q, slow), dec(q, fast)
+    assert not torch.allclose(a["traj"], b["traj"]) and not torch.allclose(a["mode_logits"], b["mode_logits"])
+    assert torch.equal(plain(q, slow)["traj"], plain(q, fast)["traj"])
+    with pytest.raises(ValueError, match="agent_velocity_mps"):
+        dec(q, None)
+
+
 def test_cumulate_hand_case_and_broadcast_of_the_start() -> None:
     """cumulate adds the running sum of offsets to the start; a (B, N_A, 2) start serves every mode."""
     offsets = torch.tensor([[1.0, 0.0], [1.0, 1.0], [0.0, -2.0]])

@@ -5,6 +5,7 @@ embed_dims: ${model.embed_dims}
 num_modes: ${model.num_modes}
 num_future_steps: ${model.num_future_steps}
 hidden_dims: null        # null: 2 * embed_dims
-offset_scale_m: 1.0      # metres per output unit (1.0: raw metres; the demo uses 3)
+offset_scale_m: 1.0      # metres per output unit (1.0: raw metres)
 velocity_prior: false    # true: offsets are residuals from the det head's constant-velocity path
 step_s: 0.5              # seconds between future steps (2 Hz), for velocity_prior
+velocity_input: false    # true: the MLPs also read the det head's velocity (vx, vy, speed) / 5 m/s

@@ -28,6 +28,10 @@ def _mlp(in_dims: int, hidden_dims: int, out_dims: int, out_bias: bool = True) -
     )
 
 
+VELOCITY_UNIT_MPS = 5.0
+"""Scale of the velocity features of ``velocity_input``."""
+
+
 @register("traj_decoder", "regression")
 class RegressionDecoder(TrajDecoder):
     """Per-mode MLP regression of T_f offsets and a mode score.
@@ -45,6 +49,10 @@ class RegressionDecoder(TrajDecoder):
             to every step of every mode, so the MLP regresses the residual from a
             constant-velocity path (off: the MLP's offsets alone, as PIP).
         step_s: time between future steps (2 Hz key frames: 0.5 s); used by ``velocity_prior``.
+        velocity_input: both MLPs also read the agent's velocity (``context.agent_velocity_mps``
+            as ``(vx, vy, speed) / 5 m/s``), so the offsets and the mode scores can depend on
+            which way and how fast the det head saw the agent move (the motion queries come from
+            the det queries, which need not carry it).
     """
 
     def __init__(
@@ -56,6 +64,7 @@ class RegressionDecoder(TrajDecoder):
         offset_scale_m: float = 1.0,
         velocity_prior: bool = False,
         step_s: float = 0.5,
+        velocity_input: bool = False,
     ) -> None:
         super().__init__()
         self.in_dims = 2 * int(embed_dims)
@@ -67,10 +76,12 @@ class RegressionDecoder(TrajDecoder):
         if not step_s > 0:
             raise ValueError(f"step_s must be positive, got {step_s}")
         self.velocity_prior, self.step_s = bool(velocity_prior), float(step_s)
+        self.velocity_input = bool(velocity_input)
         hidden = int(hidden_dims) if hidden_dims is not None else self.in_dims
-        self.reg = _mlp(self.in_dims, hidden, self.num_future_steps * 2)
+        mlp_in = self.in_dims + (3 if self.velocity_input else 0)
+        self.reg = _mlp(mlp_in, hidden, self.num_future_steps * 2)
         # no output bias: a bias shared by the K modes cancels in the softmax over modes
-        self.cls = _mlp(self.in_dims, hidden, 1, out_bias=False)
+        self.cls = _mlp(mlp_in, hidden, 1, out_bias=False)
 
     def forward(self, motion_queries: torch.Tensor, context: MotionContext | None = None) -> dict[str, torch.Tensor]:
         """``motion_queries (B, N_A, K, 2C)`` -> ``traj (B, N_A, K, T_f, 2)``, ``mode_logits (B, N_A, K)``.
@@ -84,9 +95,17 @@ class RegressionDecoder(TrajDecoder):
             )
         if motion_queries.shape[2] != self.num_modes:
             raise ValueError(f"regression decoder built for {self.num_modes} modes, got {motion_queries.shape[2]}")
-        traj = self.reg(motion_queries).unflatten(-1, (self.num_future_steps, 2)) * self.offset_scale_m
-        if self.velocity_prior:
+        velocity = None
+        if self.velocity_prior or self.velocity_input:
             if context is None or context.agent_velocity_mps is None:
-                raise ValueError("regression decoder with velocity_prior=true needs MotionContext.agent_velocity_mps")
-            traj = traj + (context.agent_velocity_mps * self.step_s)[:, :, None, None, :].to(traj)
-        return {"traj": traj, "mode_logits": self.cls(motion_queries).squeeze(-1)}
+                raise ValueError("regression decoder with velocity_prior / velocity_input needs "
+                                 "MotionContext.agent_velocity_mps")
+            velocity = context.agent_velocity_mps.to(motion_queries)  # (B, N_A, 2)
+        x = motion_queries
+        if self.velocity_input:
+            feats = torch.cat([velocity, velocity.norm(dim=-1, keepdim=True)], dim=-1) / VELOCITY_UNIT_MPS
+            x = torch.cat([x, feats[:, :, None].expand(-1, -1, x.shape[2], -1)], dim=-1)
+        traj = self.reg(x).unflatten(-1, (self.num_future_steps, 2)) * self.offset_scale_m
+        if self.velocity_prior:
+            traj = traj + (velocity * self.step_s)[:, :, None, None, :]
+        return {"traj": traj, "mode_logits": self.cls(x).squeeze(-1)}
