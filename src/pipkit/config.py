@@ -24,6 +24,23 @@ from pipkit.errors import ConfigError
 _ABSENT = object()
 
 
+def cpu_precision() -> str:
+    """Lightning precision for CPU training here: ``bf16-mixed`` where oneDNN runs bfloat16
+    (AVX-512 / AMX CPUs: a demo step took 0.44 s against 0.61-0.71 s in fp32 on the 2-core
+    machine), else ``32-true`` (elsewhere bf16 is emulated and slower). The config resolver
+    ``${cpu_precision:}``."""
+    import torch
+
+    try:
+        native = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        native = False
+    return "bf16-mixed" if native else "32-true"
+
+
+OmegaConf.register_new_resolver("cpu_precision", cpu_precision, replace=True)
+
+
 def config_root() -> Path:
     """The directory of ``train.yaml``: ``pipkit/conf`` in a wheel, ``<repo>/conf`` in a checkout."""
     here = Path(__file__).resolve().parent

@@ -76,13 +76,19 @@ def postprocess(
     mean with the query's heatmap peak probability, ``sqrt(p_cls * p_peak)``.
     """
     batch = len(metas)
-    agents = _agents(out, max_agents, batch)
-    maps = _maps(out, max_map_elements, batch)
+    agents = _float32(_agents(out, max_agents, batch))
+    maps = _float32(_maps(out, max_map_elements, batch))
     return [
         Predictions(**{k: (v[i] if v is not None else None) for k, v in agents.items()},
                     **{k: v[i] for k, v in maps.items()}, meta=metas[i])
         for i in range(batch)
     ]
+
+
+def _float32(fields: dict[str, torch.Tensor | None]) -> dict[str, torch.Tensor | None]:
+    """Floating tensors as float32: a model run under autocast (bf16 on CPU, fp16 on GPU) gives
+    half-precision outputs, which numpy (bf16) and the metrics should not see."""
+    return {k: v.float() if v is not None and v.is_floating_point() else v for k, v in fields.items()}
 
 
 def _agents(out: PIPOutput, max_agents: int, batch: int) -> dict[str, torch.Tensor | None]:
