@@ -39,9 +39,11 @@ def prediction_panel(
     view: BEVView | None = None,
     score_threshold: float = 0.3,
     map_score_threshold: float = 0.3,
-    max_modes: int = 6,
+    max_modes: int = 3,
 ) -> np.ndarray:
-    """GT (dimmed) under the predictions: map elements, boxes and each agent's modes by colour."""
+    """GT (dimmed) under the predictions: map elements, boxes and each agent's ``max_modes``
+    best-scored modes by colour, the best one drawn thicker (it is the one a reader compares with
+    the GT future; six thin modes per agent hide it)."""
     view = view or BEVView()
     canvas = gt_layer(sample, view)
     keep_map = pred.map_scores.numpy() >= map_score_threshold
@@ -52,13 +54,15 @@ def prediction_panel(
         trajs = pred.trajs.numpy()[keep]
         mode_scores = pred.mode_scores.numpy()[keep]
         for box, modes, scores in zip(boxes, trajs, mode_scores, strict=False):
-            for rank, k in enumerate(np.argsort(-scores)[:max_modes]):
+            ranked = list(enumerate(np.argsort(-scores)[:max_modes]))
+            for rank, k in ranked[::-1]:  # the best mode last, on top
                 color = MODE_COLORS_BGR[rank % len(MODE_COLORS_BGR)]
-                draw_path(canvas, view, np.concatenate([box[None, :2], modes[k]]), color, 1, dots=False)
+                draw_path(canvas, view, np.concatenate([box[None, :2], modes[k]]), color, 2 if rank == 0 else 1,
+                          dots=False)
     draw_boxes(canvas, view, boxes, pred.labels.numpy()[keep], thickness=1)
     draw_ego(canvas, view)
     text = f"pred: {int(keep.sum())} agents >= {score_threshold}, {int(keep_map.sum())} map >= {map_score_threshold}"
     cv2.putText(canvas, text, (8, canvas.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, TEXT_BGR, 1, cv2.LINE_AA)
-    cv2.putText(canvas, "GT dimmed, predictions bright; modes red > orange > yellow > green ...", (8, 20),
+    cv2.putText(canvas, "GT dimmed, predictions bright; best mode thick red > orange > yellow", (8, 20),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.45, TEXT_BGR, 1, cv2.LINE_AA)
     return canvas
