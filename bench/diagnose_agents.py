@@ -9,7 +9,8 @@ no score threshold), and the matched *dynamic* agents (every class but barrier a
 traffic_cone) with a complete 6 s future are kept. For them the table gives mean and median
 of: centre error (m), heading error (rad, and modulo pi), velocity error (m/s), predicted and
 GT speed, the norm of the predicted (sin, cos), and the final displacement (m) after
-``T_f`` steps of the model's best mode, of standing still, and of constant velocity with the
+``T_f`` steps of the model's best mode, of its highest-scored mode (what a picture shows
+first), of standing still, and of constant velocity with the
 predicted and with the GT velocity, every path started at the GT centre (so perception of the
 position does not enter the FDE columns). The same for the agents faster than 5 m/s, with the
 cosine between predicted and GT velocity.
@@ -70,7 +71,10 @@ def agent_rows(out, batch, b: int, step_s: float) -> dict[str, torch.Tensor] | N
     }
     if out.traj is not None:
         paths = cumulate(out.traj[b, q], start)  # (n, K, T_f, 2)
-        rows["minfde_model_m"] = (paths[:, :, -1] - future[:, None, -1]).norm(dim=-1).min(-1).values
+        fde = (paths[:, :, -1] - future[:, None, -1]).norm(dim=-1)  # (n, K)
+        rows["minfde_model_m"] = fde.min(-1).values
+        top = out.mode_logits[b, q].argmax(-1)
+        rows["fde_top_mode_m"] = fde.gather(1, top[:, None]).squeeze(1)
     return rows
 
 
