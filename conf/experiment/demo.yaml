@@ -4,6 +4,11 @@
 defaults:
   - override /data: synthetic
   - override /trainer: cpu
+  # velocity from comparing the current BEV with the aligned previous one, and trajectories
+  # that start from it: the variant that first moved the predicted speed off 0 here (README)
+  - override /model/bev_encoder: bevformer_fusion
+  - override /model/det_head: detr_velocity
+  - override /model/traj_decoder: regression_cv
 
 data:
   image_size: [96, 176]
@@ -39,7 +44,12 @@ optim:
   warmup_steps: 50
   time_budget_s: 480      # the cosine follows wall time: ~8 min of training on 2 cores
 
+loss:
+  weights:
+    det_vel_map: 1.0
+
 trainer:
+  precision: ${cpu_precision:}  # bf16-mixed where the CPU has native bf16 (AVX-512 / AMX), else 32-true
   max_epochs: 4           # not reached on 2 cores: max_time ends the run
   max_time: "00:00:09:00"
   log_every_n_steps: 10
