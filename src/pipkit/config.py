@@ -26,9 +26,8 @@ _ABSENT = object()
 
 def cpu_precision() -> str:
     """Lightning precision for CPU training here: ``bf16-mixed`` where oneDNN runs bfloat16
-    (AVX-512 / AMX CPUs: a demo step took 0.44 s against 0.61-0.71 s in fp32 on the 2-core
-    machine), else ``32-true`` (elsewhere bf16 is emulated and slower). The config resolver
-    ``${cpu_precision:}``."""
+    (AVX-512 / AMX CPUs; ``bench/bench_precision.py`` times a demo step both ways), else
+    ``32-true`` (elsewhere bf16 is emulated and slower). The config resolver ``${cpu_precision:}``."""
     import torch
 
     try:
