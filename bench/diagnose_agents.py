@@ -87,6 +87,18 @@ def table(rows: dict[str, list[torch.Tensor]], title: str) -> str:
     return "\n".join(lines)
 
 
+def checkpoint_and_data(ckpt: str, overrides: list[str], batch_size: int):
+    """(the checkpoint's model in eval mode, the set-up ``experiment=demo`` data module with
+    ``overrides``), on 2 threads, with the sample-picking seed fixed."""
+    torch.set_num_threads(2)
+    cfg = compose("train", ["experiment=demo", "data.num_workers=0", f"data.batch_size={batch_size}", *overrides])
+    dm = build_datamodule(cfg)
+    dm.setup("fit")
+    model, _, _ = load_checkpoint_model(ckpt)
+    torch.manual_seed(0)
+    return model, dm
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("ckpt")
@@ -94,12 +106,7 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=40)
     parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
     args = parser.parse_args()
-    torch.set_num_threads(2)
-    cfg = compose("train", ["experiment=demo", "data.num_workers=0", "data.batch_size=2", *args.override])
-    dm = build_datamodule(cfg)
-    dm.setup("fit")
-    model, _, _ = load_checkpoint_model(args.ckpt)
-    torch.manual_seed(0)
+    model, dm = checkpoint_and_data(args.ckpt, args.override, batch_size=2)
     loader = dm.dataloader(args.split, shuffle=True)
     step_s = 0.5
     every: dict[str, list[torch.Tensor]] = {}

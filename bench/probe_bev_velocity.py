@@ -30,13 +30,12 @@ import math
 
 import torch
 import torch.nn.functional as F
+from diagnose_agents import checkpoint_and_data  # bench/ is on sys.path when a script there runs
 from torch import nn
 
-from pipkit.config import compose
 from pipkit.data.classes import DYNAMIC_LABELS
 from pipkit.losses.heatmap import centre_cells
-from pipkit.models.bev.bevformer import _temporal_fusion
-from pipkit.tasks import build_datamodule, load_checkpoint_model
+from pipkit.models.bev.bevformer import temporal_fusion_convs
 
 FAST_MPS = 5.0
 
@@ -55,12 +54,13 @@ def collect(model, loader, samples: int) -> dict[str, torch.Tensor]:
         with torch.no_grad():
             for batch in loader:
                 seen.clear()
-                bev = model.encode(batch)
+                bev, history = model.encode_with_history(batch)
                 layer = seen["layer"].transpose(1, 2).reshape(bev.shape)
                 prev = seen.get("prev")
                 prev = layer if prev is None else prev.transpose(1, 2).reshape(bev.shape)
                 if head is not None:
-                    own.append(head(bev) * model.det_head.velocity_scale_mps)
+                    vel_in = bev if history is None else torch.cat([bev, history], dim=1)
+                    own.append(head(vel_in) * model.det_head.velocity_scale_mps)
                 for b in range(bev.shape[0]):
                     boxes, labels = batch.gt_boxes[b], batch.gt_labels[b]
                     cell, inside = centre_cells(boxes[:, :2], (h, w), enc.bev_range_m)
@@ -89,7 +89,7 @@ class Probe(nn.Module):
         super().__init__()
         self.kind, self.radius = kind, radius
         if kind == "fusion":  # the model's own path: zero-init BEVDet4D fusion, then the dense-velocity head
-            self.fusion = _temporal_fusion(c, 3)
+            self.fusion = temporal_fusion_convs(c, 3)
             self.head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.GroupNorm(math.gcd(32, c), c), nn.ReLU(),
                                       nn.Conv2d(c, 2, 1))
             return
@@ -182,12 +182,7 @@ def main() -> None:
                         choices=["current", "concat", "corr", "fusion"])
     parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
     args = parser.parse_args()
-    torch.set_num_threads(2)
-    cfg = compose("train", ["experiment=demo", "data.num_workers=0", "data.batch_size=4", *args.override])
-    dm = build_datamodule(cfg)
-    dm.setup("fit")
-    model, _, _ = load_checkpoint_model(args.ckpt)
-    torch.manual_seed(0)
+    model, dm = checkpoint_and_data(args.ckpt, args.override, batch_size=4)
     train = collect(model, dm.dataloader("train", shuffle=True), args.train_samples)
     val = collect(model, dm.dataloader("val", shuffle=True), args.val_samples)
     rows = {"zero": score(lambda s: torch.zeros(len(s), 2, *val["current"].shape[-2:]), val)}

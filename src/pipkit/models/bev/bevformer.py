@@ -321,7 +321,7 @@ class BEVFormerEncoder(BEVEncoder):
         )
         if int(temporal_conv_layers) < 0:
             raise ConfigError(f"bevformer: temporal_conv_layers must be >= 0, got {temporal_conv_layers}")
-        self.temporal_fusion = _temporal_fusion(c, int(temporal_conv_layers)) if temporal_conv_layers else None
+        self.temporal_fusion = temporal_fusion_convs(c, int(temporal_conv_layers)) if temporal_conv_layers else None
 
     def forward_with_history(self, feats, img_from_ego, ego_from_past, image_size_hw):
         """``(bev, history_bev)``: see :meth:`forward` with ``return_history=True``."""
@@ -430,7 +430,7 @@ class BEVFormerEncoder(BEVEncoder):
         return (grid, past) if return_history else grid
 
 
-def _temporal_fusion(channels: int, num_layers: int) -> nn.Sequential:
+def temporal_fusion_convs(channels: int, num_layers: int) -> nn.Sequential:
     """(B, 2C, H, W) -> (B, C, H, W): ``num_layers`` 3x3 convs, dilations 1, 2, 4, ..., the last zero-initialized."""
     layers: list[nn.Module] = []
     for i in range(num_layers):
@@ -443,4 +443,4 @@ def _temporal_fusion(channels: int, num_layers: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-__all__ = ["BEVFormerEncoder", "BEVFormerLayer", "SpatialCrossAttention", "TemporalSelfAttention"]
+__all__ = ["BEVFormerEncoder", "BEVFormerLayer", "SpatialCrossAttention", "TemporalSelfAttention", "temporal_fusion_convs"]
