@@ -8,6 +8,9 @@ N_P points per instance, K modes, T_f future steps, C channels).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
+import torch
 from torch import nn
 from torch.utils.data import Dataset
 
@@ -37,13 +40,17 @@ class BEVEncoder(nn.Module):
     frame, for heads that compare the two frames.
     """
 
-    def forward_with_history(self, feats, img_from_ego, ego_from_past, image_size_hw):
+    def forward_with_history(
+        self,
+        feats: list[torch.Tensor],
+        img_from_ego: torch.Tensor,
+        ego_from_past: torch.Tensor,
+        image_size_hw: Sequence[int],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(bev, history_bev)``, both ``(B, C, H_bev, W_bev)``: the current frame's BEV and the
         previous frame's, warped into the current ego frame. By default the previous frame's BEV
         is this encoder's BEV of that frame alone (one more pass, without gradients); with T_h = 1
         it is the current BEV. An encoder that already builds it (bevformer) returns its own."""
-        import torch
-
         from pipkit.models.bev.grid import warp_bev
 
         bev = self(feats, img_from_ego, ego_from_past, image_size_hw)

@@ -133,12 +133,9 @@ class PIP(nn.Module):
             if got != tuple(shape):
                 raise DataError(f"batch field {name} has shape {got}, expected {tuple(shape)}")
 
-    def encode(self, batch: Batch) -> torch.Tensor:
-        """Images -> the current frame's BEV (B, C, H_bev, W_bev)."""
-        return self.encode_with_history(batch)[0]
-
     def encode_with_history(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Images -> (current BEV, the aligned previous-frame BEV when the det head needs it, else None)."""
+        """Images -> (the current frame's BEV (B, C, H_bev, W_bev), the aligned previous-frame BEV
+        when the det head needs it, else None)."""
         b, t, v = batch.imgs.shape[:3]
         if t > 1 and not getattr(self.bev_encoder, "history_grad", True):
             # History frames feed only the (gradient-free) history BEVs: skip their backward.

@@ -323,7 +323,13 @@ class BEVFormerEncoder(BEVEncoder):
             raise ConfigError(f"bevformer: temporal_conv_layers must be >= 0, got {temporal_conv_layers}")
         self.temporal_fusion = temporal_fusion_convs(c, int(temporal_conv_layers)) if temporal_conv_layers else None
 
-    def forward_with_history(self, feats, img_from_ego, ego_from_past, image_size_hw):
+    def forward_with_history(
+        self,
+        feats: list[torch.Tensor],
+        img_from_ego: torch.Tensor,
+        ego_from_past: torch.Tensor,
+        image_size_hw: Sequence[int],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(bev, history_bev)``: see :meth:`forward` with ``return_history=True``."""
         return self(feats, img_from_ego, ego_from_past, image_size_hw, return_history=True)
 
