@@ -12,5 +12,5 @@ query_init: learned       # learned (BEVFormer / ViP3D) | heatmap (TransFusion-s
 nms_kernel: 3             # max-pool window of the heatmap peak selection
 velocity_scale_mps: 1.0   # velocity outputs in units of this (1.0: BEVFormer's raw m/s)
 dense_velocity: false     # true (heatmap init only): CenterPoint-style dense velocity map, loss term det_vel_map
-velocity_history: false   # true: the dense velocity head also sees the aligned previous-frame BEV (bevformer)
+velocity_history: false   # true: the dense velocity head also sees the aligned previous-frame BEV
 velocity_from_map: false  # true: box velocity = the dense velocity map at the box centre + the query's output

@@ -67,6 +67,15 @@ def ego_xy_to_grid(xy: torch.Tensor, bev_range_m: Sequence[float]) -> torch.Tens
     return torch.stack([gx, gy], dim=-1)
 
 
+def sample_bev(grid: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
+    """Bilinear values of ``grid (B, D, H, W)`` at normalized ego points ``uv (B, N, 2)`` (u along
+    the rows = ego x, v along the columns = ego y, cell centres at (i + 0.5) / H, the heads'
+    reference-point convention) -> ``(B, N, D)``; points outside the grid read the border."""
+    xy = uv.flip(-1).to(grid.dtype) * 2 - 1  # grid_sample's (x = column = v, y = row = u)
+    out = F.grid_sample(grid, xy.unsqueeze(2), mode="bilinear", padding_mode="border", align_corners=False)
+    return out.squeeze(-1).transpose(1, 2)
+
+
 def bev_reference_points(
     bev_shape: Sequence[int], device: torch.device | str | None = None, dtype: torch.dtype = torch.float32
 ) -> torch.Tensor:
@@ -176,5 +185,6 @@ __all__ = [
     "ego_xy_to_grid",
     "pillar_points",
     "project_to_images",
+    "sample_bev",
     "warp_bev",
 ]

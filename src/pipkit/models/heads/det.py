@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pipkit.bases import DetHead
+from pipkit.models.bev.grid import sample_bev
 from pipkit.models.heads.common import (
     DecoderLayer,
     bias_for_prior,
@@ -111,26 +112,14 @@ def decode_boxes(
     return boxes, centre_uv
 
 
-def sample_bev(grid: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
-    """Bilinear values of ``grid (B, D, H, W)`` at normalized ego points ``uv (B, N, 2)`` (u along
-    the rows, ego x; v along the columns, ego y; cell centres at (i + 0.5) / H) -> ``(B, N, D)``;
-    points outside the grid read the border."""
-    xy = torch.stack([uv[..., 1], uv[..., 0]], dim=-1) * 2 - 1  # grid_sample: x = column, y = row
-    out = F.grid_sample(grid, xy.unsqueeze(2).to(grid.dtype), mode="bilinear", padding_mode="border",
-                        align_corners=False)
-    return out.squeeze(-1).transpose(1, 2)
-
-
-def _velocity_map_head(embed_dims: int, num_convs: int) -> nn.Sequential:
-    """(B, C or 2C, H, W) -> (B, 2, H, W): ``num_convs`` 3x3 convs (dilations 1, 2, 4, ...; the first
-    takes 2C channels when there is more than one, i.e. with the history BEV) with GroupNorm and
-    ReLU, then a 1x1 conv to (vx, vy)."""
+def _velocity_map_head(in_channels: int, embed_dims: int, num_convs: int) -> nn.Sequential:
+    """(B, in_channels, H, W) -> (B, 2, H, W): ``num_convs`` 3x3 convs to ``embed_dims`` channels
+    (dilations 1, 2, 4, ...) with GroupNorm and ReLU, then a 1x1 conv to (vx, vy)."""
     c = embed_dims
     layers: list[nn.Module] = []
     for i in range(num_convs):
-        c_in = 2 * c if (i == 0 and num_convs > 1) else c
-        layers += [nn.Conv2d(c_in, c, 3, padding=2**i, dilation=2**i), nn.GroupNorm(math.gcd(32, c), c),
-                   nn.ReLU(inplace=True)]
+        layers += [nn.Conv2d(in_channels if i == 0 else c, c, 3, padding=2**i, dilation=2**i),
+                   nn.GroupNorm(math.gcd(32, c), c), nn.ReLU(inplace=True)]
     return nn.Sequential(*layers, nn.Conv2d(c, 2, 1))
 
 
@@ -153,8 +142,7 @@ class DETRDetHead(DetHead):
         velocity_scale_mps: the velocity outputs are in units of this many m/s (1.0:
             BEVFormer's raw m/s). Under Adam an output moves about ``lr`` per step whatever the
             loss scale, so a larger unit reaches 5-15 m/s in fewer steps. On the demo it did not
-            make velocity learn, because velocity is not perceived there (README, "Why the
-            trajectories do not follow yet").
+            make velocity learn on its own (README, "Velocity and trajectories").
         dense_velocity: with ``query_init="heatmap"``, a CenterPoint-style conv head also
             predicts a BEV velocity map ``det_velocity_map (B, 2, H_bev, W_bev)`` (m/s), trained
             at the GT centres (loss term ``det_vel_map``).
@@ -222,7 +210,9 @@ class DETRDetHead(DetHead):
         self.needs_history_bev = bool(velocity_history)
         self.velocity_from_map = bool(velocity_from_map)
         self.velocity_map_head = (
-            _velocity_map_head(embed_dims, 3 if velocity_history else 1) if dense_velocity else None
+            _velocity_map_head(2 * embed_dims, embed_dims, 3) if velocity_history
+            else _velocity_map_head(embed_dims, embed_dims, 1) if dense_velocity
+            else None
         )
         self.ref_pos_mlp = mlp(embed_dims, embed_dims, embed_dims, 2)
         self.layers = nn.ModuleList(
@@ -310,4 +300,4 @@ class DETRDetHead(DetHead):
         return pos_embed, content, cell_uv(cells, (h, w)).to(bev.dtype), heatmap, peak_scores
 
 
-__all__ = ["BOX_CODE_SIZE", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "heatmap_peaks", "sample_bev"]
+__all__ = ["BOX_CODE_SIZE", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "heatmap_peaks"]
