@@ -25,6 +25,7 @@ optim:
   warmup_steps: 100
   min_lr_ratio: 0.01
   time_budget_s: null     # set: the cosine follows wall time over this budget (demo)
+  lr_mult: null           # {parameter-name prefix: lr factor}: optim.lr_mult={model.det_head.velocity_map_head:5}
 
 postprocess:
   max_agents: 100

@@ -4,14 +4,15 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import lightning as L
 import torch
+from torch import nn
 
 from pipkit.data.types import Batch
-from pipkit.errors import PipkitError
+from pipkit.errors import ConfigError, PipkitError
 from pipkit.losses.multitask import MultiTaskLoss
 from pipkit.models.pip import PIP
 from pipkit.models.postprocess import Predictions, postprocess
@@ -30,7 +31,10 @@ class PIPModule(L.LightningModule):
         optim: ``lr`` (2e-4), ``weight_decay`` (0.01), ``warmup_steps``, ``min_lr_ratio``, and
             ``time_budget_s``: when set, the cosine follows elapsed wall time over that budget
             instead of steps (for a demo that trains for a fixed time; pair it with
-            ``trainer.max_time``).
+            ``trainer.max_time``); ``lr_mult``: ``{parameter-name prefix: factor}``, e.g.
+            ``{model.det_head.velocity_map_head: 5}`` trains that module at 5x the lr (BEVFormer's
+            ``paramwise_cfg``); the longest matching prefix wins, and a prefix that names no
+            trainable parameter is an error.
         postprocess: ``max_agents``, ``max_map_elements`` for predictions.
         metrics: ``protocol`` (motion-metric protocol, ``pip``), ``cv_baseline`` (also score the
             constant-velocity baseline), ``min_score`` / ``score_threshold`` (see
@@ -52,7 +56,8 @@ class PIPModule(L.LightningModule):
         self.model = PIP(**dict(model))
         self.criterion = MultiTaskLoss(model=self.model, **dict(loss))
         self.optim_cfg = {"lr": 2e-4, "weight_decay": 0.01, "warmup_steps": 100, "min_lr_ratio": 0.01,
-                          "time_budget_s": None, **dict(optim or {})}
+                          "time_budget_s": None, "lr_mult": {}, **dict(optim or {})}
+        self._param_groups()  # a bad optim.lr_mult fails here, before any data is read
         self.post_cfg = {"max_agents": 100, "max_map_elements": 50, **dict(postprocess or {})}
         metrics_cfg = {"protocol": "pip", "cv_baseline": True, "enabled": True, "min_score": 0.3,
                        "score_threshold": None, **dict(metrics or {})}
@@ -68,6 +73,12 @@ class PIPModule(L.LightningModule):
             with_map=self.model.map_head is not None, with_motion=self.model.has_motion,
             cv_baseline=bool(cfg["cv_baseline"]), min_score=float(cfg["min_score"]),
             score_threshold=cfg["score_threshold"],
+        )
+
+    def _param_groups(self) -> list[dict[str, Any]]:
+        cfg = self.optim_cfg
+        return optimizer_param_groups(
+            self.named_parameters(), float(cfg["lr"]), float(cfg["weight_decay"]), flat_keys(cfg["lr_mult"] or {})
         )
 
     # ------------------------------------------------------------------ plumbing
@@ -136,20 +147,63 @@ class PIPModule(L.LightningModule):
     # ------------------------------------------------------------------ optimizer
     def configure_optimizers(self):
         cfg = self.optim_cfg
-        decay, no_decay = [], []
-        for name, p in self.named_parameters():
-            if p.requires_grad:
-                (no_decay if p.dim() <= 1 or name.endswith(".bias") else decay).append(p)
-        optimizer = torch.optim.AdamW(
-            [{"params": decay, "weight_decay": cfg["weight_decay"]}, {"params": no_decay, "weight_decay": 0.0}],
-            lr=cfg["lr"],
-        )
+        optimizer = torch.optim.AdamW(self._param_groups(), lr=cfg["lr"])
         total = max(1, int(self.trainer.estimated_stepping_batches))
         warmup = min(int(cfg["warmup_steps"]), max(1, total // 10))
         budget = cfg["time_budget_s"]
         schedule = warmup_cosine(total, warmup, float(cfg["min_lr_ratio"]), float(budget) if budget else None)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+
+def flat_keys(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}, "c.d": 2}`` -> ``{"a.b": 1, "c.d": 2}``: nested YAML and dotted keys alike."""
+    flat: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        flat.update(flat_keys(value, name + ".") if isinstance(value, Mapping) else {name: value})
+    return flat
+
+
+def optimizer_param_groups(
+    named_parameters: Iterable[tuple[str, nn.Parameter]],
+    lr: float,
+    weight_decay: float,
+    lr_mult: Mapping[str, float] | None = None,
+) -> list[dict[str, Any]]:
+    """AdamW parameter groups: weight decay on weights with >= 2 dims only (no decay on biases and
+    norms), and each trainable parameter's lr = ``lr`` x the factor of the longest ``lr_mult`` key that is
+    its name or a dotted prefix of it (1 without one).
+
+    Raises:
+        ConfigError: a factor that is not a positive number, or a key that names no trainable
+            parameter (``optim.lr_mult.<key>``).
+    """
+    lr_mult = dict(lr_mult or {})
+    for key, factor in lr_mult.items():
+        if isinstance(factor, bool) or not isinstance(factor, int | float) or not (0 < float(factor) < math.inf):
+            raise ConfigError(f"optim.lr_mult.{key}: the factor must be a positive number, got {factor!r}")
+    prefixes = sorted(lr_mult, key=len, reverse=True)
+    used: set[str] = set()
+    groups: dict[tuple[float, bool], list[nn.Parameter]] = {}
+    for name, param in named_parameters:
+        if not param.requires_grad:
+            continue
+        key = next((k for k in prefixes if name == k or name.startswith(k + ".")), None)
+        if key is not None:
+            used.add(key)
+        decay = param.dim() > 1 and not name.endswith(".bias")
+        groups.setdefault((float(lr_mult[key]) if key is not None else 1.0, decay), []).append(param)
+    unused = [k for k in lr_mult if k not in used]
+    if unused:
+        raise ConfigError(
+            f"optim.lr_mult.{unused[0]}: names no trainable parameter (keys are dotted parameter-name "
+            "prefixes such as model.det_head.velocity_map_head)"
+        )
+    return [
+        {"params": params, "lr": lr * factor, "weight_decay": weight_decay if decay else 0.0}
+        for (factor, decay), params in groups.items()
+    ]
 
 
 def warmup_cosine(total_steps: int, warmup_steps: int, min_ratio: float, time_budget_s: float | None = None):

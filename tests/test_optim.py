@@ -1,0 +1,87 @@
+"""AdamW parameter groups: weight decay only on weights, and per-module lr factors (``optim.lr_mult``)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from pipkit.config import compose
+from pipkit.errors import ConfigError
+from pipkit.tasks import build_module
+from pipkit.training.module import flat_keys, optimizer_param_groups
+
+
+class Tiny(nn.Module):
+    def __init__(self) -> None:
+        super().__init__()
+        self.encoder = nn.Sequential(nn.Linear(3, 4), nn.LayerNorm(4))
+        self.head = nn.ModuleDict({"vel": nn.Linear(4, 2), "cls": nn.Linear(4, 5)})
+        self.frozen = nn.Linear(2, 2).requires_grad_(False)
+
+
+def lr_and_decay_of(groups: list[dict], model: nn.Module) -> dict[str, tuple[float, float]]:
+    by_id = {id(p): (g["lr"], g["weight_decay"]) for g in groups for p in g["params"]}
+    return {name: by_id[id(p)] for name, p in model.named_parameters() if id(p) in by_id}
+
+
+def test_each_parameter_takes_the_factor_of_its_longest_prefix_and_decay_only_on_weights() -> None:
+    """lr 1e-3, {head: 2, head.vel: 5}: head.vel.* run at 5e-3, head.cls.* at 2e-3, encoder.* at 1e-3;
+    weight decay 0.01 on the Linear weights only (not on biases or the LayerNorm); frozen ones are left out."""
+    model = Tiny()
+    groups = optimizer_param_groups(model.named_parameters(), 1e-3, 0.01, {"head": 2.0, "head.vel": 5})
+    got = lr_and_decay_of(groups, model)
+    assert got == {
+        "encoder.0.weight": (1e-3, 0.01), "encoder.0.bias": (1e-3, 0.0),
+        "encoder.1.weight": (1e-3, 0.0), "encoder.1.bias": (1e-3, 0.0),
+        "head.vel.weight": (5e-3, 0.01), "head.vel.bias": (5e-3, 0.0),
+        "head.cls.weight": (2e-3, 0.01), "head.cls.bias": (2e-3, 0.0),
+    }
+    assert sum(len(g["params"]) for g in groups) == 8  # each trainable parameter exactly once
+
+
+def test_a_prefix_matches_whole_name_parts_only() -> None:
+    """"head.v" is not a prefix of "head.vel.weight" (names match on whole dotted parts), so it names nothing."""
+    with pytest.raises(ConfigError, match=r"optim\.lr_mult\.head\.v: names no trainable parameter"):
+        optimizer_param_groups(Tiny().named_parameters(), 1e-3, 0.01, {"head.v": 2.0})
+
+
+@pytest.mark.parametrize("factor", [0, -1.0, float("inf"), "fast", True], ids=["zero", "negative", "inf", "str", "bool"])
+def test_a_factor_that_is_not_a_positive_number_is_refused_by_key(factor) -> None:
+    with pytest.raises(ConfigError, match=r"optim\.lr_mult\.head: the factor must be a positive number"):
+        optimizer_param_groups(Tiny().named_parameters(), 1e-3, 0.01, {"head": factor})
+
+
+def test_nested_and_dotted_keys_flatten_alike() -> None:
+    assert flat_keys({"model": {"det_head": {"velocity_map_head": 5}}, "model.backbone": 0.5}) == {
+        "model.det_head.velocity_map_head": 5, "model.backbone": 0.5,
+    }
+
+
+def test_the_train_config_takes_lr_mult_and_a_wrong_key_fails_when_the_module_is_built() -> None:
+    """`optim.lr_mult={model.det_head.velocity_map_head:5}` on the command line gives that head 5x the demo's
+    lr; a misspelt module path is a ConfigError naming it before any data is read."""
+    cfg = compose("train", ["experiment=demo", "optim.lr_mult={model.det_head.velocity_map_head:5}"])
+    module = build_module(cfg)
+    lrs = {id(p): g["lr"] for g in module._param_groups() for p in g["params"]}
+    head = module.model.det_head.velocity_map_head
+    assert [lrs[id(p)] for p in head.parameters()] == pytest.approx([5 * cfg.optim.lr] * len(list(head.parameters())))
+    backbone = list(module.model.backbone.parameters())
+    assert [lrs[id(p)] for p in backbone] == pytest.approx([cfg.optim.lr] * len(backbone))
+    bad = compose("train", ["experiment=demo", "optim.lr_mult={model.det_head.velocity_head:5}"])
+    with pytest.raises(ConfigError, match=r"optim\.lr_mult\.model\.det_head\.velocity_head"):
+        build_module(bad)
+
+
+def test_the_schedule_keeps_each_group_s_factor() -> None:
+    """LambdaLR scales every group's own initial lr, so a 5x group stays 5x through warm-up and decay."""
+    from pipkit.training.module import warmup_cosine
+
+    model = Tiny()
+    opt = torch.optim.AdamW(optimizer_param_groups(model.named_parameters(), 1e-3, 0.01, {"head.vel": 5}), lr=1e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, warmup_cosine(20, 5, 0.01))
+    for _ in range(12):
+        opt.step()
+        sched.step()
+    lrs = sorted({round(g["lr"] / 1e-3, 9) for g in opt.param_groups})
+    assert len(lrs) == 2 and lrs[1] == pytest.approx(5 * lrs[0]) and lrs[0] < 1.0
