@@ -9,6 +9,7 @@ from pipkit.bases import DetHead, MapHead
 from pipkit.losses.det_map import DetLoss, MapLoss
 from pipkit.models.heads import DETRDetHead, MapDecoderLayer, MapTRHead
 from pipkit.models.heads.common import BEVDeformableAttention, metres_to_normalized, normalized_to_metres
+from pipkit.models.heads.det import orient_along_velocity
 
 BEV_RANGE = (-32.0, 32.0, -16.0, 16.0)  # deliberately not square: x and y must not be swapped
 MAP_RANGE = (-30.0, 30.0, -15.0, 15.0)
@@ -171,7 +172,30 @@ def test_velocity_scale_multiplies_only_the_velocity_columns() -> None:
     assert torch.equal(a[..., :8], b[..., :8])
 
 
-@pytest.mark.parametrize("bad", [{"embed_dims": 30}, {"num_layers": 0}, {"velocity_scale_mps": 0.0}])
+def test_orient_along_velocity_turns_only_boxes_that_move_against_their_heading() -> None:
+    """Heading (cos, sin) = (1, 0) driving (-3, 0) m/s turns to (-1, 0); driving (3, 0), or (-0.5, 0) under the
+    1 m/s threshold, or sideways (0, 3), it stays; the other columns never change."""
+    def box(sin_cos, velocity):
+        return [1.0, 2.0, 0.5, 2.0, 4.0, 1.5, *sin_cos, *velocity]
+
+    boxes = torch.tensor([box((0.0, 1.0), (-3.0, 0.0)), box((0.0, 1.0), (3.0, 0.0)),
+                          box((0.0, 1.0), (-0.5, 0.0)), box((0.0, 1.0), (0.0, 3.0)), box((0.8, 0.6), (-1.0, -2.0))])
+    out = orient_along_velocity(boxes, 1.0)
+    expected = torch.tensor([[0.0, -1.0], [0.0, 1.0], [0.0, 1.0], [0.0, 1.0], [-0.8, -0.6]])
+    assert torch.allclose(out[:, 6:8], expected)
+    assert torch.equal(out[:, :6], boxes[:, :6]) and torch.equal(out[:, 8:], boxes[:, 8:])
+    torch.manual_seed(0)
+    raw, oriented = small_det(), small_det(heading_along_velocity_mps=0.0)  # the head: every moving box
+    oriented.load_state_dict(raw.state_dict())
+    bev = torch.randn(1, C, 16, 8)
+    a, b = raw(bev)["det_boxes"], oriented(bev)["det_boxes"]
+    along = (a[..., 6:8].flip(-1) * a[..., 8:10]).sum(-1)
+    assert (along < 0).any() and (along > 0).any()  # the random head has boxes of both kinds
+    assert torch.allclose(b[..., 6:8], torch.where((along < 0)[..., None], -a[..., 6:8], a[..., 6:8]))
+
+
+@pytest.mark.parametrize("bad", [{"embed_dims": 30}, {"num_layers": 0}, {"velocity_scale_mps": 0.0},
+                                 {"heading_along_velocity_mps": -1.0}])
 def test_bad_arguments_are_refused(bad: dict) -> None:
     """Non-positive sizes and embed_dims not divisible by the heads / 4 raise a ValueError at construction."""
     with pytest.raises(ValueError):

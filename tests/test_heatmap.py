@@ -9,7 +9,7 @@ import torch
 
 from pipkit.losses.det_map import DetLoss
 from pipkit.losses.focal import gaussian_focal_loss
-from pipkit.losses.heatmap import center_heatmap_targets, gaussian_radius
+from pipkit.losses.heatmap import center_heatmap_targets, center_velocity_targets, gaussian_radius
 from pipkit.models.heads import DETRDetHead
 from pipkit.models.heads.common import normalized_to_metres
 from pipkit.models.heads.det import cell_uv, heatmap_peaks
@@ -150,6 +150,61 @@ def test_dense_velocity_loss_reads_the_centre_cell_of_each_in_range_gt() -> None
     assert DetLoss(bev_range_m=BEV_RANGE).velocity_map_loss(vel_map, [torch.tensor([car])]).item() == 0.0
     empty = DetLoss(bev_range_m=BEV_RANGE).velocity_map_loss(vel_map.requires_grad_(True), [torch.zeros(0, 9)])
     assert empty.item() == 0.0 and empty.requires_grad
+
+
+def moving(x: float, y: float, vx: float, vy: float) -> list[float]:
+    b = box(x, y)
+    b[7:9] = [vx, vy]
+    return b
+
+
+def test_gaussian_velocity_targets_cover_each_box_window_with_its_velocity_and_heatmap_weight() -> None:
+    """A car at (11, -5) m moving (3, -2) m/s: its centre cell (21, 5) has weight exactly 1 and target (3, -2);
+    the neighbour (22, 5) the heatmap's own Gaussian value and the same target; a far cell weight 0 and
+    target 0; a box with an unknown (NaN) velocity draws nothing."""
+    unknown = moving(-20.0, 10.0, float("nan"), 0.0)
+    vel, weight = center_velocity_targets([torch.tensor([moving(11.0, -5.0, 3.0, -2.0), unknown])], (32, 16), BEV_RANGE)
+    heat = center_heatmap_targets([torch.tensor([box(11.0, -5.0)])], [torch.tensor([0])], SHAPE, BEV_RANGE)[0, 0]
+    assert vel.shape == (1, 2, 32, 16) and weight.shape == (1, 32, 16)
+    assert weight[0, 21, 5] == 1.0 and vel[0, :, 21, 5].tolist() == [3.0, -2.0]
+    assert 0 < weight[0, 22, 5] < 1 and weight[0, 22, 5] == pytest.approx(heat[22, 5].item())
+    assert vel[0, :, 22, 5].tolist() == [3.0, -2.0]
+    assert torch.equal(weight[0], heat)  # the same window and values as the class heatmap
+    assert weight[0, 0, 0] == 0 and vel[0, :, 0, 0].tolist() == [0.0, 0.0]
+
+
+def test_gaussian_velocity_targets_give_a_shared_cell_to_the_box_that_outshines_there() -> None:
+    """A 16 m x 8 m truck at row 21 (radius 2 cells, sigma 5/6) and a car at row 24 (radius 1, sigma 1/2), same
+    column: row 23 is in both windows and goes to the car (e^-2 = 0.135 against the truck's e^-2.88 = 0.056),
+    row 22 only in the truck's; each centre keeps its own velocity with weight 1; samples do not mix."""
+    truck, car = moving(11.0, -5.0, 1.0, 0.0), moving(17.0, -5.0, -4.0, 2.0)
+    truck[3:5] = [8.0, 16.0]
+    vel, weight = center_velocity_targets([torch.tensor([truck, car]), torch.zeros(0, 9)], (32, 16), BEV_RANGE)
+    assert vel[0, :, 21, 5].tolist() == [1.0, 0.0] and vel[0, :, 22, 5].tolist() == [1.0, 0.0]
+    assert weight[0, 22, 5].item() == pytest.approx(math.exp(-1 / (2 * (5 / 6) ** 2)))
+    assert vel[0, :, 23, 5].tolist() == [-4.0, 2.0] and weight[0, 23, 5].item() == pytest.approx(math.exp(-2.0))
+    assert weight[0, 21, 5] == 1.0 and weight[0, 24, 5] == 1.0 and vel[0, :, 24, 5].tolist() == [-4.0, 2.0]
+    assert weight[1].abs().sum() == 0 and vel[1].abs().sum() == 0
+
+
+def test_gaussian_dense_velocity_loss_is_the_weighted_mean_l1_over_the_windows() -> None:
+    """velocity_map_target=gaussian: a zero map against one car moving (3, -2) gives |3| + |-2| = 5 at every
+    weighted cell, so 5 overall; the exact target map gives 0; a map off by (1, 0) only at the centre gives
+    1 / (sum of weights); an unknown option is refused by name."""
+    car = moving(11.0, -5.0, 3.0, -2.0)
+    loss_fn = DetLoss(bev_range_m=BEV_RANGE, velocity_map_target="gaussian")
+    zero = torch.zeros(1, 2, 32, 16, requires_grad=True)
+    loss = loss_fn.velocity_map_loss(zero, [torch.tensor([car])])
+    assert loss.item() == pytest.approx(5.0)
+    loss.backward()
+    assert zero.grad[0, :, 0, 0].abs().sum() == 0 and zero.grad[0, :, 21, 5].abs().sum() > 0
+    target, weight = center_velocity_targets([torch.tensor([car])], (32, 16), BEV_RANGE)
+    assert loss_fn.velocity_map_loss(target, [torch.tensor([car])]).item() == 0.0
+    off = target.clone()
+    off[0, 0, 21, 5] += 1.0
+    assert loss_fn.velocity_map_loss(off, [torch.tensor([car])]).item() == pytest.approx(1.0 / weight.sum().item())
+    with pytest.raises(ValueError, match="velocity_map_target"):
+        DetLoss(bev_range_m=BEV_RANGE, velocity_map_target="everywhere")
 
 
 def test_dense_velocity_head_output_gradients_and_its_requirement() -> None:

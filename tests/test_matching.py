@@ -164,3 +164,22 @@ def test_det_loss_normalizes_by_the_number_of_gt_and_averages_layers() -> None:
     for k in one:
         assert torch.allclose(one[k], two[k]) and torch.allclose(one[k], dup[k])
     assert sorted(m1[0].gt_idx.tolist()) == [0, 1]
+
+
+def test_symmetric_heading_scores_the_nearer_of_yaw_and_yaw_plus_pi() -> None:
+    """One GT at yaw 0 ((sin, cos) = (0, 1)) and a prediction matched to it whose (sin, cos) is (0, -1), the box
+    turned round: det_reg's heading part is |0| + |-1 - 1| = 2 by default and 0 with heading_symmetric; a
+    prediction (0.6, 0.8) off the axis costs |0.6| + |0.8 - 1| = 0.8 either way (yaw is nearer than yaw + pi)."""
+    logits = torch.full((1, 1, 10), -5.0)
+    logits[0, 0, 0] = 5.0
+    gt = [torch.tensor([[1.0, 2.0, 0.5, 2.0, 4.0, 1.5, 0.0, 0.0, 0.0]])]
+    labels = [torch.tensor([0])]
+
+    def det_reg(sin_cos: tuple[float, float], **kw) -> float:
+        boxes = torch.tensor([[[1.0, 2.0, 0.5, 2.0, 4.0, 1.5, *sin_cos, 0.0, 0.0]]])
+        return DetLoss(**kw)(logits, boxes, gt, labels)[0]["det_reg"].item()
+
+    assert math.isclose(det_reg((0.0, -1.0)), 2.0, abs_tol=1e-6)
+    assert math.isclose(det_reg((0.0, -1.0), heading_symmetric=True), 0.0, abs_tol=1e-6)
+    assert math.isclose(det_reg((0.6, 0.8)), 0.8, abs_tol=1e-6)
+    assert math.isclose(det_reg((0.6, 0.8), heading_symmetric=True), 0.8, abs_tol=1e-6)

@@ -11,3 +11,6 @@ weights:
   det_vel_map: 0.2 # dense BEV velocity at GT centres; used only with model.det_head.dense_velocity=true
 focal_alpha: 0.25
 focal_gamma: 2.0
+det:                 # options of the detection loss (pipkit.losses.det_map.DetLoss)
+  velocity_map_target: centre  # where det_vel_map trains the dense velocity map: centre (CenterPoint) | gaussian (each box's heatmap window)
+  heading_symmetric: false     # true: (sin, cos) scored against the nearer of yaw and yaw + pi (the box axis without its front)

@@ -14,3 +14,4 @@ velocity_scale_mps: 1.0   # velocity outputs in units of this (1.0: BEVFormer's 
 dense_velocity: false     # true (heatmap init only): CenterPoint-style dense velocity map, loss term det_vel_map
 velocity_history: false   # true: the dense velocity head also sees the aligned previous-frame BEV
 velocity_from_map: false  # true: box velocity = the dense velocity map at the box centre + the query's output
+heading_along_velocity_mps: null  # m/s: a box moving at least this fast against its heading turns by pi (pair with loss.det.heading_symmetric)

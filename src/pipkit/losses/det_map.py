@@ -13,12 +13,18 @@ The returned terms are **unweighted**; the multi-task loss applies ``loss.weight
 - ``det_reg``: L1 between the matched predictions and GT encoded as (x, y, z, log w, log l,
   log h, sin yaw, cos yaw, vx, vy), each term times ``code_weights`` (BEVFormer's
   ``1, ..., 1, 0.2, 0.2``), summed over terms and matched boxes / num GT. Non-finite GT
-  entries (e.g. an unknown velocity) are left out.
+  entries (e.g. an unknown velocity) are left out. With ``heading_symmetric`` the (sin, cos)
+  pair is scored against the nearer of yaw and yaw + pi (SECOND's sine-error idea: the axis of a
+  box is learnt even where its front cannot be told from its back; the head may then orient it
+  along its velocity, ``DETRDetHead(heading_along_velocity_mps=...)``).
 - ``det_heatmap`` (only for heads that pick queries from a BEV heatmap): CenterNet's Gaussian
   focal loss between the heatmap logits and :func:`pipkit.losses.heatmap.center_heatmap_targets`
   / number of in-range GT centres.
 - ``det_vel_map`` (only for heads with ``dense_velocity``): CenterPoint-style dense velocity, L1
-  (m/s, summed over vx, vy) at the cell of each in-range GT centre / their number.
+  (m/s, summed over vx, vy) at the cell of each in-range GT centre / their number
+  (``velocity_map_target="centre"``), or, with ``"gaussian"``, at every cell of each box's
+  heatmap Gaussian weighted by it (:func:`pipkit.losses.heatmap.center_velocity_targets`) / the
+  sum of the weights, so that a box read a cell or two off its GT centre is trained too.
 - ``map_cls``: sigmoid focal loss over all instances and the 3 classes / num GT elements.
 - ``map_reg``: L1 between the matched points and the GT points (resampled to N_P and put in the
   matched, permutation-equivalent order), in coordinates **normalized to [0, 1] by
@@ -46,7 +52,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pipkit.losses.focal import gaussian_focal_loss, sigmoid_focal_loss
-from pipkit.losses.heatmap import center_heatmap_targets, centre_cells
+from pipkit.losses.heatmap import center_heatmap_targets, center_velocity_targets, centre_cells
 from pipkit.losses.matching import (
     DetMatch,
     MapMatch,
@@ -58,12 +64,23 @@ from pipkit.losses.matching import (
 )
 from pipkit.losses.normalize import global_count
 
+VELOCITY_MAP_TARGETS: tuple[str, ...] = ("centre", "gaussian")
 DEFAULT_CODE_WEIGHTS: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
 
 
 def _with_layers(x: torch.Tensor, ndim_per_layer: int) -> torch.Tensor:
     """Add the leading layer dimension L = 1 to a single layer's output."""
     return x.unsqueeze(0) if x.dim() == ndim_per_layer else x
+
+
+def _nearer_heading(
+    diff: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor, code_weights: torch.Tensor
+) -> torch.Tensor:
+    """``diff (n, 10)`` with its (sin, cos) columns 6:8 replaced, per box, by those against -(sin, cos) (yaw + pi)
+    where that pair's weighted L1 is smaller."""
+    flipped = (pred[:, 6:8] + gt[:, 6:8]).abs() * code_weights[6:8]
+    use_flipped = (flipped.sum(dim=1, keepdim=True) < diff[:, 6:8].sum(dim=1, keepdim=True))
+    return torch.cat([diff[:, :6], torch.where(use_flipped, flipped, diff[:, 6:8]), diff[:, 8:]], dim=1)
 
 
 def _reduce_layers(per_layer: list[dict[str, torch.Tensor]], reduction: str) -> dict[str, torch.Tensor]:
@@ -99,6 +116,10 @@ class DetLoss(nn.Module):
         layer_reduction: ``"mean"`` or ``"sum"`` over decoder layers.
         bev_range_m: (x_min, x_max, y_min, y_max) a heatmap covers (needed for ``det_heatmap``).
         heatmap_min_overlap, heatmap_min_radius: the Gaussian radius of the heatmap targets.
+        velocity_map_target: where ``det_vel_map`` trains the dense velocity map: ``"centre"``
+            (the GT centre cells, CenterPoint) or ``"gaussian"`` (every cell of each box's
+            heatmap Gaussian, weighted by it).
+        heading_symmetric: score (sin, cos) against the nearer of yaw and yaw + pi.
     """
 
     def __init__(
@@ -114,8 +135,16 @@ class DetLoss(nn.Module):
         bev_range_m: Sequence[float] | None = None,
         heatmap_min_overlap: float = 0.1,
         heatmap_min_radius: int = 1,
+        velocity_map_target: str = "centre",
+        heading_symmetric: bool = False,
     ) -> None:
         super().__init__()
+        if velocity_map_target not in VELOCITY_MAP_TARGETS:
+            raise ValueError(
+                f"velocity_map_target must be one of {', '.join(VELOCITY_MAP_TARGETS)}, got {velocity_map_target!r}"
+            )
+        self.velocity_map_target = velocity_map_target
+        self.heading_symmetric = bool(heading_symmetric)
         if len(code_weights) != 10:
             raise ValueError(f"code_weights needs 10 values, got {len(code_weights)}")
         if layer_reduction not in ("mean", "sum"):
@@ -141,10 +170,11 @@ class DetLoss(nn.Module):
         return gaussian_focal_loss(heatmap_logits.float(), targets, num_peaks=num_peaks)
 
     def velocity_map_loss(self, velocity_map: torch.Tensor, gt_boxes: list[torch.Tensor]) -> torch.Tensor:
-        """``det_vel_map``: L1 (summed over vx, vy, m/s) of ``velocity_map (B, 2, H, W)`` at the cell of
-        every in-range GT centre with a finite velocity / their number."""
+        """``det_vel_map`` of ``velocity_map (B, 2, H, W)`` (m/s); see the module docstring."""
         if self.bev_range_m is None:
             raise ValueError("DetLoss needs bev_range_m to train a dense velocity map")
+        if self.velocity_map_target == "gaussian":
+            return self._gaussian_velocity_loss(velocity_map, gt_boxes)
         h, w = velocity_map.shape[-2:]
         device = velocity_map.device
         boxes = torch.cat([g.reshape(-1, 9).to(device).float() for g in gt_boxes]) if gt_boxes else None
@@ -158,6 +188,13 @@ class DetLoss(nn.Module):
         target = boxes[keep, 7:9]
         count = global_count(pred.shape[0], device)
         return (pred.float() - target).abs().sum() / count + 0.0 * velocity_map.sum()
+
+    def _gaussian_velocity_loss(self, velocity_map: torch.Tensor, gt_boxes: list[torch.Tensor]) -> torch.Tensor:
+        target, weight = center_velocity_targets(
+            [g.to(velocity_map.device) for g in gt_boxes], velocity_map.shape[-2:], self.bev_range_m, **self.heatmap
+        )
+        l1 = (velocity_map.float() - target).abs().sum(dim=1)  # (B, H, W)
+        return (l1 * weight).sum() / global_count(weight.sum(), velocity_map.device) + 0.0 * velocity_map.sum()
 
     def layer_loss(
         self,
@@ -186,6 +223,8 @@ class DetLoss(nn.Module):
         gt = encode_gt_boxes(gt.reshape(-1, 9))
         finite = torch.isfinite(gt)
         diff = (pred - torch.where(finite, gt, pred.detach())).abs() * self.code_weights.to(pred)
+        if self.heading_symmetric:
+            diff = _nearer_heading(diff, pred, torch.where(finite, gt, pred.detach()), self.code_weights.to(pred))
         det_reg = diff.sum() / num_gt + 0.0 * boxes.sum()
         return {"det_cls": det_cls, "det_reg": det_reg}, matches
 

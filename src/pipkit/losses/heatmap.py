@@ -60,19 +60,76 @@ def center_heatmap_targets(
         Gaussian targets in [0, 1]: exactly 1 at each (in-range) centre cell.
     """
     c, h, w = (int(v) for v in heatmap_shape)
-    ref = gt_boxes[0] if len(gt_boxes) else torch.zeros(0)
-    targets = torch.zeros(len(gt_boxes) * c, h * w, dtype=torch.float32, device=ref.device)
-    boxes = torch.cat([g.reshape(-1, g.shape[-1])[:, :6].float() for g in gt_boxes]) if len(gt_boxes) else None
-    if boxes is None or boxes.shape[0] == 0:
-        return targets.view(len(gt_boxes), c, h, w)
-    labels = torch.cat([lab.reshape(-1) for lab in gt_labels]).long().to(boxes.device)
-    sample = torch.cat([torch.full((g.reshape(-1, g.shape[-1]).shape[0],), b, dtype=torch.long, device=boxes.device)
-                        for b, g in enumerate(gt_boxes)])
+    targets = torch.zeros(len(gt_boxes) * c, h * w, dtype=torch.float32, device=_device_of(gt_boxes))
+    boxes, labels, sample = _flatten(gt_boxes, gt_labels)
+    keep = (labels >= 0) & (labels < c)
+    gaussians, inside = box_gaussians(boxes[keep], (h, w), bev_range_m, min_overlap, min_radius)
+    if gaussians.shape[0]:
+        rows_of = (sample[keep][inside] * c + labels[keep][inside])[:, None].expand(-1, h * w)
+        targets.scatter_reduce_(0, rows_of, gaussians, "amax", include_self=True)
+    return targets.view(len(gt_boxes), c, h, w)
+
+
+def center_velocity_targets(
+    gt_boxes: Sequence[torch.Tensor],
+    grid_hw: Sequence[int],
+    bev_range_m: Sequence[float],
+    min_overlap: float = 0.1,
+    min_radius: int = 1,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Dense velocity targets over each GT box's heatmap Gaussian, class-agnostic.
+
+    Every cell inside some box's Gaussian window takes the velocity of the box whose Gaussian is
+    highest there (ties: the later box) and that Gaussian's value as its weight; the centre cell
+    of a box that no other box outshines has weight exactly 1. Boxes without a finite velocity
+    draw nothing.
+
+    Args:
+        gt_boxes: B tensors ``(M_b, 9)`` (x, y, z, w, l, h, yaw, vx, vy) in the ego frame, m and m/s.
+        grid_hw: ``(H, W)`` of the velocity map.
+        bev_range_m, min_overlap, min_radius: as :func:`center_heatmap_targets`.
+
+    Returns:
+        ``velocity (B, 2, H, W)`` in m/s (0 where no box reaches) and ``weight (B, H, W)`` in [0, 1].
+    """
+    h, w = int(grid_hw[0]), int(grid_hw[1])
+    device = _device_of(gt_boxes)
+    velocity = torch.zeros(len(gt_boxes), h * w, 2, dtype=torch.float32, device=device)
+    weight = torch.zeros(len(gt_boxes), h * w, dtype=torch.float32, device=device)
+    boxes, _, sample = _flatten(gt_boxes, None)
+    keep = torch.isfinite(boxes[:, 7:9]).all(dim=1) if boxes.shape[1] >= 9 else torch.zeros_like(sample, dtype=torch.bool)
+    gaussians, inside = box_gaussians(boxes[keep], (h, w), bev_range_m, min_overlap, min_radius)
+    if not gaussians.shape[0]:
+        return velocity.permute(0, 2, 1).reshape(len(gt_boxes), 2, h, w), weight.view(len(gt_boxes), h, w)
+    sample, box_velocity = sample[keep][inside], boxes[keep][inside][:, 7:9]
+    weight.scatter_reduce_(0, sample[:, None].expand(-1, h * w), gaussians, "amax", include_self=True)
+    # the owner of a cell: the (last) box whose Gaussian equals the cell's maximum there
+    rank = torch.arange(1, gaussians.shape[0] + 1, device=device, dtype=torch.float32)[:, None]
+    is_owner = (gaussians > 0) & (gaussians >= weight[sample])
+    owner = torch.zeros_like(weight).scatter_reduce_(
+        0, sample[:, None].expand(-1, h * w), is_owner * rank, "amax", include_self=True
+    ).long()  # (B, H*W), 0 = no box
+    owned = owner > 0
+    velocity[owned] = box_velocity[owner[owned] - 1]
+    return velocity.permute(0, 2, 1).reshape(len(gt_boxes), 2, h, w), weight.view(len(gt_boxes), h, w)
+
+
+def box_gaussians(
+    boxes: torch.Tensor, grid_hw: Sequence[int], bev_range_m: Sequence[float], min_overlap: float, min_radius: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each box's Gaussian over the grid (see the module docstring).
+
+    Args:
+        boxes: ``(N, >=6)`` (x, y, z, w, l, h, ...) in the ego frame, metres.
+
+    Returns:
+        ``gaussians (N_in, H*W)`` for the boxes that are finite and centred inside the grid, and
+        ``inside (N,)``, the mask of those boxes.
+    """
+    h, w = int(grid_hw[0]), int(grid_hw[1])
     centre, inside = centre_cells(boxes[:, :2], (h, w), bev_range_m)  # (N, 2) row, col
-    inside &= torch.isfinite(boxes).all(dim=1) & (labels >= 0) & (labels < c)
-    if not bool(inside.any()):
-        return targets.view(len(gt_boxes), c, h, w)
-    boxes, labels, sample, centre = boxes[inside], labels[inside], sample[inside], centre[inside]
+    inside &= torch.isfinite(boxes[:, :6]).all(dim=1)
+    boxes, centre = boxes[inside], centre[inside]
     x_min, x_max, y_min, y_max = (float(v) for v in bev_range_m)
     length_cells = boxes[:, 4] * (h / (x_max - x_min))
     width_cells = boxes[:, 3] * (w / (y_max - y_min))
@@ -84,10 +141,27 @@ def center_heatmap_targets(
     d_col = cols[None, :] - centre[:, 1:].float()  # (N, W)
     g_row = torch.exp(-(d_row**2) / (2 * sigma[:, None] ** 2)) * (d_row.abs() <= radius[:, None])
     g_col = torch.exp(-(d_col**2) / (2 * sigma[:, None] ** 2)) * (d_col.abs() <= radius[:, None])
-    gaussians = (g_row[:, :, None] * g_col[:, None, :]).view(-1, h * w)  # separable; peak exactly 1
-    rows_of = (sample * c + labels)[:, None].expand(-1, h * w)
-    targets.scatter_reduce_(0, rows_of, gaussians, "amax", include_self=True)
-    return targets.view(len(gt_boxes), c, h, w)
+    return (g_row[:, :, None] * g_col[:, None, :]).view(-1, h * w), inside  # separable; peak exactly 1
 
 
-__all__ = ["center_heatmap_targets", "gaussian_radius"]
+def _device_of(gt_boxes: Sequence[torch.Tensor]) -> torch.device:
+    return gt_boxes[0].device if len(gt_boxes) else torch.device("cpu")
+
+
+def _flatten(
+    gt_boxes: Sequence[torch.Tensor], gt_labels: Sequence[torch.Tensor] | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """All samples' boxes ``(N, D)`` float, labels ``(N,)`` long (zeros without ``gt_labels``) and sample index ``(N,)``."""
+    device = _device_of(gt_boxes)
+    flat = [g.reshape(-1, g.shape[-1]).float() for g in gt_boxes]
+    dim = max((f.shape[1] for f in flat), default=9)
+    boxes = torch.cat(flat) if flat else torch.zeros(0, dim, device=device)
+    sample = torch.cat([torch.full((f.shape[0],), b, dtype=torch.long, device=device) for b, f in enumerate(flat)]) \
+        if flat else torch.zeros(0, dtype=torch.long, device=device)
+    if gt_labels is None:
+        return boxes, torch.zeros_like(sample), sample
+    labels = torch.cat([lab.reshape(-1) for lab in gt_labels]).long().to(device) if len(gt_labels) else sample
+    return boxes, labels, sample
+
+
+__all__ = ["box_gaussians", "center_heatmap_targets", "center_velocity_targets", "gaussian_radius"]

@@ -112,6 +112,16 @@ def decode_boxes(
     return boxes, centre_uv
 
 
+def orient_along_velocity(boxes: torch.Tensor, min_speed_mps: float) -> torch.Tensor:
+    """``boxes (..., 10)`` (x, y, z, w, l, h, sin, cos, vx, vy) with (sin, cos) negated (yaw + pi) where the
+    box moves at ``>= min_speed_mps`` against its heading ((cos, sin) . (vx, vy) < 0); the rest unchanged."""
+    sin_cos, velocity = boxes[..., 6:8], boxes[..., 8:10]
+    along = sin_cos[..., 1] * velocity[..., 0] + sin_cos[..., 0] * velocity[..., 1]
+    flip = (velocity.norm(dim=-1) >= min_speed_mps) & (along < 0)
+    sign = 1.0 - 2.0 * flip.to(boxes.dtype).detach()
+    return torch.cat([boxes[..., :6], sin_cos * sign[..., None], velocity], dim=-1)
+
+
 def _velocity_map_head(in_channels: int, embed_dims: int, num_convs: int) -> nn.Sequential:
     """(B, in_channels, H, W) -> (B, 2, H, W): ``num_convs`` 3x3 convs to ``embed_dims`` channels
     (dilations 1, 2, 4, ...) with GroupNorm and ReLU, then a 1x1 conv to (vx, vy)."""
@@ -153,6 +163,10 @@ class DETRDetHead(DetHead):
         velocity_from_map: each box's velocity is the dense velocity map at the box centre
             (bilinear) plus the query's own velocity output (CenterPoint reads velocity from the
             dense head at the peak). Needs ``dense_velocity``.
+        heading_along_velocity_mps: when set, a box that moves at least this fast against its
+            predicted heading is turned by pi (:func:`orient_along_velocity`): for a heading
+            learnt up to its sign (``loss.det.heading_symmetric``), the velocity tells front
+            from back. ``None``: off.
     """
 
     def __init__(
@@ -172,6 +186,7 @@ class DETRDetHead(DetHead):
         dense_velocity: bool = False,
         velocity_history: bool = False,
         velocity_from_map: bool = False,
+        heading_along_velocity_mps: float | None = None,
     ) -> None:
         super().__init__()
         if query_init not in QUERY_INITS:
@@ -209,6 +224,9 @@ class DETRDetHead(DetHead):
                 raise ValueError(f"{name} needs dense_velocity=true")
         self.needs_history_bev = bool(velocity_history)
         self.velocity_from_map = bool(velocity_from_map)
+        if heading_along_velocity_mps is not None and not heading_along_velocity_mps >= 0:
+            raise ValueError(f"heading_along_velocity_mps must be >= 0 or null, got {heading_along_velocity_mps}")
+        self.heading_along_velocity_mps = heading_along_velocity_mps
         self.velocity_map_head = (
             _velocity_map_head(2 * embed_dims, embed_dims, 3) if velocity_history
             else _velocity_map_head(embed_dims, embed_dims, 1) if dense_velocity
@@ -270,6 +288,8 @@ class DETRDetHead(DetHead):
             boxes, centre_uv = decode_boxes(reg_branch(query), reference, self.bev_range_m, self.velocity_scale_mps)
             if velocity_map is not None:
                 boxes = torch.cat([boxes[..., :8], boxes[..., 8:10] + sample_bev(velocity_map, centre_uv)], dim=-1)
+            if self.heading_along_velocity_mps is not None:
+                boxes = orient_along_velocity(boxes, self.heading_along_velocity_mps)
             all_logits.append(cls_branch(query))
             all_boxes.append(boxes)
             reference = centre_uv.detach()
