@@ -183,3 +183,25 @@ def test_symmetric_heading_scores_the_nearer_of_yaw_and_yaw_plus_pi() -> None:
     assert math.isclose(det_reg((0.0, -1.0), heading_symmetric=True), 0.0, abs_tol=1e-6)
     assert math.isclose(det_reg((0.6, 0.8)), 0.8, abs_tol=1e-6)
     assert math.isclose(det_reg((0.6, 0.8), heading_symmetric=True), 0.8, abs_tol=1e-6)
+
+
+def test_gt_outside_the_bev_range_is_dropped_before_matching_and_matches_index_the_given_gt() -> None:
+    """BEV range x, y in [-32, 32] m: of GT [(50, 0) outside, (10, 3) inside, (-20, -40) outside] only index 1 is
+    matched (a query's centre cannot leave the grid) and det_reg is normalized by 1 GT; with
+    gt_in_bev_range=false all three are matched."""
+    bev_range = (-32.0, 32.0, -32.0, 32.0)
+    gt = [torch.tensor([[50.0, 0.0, 0.5, 2.0, 4.0, 1.5, 0.0, 0.0, 0.0],
+                        [10.0, 3.0, 0.5, 2.0, 4.0, 1.5, 0.0, 0.0, 0.0],
+                        [-20.0, -40.0, 0.5, 2.0, 4.0, 1.5, 0.0, 0.0, 0.0]])]
+    labels = [torch.tensor([0, 3, 0])]
+    logits = torch.zeros(1, 4, 10)
+    boxes = torch.tensor([[[31.0, 0.0, 0.5, 2.0, 4.0, 1.5, 0.0, 1.0, 0.0, 0.0],
+                           [10.0, 4.0, 0.5, 2.0, 4.0, 1.5, 0.0, 1.0, 0.0, 0.0],
+                           [-20.0, -31.0, 0.5, 2.0, 4.0, 1.5, 0.0, 1.0, 0.0, 0.0],
+                           [0.0, 0.0, 0.5, 2.0, 4.0, 1.5, 0.0, 1.0, 0.0, 0.0]]])
+    terms, matches = DetLoss(bev_range_m=bev_range)(logits, boxes, gt, labels)
+    assert matches[0].gt_idx.tolist() == [1] and matches[0].pred_idx.tolist() == [1]
+    # det_reg: the matched pair differs only by 1 m in y
+    assert math.isclose(terms["det_reg"].item(), 1.0, abs_tol=1e-5)
+    _, every = DetLoss(bev_range_m=bev_range, gt_in_bev_range=False)(logits, boxes, gt, labels)
+    assert sorted(every[0].gt_idx.tolist()) == [0, 1, 2]

@@ -14,3 +14,4 @@ focal_gamma: 2.0
 det:                 # options of the detection loss (pipkit.losses.det_map.DetLoss)
   velocity_map_target: centre  # where det_vel_map trains the dense velocity map: centre (CenterPoint) | gaussian (each box's heatmap window)
   heading_symmetric: false     # true: (sin, cos) scored against the nearer of yaw and yaw + pi (the box axis without its front)
+  gt_in_bev_range: true        # drop GT boxes centred outside the det head's BEV range before matching (BEVFormer's ObjectRangeFilter)

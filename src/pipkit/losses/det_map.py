@@ -8,6 +8,11 @@ BEVFormer's sum). Every term is normalized by the number of GT objects in the ba
 GT gives finite losses (regression terms are an exact 0 that still carries a graph).
 The returned terms are **unweighted**; the multi-task loss applies ``loss.weights``.
 
+With ``bev_range_m`` set and ``gt_in_bev_range`` (the default), GT boxes whose centre lies outside
+the BEV range are dropped before the detection matching (BEVFormer's ``ObjectRangeFilter``): the
+head's centres cannot leave its grid, so such a box could only be matched to some query near the
+edge and teach it a wrong positive. The returned matches index the GT as given.
+
 - ``det_cls``: sigmoid focal loss summed over all queries and classes (matched queries are
   positives of their GT class, the others background) / num GT.
 - ``det_reg``: L1 between the matched predictions and GT encoded as (x, y, z, log w, log l,
@@ -120,6 +125,7 @@ class DetLoss(nn.Module):
             (the GT centre cells, CenterPoint) or ``"gaussian"`` (every cell of each box's
             heatmap Gaussian, weighted by it).
         heading_symmetric: score (sin, cos) against the nearer of yaw and yaw + pi.
+        gt_in_bev_range: drop GT boxes centred outside ``bev_range_m`` before matching.
     """
 
     def __init__(
@@ -137,6 +143,7 @@ class DetLoss(nn.Module):
         heatmap_min_radius: int = 1,
         velocity_map_target: str = "centre",
         heading_symmetric: bool = False,
+        gt_in_bev_range: bool = True,
     ) -> None:
         super().__init__()
         if velocity_map_target not in VELOCITY_MAP_TARGETS:
@@ -145,6 +152,7 @@ class DetLoss(nn.Module):
             )
         self.velocity_map_target = velocity_map_target
         self.heading_symmetric = bool(heading_symmetric)
+        self.gt_in_bev_range = bool(gt_in_bev_range)
         if len(code_weights) != 10:
             raise ValueError(f"code_weights needs 10 values, got {len(code_weights)}")
         if layer_reduction not in ("mean", "sum"):
@@ -249,9 +257,13 @@ class DetLoss(nn.Module):
 
         Returns:
             ``({"det_cls", "det_reg"[, "det_heatmap"]} scalars, the last layer's per-sample
-            DetMatch list)``.
+            DetMatch list, indexing the GT as given)``.
         """
         det_logits, det_boxes = _with_layers(det_logits, 3), _with_layers(det_boxes, 3)
+        kept = self.gt_kept(gt_boxes)
+        if kept is not None:
+            gt_boxes = [g[k] for g, k in zip(gt_boxes, kept, strict=True)]
+            gt_labels = [lab[k] for lab, k in zip(gt_labels, kept, strict=True)]
         num_gt = global_count(sum(int(g.shape[0]) for g in gt_boxes), det_logits.device)
         per_layer, matches = [], []
         for logits, boxes in zip(det_logits, det_boxes, strict=True):
@@ -262,7 +274,20 @@ class DetLoss(nn.Module):
             terms["det_heatmap"] = self.heatmap_loss(det_heatmap, gt_boxes, gt_labels)
         if det_velocity_map is not None:
             terms["det_vel_map"] = self.velocity_map_loss(det_velocity_map, gt_boxes)
+        if kept is not None:  # back to the indices of the GT as given
+            matches = [DetMatch(m.pred_idx, k.nonzero().squeeze(1)[m.gt_idx.to(k.device)].to(m.gt_idx.device))
+                       for m, k in zip(matches, kept, strict=True)]
         return terms, matches
+
+    def gt_kept(self, gt_boxes: list[torch.Tensor]) -> list[torch.Tensor] | None:
+        """Per sample, the ``(M_b,)`` mask of GT boxes centred inside ``bev_range_m`` (None: keep all)."""
+        if self.bev_range_m is None or not self.gt_in_bev_range:
+            return None
+        x_min, x_max, y_min, y_max = self.bev_range_m
+        return [
+            (g[:, 0] >= x_min) & (g[:, 0] <= x_max) & (g[:, 1] >= y_min) & (g[:, 1] <= y_max)
+            for g in (g.reshape(-1, g.shape[-1]) for g in gt_boxes)
+        ]
 
 
 class MapLoss(nn.Module):
