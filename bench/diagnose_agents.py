@@ -4,13 +4,13 @@
     python bench/diagnose_agents.py CKPT --split train --samples 80
     python bench/diagnose_agents.py CKPT --override data.num_history_frames=3
 
-Every sample's last-layer detections are Hungarian-matched to its GT (the loss's matching,
-no score threshold), and the matched *dynamic* agents (every class but barrier and
+Every sample's last-layer detections are Hungarian-matched to its GT centred inside the model's
+BEV range (the loss's matching, no score threshold; the model cannot see farther), and the matched *dynamic* agents (every class but barrier and
 traffic_cone) with a complete 6 s future are kept. For them the table gives mean and median
-of: centre error (m), heading error (rad, and modulo pi), velocity error (m/s), predicted and
+of: centre error (m; and its signed part along the GT velocity, < 0: the box lags behind), heading error (rad, and modulo pi), velocity error (m/s), predicted and
 GT speed, the norm of the predicted (sin, cos), and the final displacement (m) after
 ``T_f`` steps of the model's best mode, of its highest-scored mode (what a picture shows
-first), of standing still, and of constant velocity with the
+first), of the best of its 3 highest-scored modes (the 3 a picture draws), of standing still, and of constant velocity with the
 predicted and with the GT velocity, every path started at the GT centre (so perception of the
 position does not enter the FDE columns). The same for the agents faster than 5 m/s, with the
 cosine between predicted and GT velocity.
@@ -42,22 +42,33 @@ def _wrap(angle: torch.Tensor) -> torch.Tensor:
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
-def agent_rows(out, batch, b: int, step_s: float) -> dict[str, torch.Tensor] | None:
-    """Per matched dynamic agent of sample ``b`` with a full future: one value per column."""
-    match = match_detections(out.det_logits[-1, b], out.det_boxes[-1, b], batch.gt_boxes[b], batch.gt_labels[b])
-    labels = batch.gt_labels[b][match.gt_idx]
-    full = batch.gt_future_valid[b][match.gt_idx].all(-1)
+def _unit(v: torch.Tensor) -> torch.Tensor:
+    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+
+
+def agent_rows(out, batch, b: int, step_s: float, bev_range_m) -> dict[str, torch.Tensor] | None:
+    """Per matched dynamic agent of sample ``b`` centred inside ``bev_range_m`` with a full future: one value
+    per column."""
+    x_min, x_max, y_min, y_max = bev_range_m
+    xy = batch.gt_boxes[b][:, :2]
+    inside = ((xy[:, 0] >= x_min) & (xy[:, 0] <= x_max) & (xy[:, 1] >= y_min) & (xy[:, 1] <= y_max)).nonzero()[:, 0]
+    match = match_detections(out.det_logits[-1, b], out.det_boxes[-1, b], batch.gt_boxes[b][inside],
+                             batch.gt_labels[b][inside])
+    gt_idx = inside[match.gt_idx]
+    labels = batch.gt_labels[b][gt_idx]
+    full = batch.gt_future_valid[b][gt_idx].all(-1)
     dynamic = torch.isin(labels, torch.tensor(DYNAMIC_LABELS))
     keep = full & dynamic
     if not keep.any():
         return None
-    q, g = match.pred_idx[keep], match.gt_idx[keep]
+    q, g = match.pred_idx[keep], gt_idx[keep]
     pred, gt = out.det_boxes[-1, b, q], batch.gt_boxes[b][g]
     start, future = gt[:, :2], batch.gt_future[b][g]
     horizon_s = step_s * future.shape[1]
     heading_err = _wrap(torch.atan2(pred[:, 6], pred[:, 7]) - gt[:, 6]).abs()
     rows = {
         "centre_err_m": (pred[:, :2] - gt[:, :2]).norm(dim=-1),
+        "centre_err_along_motion_m": ((pred[:, :2] - gt[:, :2]) * _unit(gt[:, 7:9])).sum(-1),
         "heading_err_rad": heading_err,
         "heading_err_mod_pi": torch.minimum(heading_err, math.pi - heading_err),
         "|sin,cos|": pred[:, 6:8].norm(dim=-1),
@@ -75,6 +86,8 @@ def agent_rows(out, batch, b: int, step_s: float) -> dict[str, torch.Tensor] | N
         rows["minfde_model_m"] = fde.min(-1).values
         top = out.mode_logits[b, q].argmax(-1)
         rows["fde_top_mode_m"] = fde.gather(1, top[:, None]).squeeze(1)
+        top3 = out.mode_logits[b, q].topk(min(3, fde.shape[1]), dim=-1).indices
+        rows["minfde_top3_m"] = fde.gather(1, top3).min(-1).values
     return rows
 
 
@@ -116,7 +129,7 @@ def main() -> None:
         for batch in loader:
             out = model(batch)
             for b in range(len(batch.gt_boxes)):
-                rows = agent_rows(out, batch, b, step_s)
+                rows = agent_rows(out, batch, b, step_s, model.det_head.bev_range_m)
                 if rows is None:
                     continue
                 quick = rows["speed_gt_mps"] > FAST_MPS
