@@ -16,20 +16,25 @@ MODE_COLORS_BGR: tuple[tuple[int, int, int], ...] = (
     (255, 128, 128), (128, 255, 128),
 )
 
+# The ranked modes of a prediction panel: red shades, apart from every map and box colour.
+RANKED_MODE_BGR: tuple[tuple[int, int, int], ...] = ((0, 0, 255), (120, 110, 255), (190, 180, 255))
+GT_FUTURE_BGR: tuple[int, int, int] = (255, 255, 255)
+
 
 def _dim(canvas: np.ndarray, factor: float = 0.45) -> None:
     canvas[:] = (canvas.astype(np.float32) * factor).astype(np.uint8)
 
 
 def gt_layer(sample: Sample, view: BEVView) -> np.ndarray:
-    """The GT drawn thin and dimmed, as the backdrop of a prediction panel."""
+    """The backdrop of a prediction panel: the GT map and boxes thick and dimmed, and on them each
+    GT future in thin white with a dot per step (the spacing of the dots is the speed)."""
     canvas = bev_canvas(view)
     draw_map(canvas, view, sample.gt_map_pts.numpy(), sample.gt_map_labels.numpy(), thickness=3)
     boxes = sample.gt_boxes.numpy()
-    for box, fut, valid in zip(boxes, sample.gt_future.numpy(), sample.gt_future_valid.numpy(), strict=False):
-        draw_path(canvas, view, np.concatenate([box[None, :2], fut[valid]]), (200, 200, 200), 2, dots=False)
     draw_boxes(canvas, view, boxes, sample.gt_labels.numpy(), thickness=3)
     _dim(canvas)
+    for box, fut, valid in zip(boxes, sample.gt_future.numpy(), sample.gt_future_valid.numpy(), strict=False):
+        draw_path(canvas, view, np.concatenate([box[None, :2], fut[valid]]), GT_FUTURE_BGR, 1, dots=True)
     return canvas
 
 
@@ -56,13 +61,13 @@ def prediction_panel(
         for box, modes, scores in zip(boxes, trajs, mode_scores, strict=False):
             ranked = list(enumerate(np.argsort(-scores)[:max_modes]))
             for rank, k in ranked[::-1]:  # the best mode last, on top
-                color = MODE_COLORS_BGR[rank % len(MODE_COLORS_BGR)]
+                color = RANKED_MODE_BGR[min(rank, len(RANKED_MODE_BGR) - 1)]
                 draw_path(canvas, view, np.concatenate([box[None, :2], modes[k]]), color, 2 if rank == 0 else 1,
                           dots=False)
     draw_boxes(canvas, view, boxes, pred.labels.numpy()[keep], thickness=1)
     draw_ego(canvas, view)
     text = f"pred: {int(keep.sum())} agents >= {score_threshold}, {int(keep_map.sum())} map >= {map_score_threshold}"
     cv2.putText(canvas, text, (8, canvas.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.5, TEXT_BGR, 1, cv2.LINE_AA)
-    cv2.putText(canvas, "GT dimmed, predictions bright; best mode thick red > orange > yellow", (8, 20),
+    cv2.putText(canvas, "GT dim, GT future white (dot per step); best mode red, next 2 pink", (8, 20),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.45, TEXT_BGR, 1, cv2.LINE_AA)
     return canvas
