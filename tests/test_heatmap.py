@@ -207,6 +207,22 @@ def test_gaussian_dense_velocity_loss_is_the_weighted_mean_l1_over_the_windows()
         DetLoss(bev_range_m=BEV_RANGE, velocity_map_target="everywhere")
 
 
+def test_mse_dense_velocity_loss_is_half_the_squared_error() -> None:
+    """velocity_map_loss=mse: a map holding (1, -2) at the centre cell of a car moving (3, -2) m/s gives
+    (2^2 + 0^2) / 2 = 2 at the centre (l1: 2 as well), and a zero map 0.5 * (9 + 4) = 6.5 (l1: 5); an unknown
+    option is refused by name."""
+    car = moving(11.0, -5.0, 3.0, -2.0)
+    vel_map = torch.zeros(1, 2, 32, 16)
+    mse = DetLoss(bev_range_m=BEV_RANGE, velocity_map_loss="mse")
+    assert mse.velocity_map_loss(vel_map, [torch.tensor([car])]).item() == pytest.approx(6.5)
+    vel_map[0, :, 21, 5] = torch.tensor([1.0, -2.0])
+    assert mse.velocity_map_loss(vel_map, [torch.tensor([car])]).item() == pytest.approx(2.0)
+    gaussian = DetLoss(bev_range_m=BEV_RANGE, velocity_map_loss="mse", velocity_map_target="gaussian")
+    assert gaussian.velocity_map_loss(torch.zeros(1, 2, 32, 16), [torch.tensor([car])]).item() == pytest.approx(6.5)
+    with pytest.raises(ValueError, match="velocity_map_loss"):
+        DetLoss(bev_range_m=BEV_RANGE, velocity_map_loss="huber")
+
+
 def test_dense_velocity_head_output_gradients_and_its_requirement() -> None:
     """dense_velocity adds det_velocity_map (B, 2, H, W) in m/s (times velocity_scale_mps); det_vel_map sends
     gradient to every parameter of its conv head; it needs query_init=heatmap."""

@@ -13,5 +13,6 @@ focal_alpha: 0.25
 focal_gamma: 2.0
 det:                 # options of the detection loss (pipkit.losses.det_map.DetLoss)
   velocity_map_target: centre  # where det_vel_map trains the dense velocity map: centre (CenterPoint) | gaussian (each box's heatmap window)
+  velocity_map_loss: l1        # det_vel_map: l1 (CenterPoint; the median) | mse (half the squared error; the mean)
   heading_symmetric: false     # true: (sin, cos) scored against the nearer of yaw and yaw + pi (the box axis without its front)
   gt_in_bev_range: true        # drop GT boxes centred outside the det head's BEV range before matching (BEVFormer's ObjectRangeFilter)

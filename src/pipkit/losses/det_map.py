@@ -30,6 +30,9 @@ edge and teach it a wrong positive. The returned matches index the GT as given.
   (``velocity_map_target="centre"``), or, with ``"gaussian"``, at every cell of each box's
   heatmap Gaussian weighted by it (:func:`pipkit.losses.heatmap.center_velocity_targets`) / the
   sum of the weights, so that a box read a cell or two off its GT centre is trained too.
+  ``velocity_map_loss="mse"`` replaces the L1 by half the squared error (summed over vx, vy): the
+  L1 learns the median velocity of what looks alike, 0 while most such agents stand; the squared
+  error learns the mean, and pushes hardest on the fast agents it is most wrong about.
 - ``map_cls``: sigmoid focal loss over all instances and the 3 classes / num GT elements.
 - ``map_reg``: L1 between the matched points and the GT points (resampled to N_P and put in the
   matched, permutation-equivalent order), in coordinates **normalized to [0, 1] by
@@ -70,6 +73,7 @@ from pipkit.losses.matching import (
 from pipkit.losses.normalize import global_count
 
 VELOCITY_MAP_TARGETS: tuple[str, ...] = ("centre", "gaussian")
+VELOCITY_MAP_LOSSES: tuple[str, ...] = ("l1", "mse")
 DEFAULT_CODE_WEIGHTS: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
 
 
@@ -124,6 +128,7 @@ class DetLoss(nn.Module):
         velocity_map_target: where ``det_vel_map`` trains the dense velocity map: ``"centre"``
             (the GT centre cells, CenterPoint) or ``"gaussian"`` (every cell of each box's
             heatmap Gaussian, weighted by it).
+        velocity_map_loss: ``"l1"`` (CenterPoint) or ``"mse"`` (half the squared error) for ``det_vel_map``.
         heading_symmetric: score (sin, cos) against the nearer of yaw and yaw + pi.
         gt_in_bev_range: drop GT boxes centred outside ``bev_range_m`` before matching.
     """
@@ -142,6 +147,7 @@ class DetLoss(nn.Module):
         heatmap_min_overlap: float = 0.1,
         heatmap_min_radius: int = 1,
         velocity_map_target: str = "centre",
+        velocity_map_loss: str = "l1",
         heading_symmetric: bool = False,
         gt_in_bev_range: bool = True,
     ) -> None:
@@ -151,6 +157,11 @@ class DetLoss(nn.Module):
                 f"velocity_map_target must be one of {', '.join(VELOCITY_MAP_TARGETS)}, got {velocity_map_target!r}"
             )
         self.velocity_map_target = velocity_map_target
+        if velocity_map_loss not in VELOCITY_MAP_LOSSES:
+            raise ValueError(
+                f"velocity_map_loss must be one of {', '.join(VELOCITY_MAP_LOSSES)}, got {velocity_map_loss!r}"
+            )
+        self.velocity_map_loss_kind = velocity_map_loss
         self.heading_symmetric = bool(heading_symmetric)
         self.gt_in_bev_range = bool(gt_in_bev_range)
         if len(code_weights) != 10:
@@ -195,14 +206,18 @@ class DetLoss(nn.Module):
         pred = velocity_map[sample[keep], :, cell[keep, 0], cell[keep, 1]]  # (N, 2)
         target = boxes[keep, 7:9]
         count = global_count(pred.shape[0], device)
-        return (pred.float() - target).abs().sum() / count + 0.0 * velocity_map.sum()
+        return self._velocity_error(pred.float() - target).sum() / count + 0.0 * velocity_map.sum()
+
+    def _velocity_error(self, diff: torch.Tensor) -> torch.Tensor:
+        """Elementwise error of a velocity difference (m/s): ``|d|`` or ``d**2 / 2``."""
+        return diff.abs() if self.velocity_map_loss_kind == "l1" else 0.5 * diff.square()
 
     def _gaussian_velocity_loss(self, velocity_map: torch.Tensor, gt_boxes: list[torch.Tensor]) -> torch.Tensor:
         target, weight = center_velocity_targets(
             [g.to(velocity_map.device) for g in gt_boxes], velocity_map.shape[-2:], self.bev_range_m, **self.heatmap
         )
-        l1 = (velocity_map.float() - target).abs().sum(dim=1)  # (B, H, W)
-        return (l1 * weight).sum() / global_count(weight.sum(), velocity_map.device) + 0.0 * velocity_map.sum()
+        error = self._velocity_error(velocity_map.float() - target).sum(dim=1)  # (B, H, W)
+        return (error * weight).sum() / global_count(weight.sum(), velocity_map.device) + 0.0 * velocity_map.sum()
 
     def layer_loss(
         self,
