@@ -82,6 +82,12 @@ def _with_layers(x: torch.Tensor, ndim_per_layer: int) -> torch.Tensor:
     return x.unsqueeze(0) if x.dim() == ndim_per_layer else x
 
 
+def _one_of(name: str, value: str, choices: Sequence[str]) -> str:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
+    return value
+
+
 def _nearer_heading(
     diff: torch.Tensor, pred: torch.Tensor, gt: torch.Tensor, code_weights: torch.Tensor
 ) -> torch.Tensor:
@@ -152,16 +158,8 @@ class DetLoss(nn.Module):
         gt_in_bev_range: bool = True,
     ) -> None:
         super().__init__()
-        if velocity_map_target not in VELOCITY_MAP_TARGETS:
-            raise ValueError(
-                f"velocity_map_target must be one of {', '.join(VELOCITY_MAP_TARGETS)}, got {velocity_map_target!r}"
-            )
-        self.velocity_map_target = velocity_map_target
-        if velocity_map_loss not in VELOCITY_MAP_LOSSES:
-            raise ValueError(
-                f"velocity_map_loss must be one of {', '.join(VELOCITY_MAP_LOSSES)}, got {velocity_map_loss!r}"
-            )
-        self.velocity_map_loss_kind = velocity_map_loss
+        self.velocity_map_target = _one_of("velocity_map_target", velocity_map_target, VELOCITY_MAP_TARGETS)
+        self.velocity_map_loss_kind = _one_of("velocity_map_loss", velocity_map_loss, VELOCITY_MAP_LOSSES)
         self.heading_symmetric = bool(heading_symmetric)
         self.gt_in_bev_range = bool(gt_in_bev_range)
         if len(code_weights) != 10:
@@ -245,9 +243,10 @@ class DetLoss(nn.Module):
         gt = torch.cat([gt_boxes[b][m.gt_idx] for b, m in enumerate(matches)]).to(boxes)
         gt = encode_gt_boxes(gt.reshape(-1, 9))
         finite = torch.isfinite(gt)
-        diff = (pred - torch.where(finite, gt, pred.detach())).abs() * self.code_weights.to(pred)
+        target = torch.where(finite, gt, pred.detach())
+        diff = (pred - target).abs() * self.code_weights.to(pred)
         if self.heading_symmetric:
-            diff = _nearer_heading(diff, pred, torch.where(finite, gt, pred.detach()), self.code_weights.to(pred))
+            diff = _nearer_heading(diff, pred, target, self.code_weights.to(pred))
         det_reg = diff.sum() / num_gt + 0.0 * boxes.sum()
         return {"det_cls": det_cls, "det_reg": det_reg}, matches
 
