@@ -19,7 +19,7 @@ Read it as: ``speed_pred`` near 0 while ``cos_velocity`` is high means the direc
 perceived but not the magnitude (an L1 loss predicts the median speed, 0 when most similar
 agents stand); ``|sin,cos|`` near 0 means the heading is not perceived at all.
 The data config is composed from ``experiment=demo`` plus ``--override``; the model comes from
-the checkpoint. A fixed seed picks the samples, so two checkpoints see the same ones.
+the checkpoint. It also prints how many of the GT boxes it read lie inside the grid. A fixed seed picks the samples, so two checkpoints see the same ones.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ import torch
 from pipkit.config import compose
 from pipkit.data.classes import DYNAMIC_LABELS
 from pipkit.losses.matching import match_detections
+from pipkit.models.bev.grid import inside_bev_range
 from pipkit.models.output import cumulate
 from pipkit.tasks import build_datamodule, load_checkpoint_model
 
@@ -49,9 +50,7 @@ def _unit(v: torch.Tensor) -> torch.Tensor:
 def agent_rows(out, batch, b: int, step_s: float, bev_range_m) -> dict[str, torch.Tensor] | None:
     """Per matched dynamic agent of sample ``b`` centred inside ``bev_range_m`` with a full future: one value
     per column."""
-    x_min, x_max, y_min, y_max = bev_range_m
-    xy = batch.gt_boxes[b][:, :2]
-    inside = ((xy[:, 0] >= x_min) & (xy[:, 0] <= x_max) & (xy[:, 1] >= y_min) & (xy[:, 1] <= y_max)).nonzero()[:, 0]
+    inside = inside_bev_range(batch.gt_boxes[b][:, :2], bev_range_m).nonzero()[:, 0]
     match = match_detections(out.det_logits[-1, b], out.det_boxes[-1, b], batch.gt_boxes[b][inside],
                              batch.gt_labels[b][inside])
     gt_idx = inside[match.gt_idx]
@@ -124,7 +123,7 @@ def main() -> None:
     step_s = 0.5
     every: dict[str, list[torch.Tensor]] = {}
     fast: dict[str, list[torch.Tensor]] = {}
-    seen = 0
+    seen = gt_total = gt_inside = 0
     with torch.no_grad():
         for batch in loader:
             out = model(batch)
@@ -137,8 +136,13 @@ def main() -> None:
                     every.setdefault(name, []).append(value)
                     fast.setdefault(name, []).append(value[quick])
             seen += len(batch.gt_boxes)
+            for g in batch.gt_boxes:
+                gt_total += len(g)
+                gt_inside += int(inside_bev_range(g[:, :2], model.det_head.bev_range_m).sum())
             if seen >= args.samples:
                 break
+    share = gt_inside / max(1, gt_total)
+    print(f"GT boxes centred inside the BEV grid: {gt_inside} of {gt_total} ({100 * share:.0f} %)")
     print(table(every, f"matched dynamic agents, {args.split}, {seen} samples ({args.ckpt})"))
     print()
     print(table(fast, f"of them faster than {FAST_MPS:g} m/s"))

@@ -71,6 +71,7 @@ from pipkit.losses.matching import (
     normalize_pts,
 )
 from pipkit.losses.normalize import global_count
+from pipkit.models.bev.grid import inside_bev_range
 
 VELOCITY_MAP_TARGETS: tuple[str, ...] = ("centre", "gaussian")
 VELOCITY_MAP_LOSSES: tuple[str, ...] = ("l1", "mse")
@@ -297,11 +298,7 @@ class DetLoss(nn.Module):
         """Per sample, the ``(M_b,)`` mask of GT boxes centred inside ``bev_range_m`` (None: keep all)."""
         if self.bev_range_m is None or not self.gt_in_bev_range:
             return None
-        x_min, x_max, y_min, y_max = self.bev_range_m
-        return [
-            (g[:, 0] >= x_min) & (g[:, 0] <= x_max) & (g[:, 1] >= y_min) & (g[:, 1] <= y_max)
-            for g in (g.reshape(-1, g.shape[-1]) for g in gt_boxes)
-        ]
+        return [inside_bev_range(g.reshape(-1, g.shape[-1])[:, :2], self.bev_range_m) for g in gt_boxes]
 
 
 class MapLoss(nn.Module):

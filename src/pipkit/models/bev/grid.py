@@ -67,6 +67,12 @@ def ego_xy_to_grid(xy: torch.Tensor, bev_range_m: Sequence[float]) -> torch.Tens
     return torch.stack([gx, gy], dim=-1)
 
 
+def inside_bev_range(xy: torch.Tensor, bev_range_m: Sequence[float]) -> torch.Tensor:
+    """``(...,)`` bool: the ego points ``xy (..., 2)`` inside ``bev_range_m`` (x_min, x_max, y_min, y_max), edges included."""
+    x_min, x_max, y_min, y_max = _check_range(bev_range_m)
+    return (xy[..., 0] >= x_min) & (xy[..., 0] <= x_max) & (xy[..., 1] >= y_min) & (xy[..., 1] <= y_max)
+
+
 def sample_bev(grid: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     """Bilinear values of ``grid (B, D, H, W)`` at normalized ego points ``uv (B, N, 2)`` (u along
     the rows = ego x, v along the columns = ego y, cell centres at (i + 0.5) / H, the heads'
@@ -177,6 +183,7 @@ def cur_from_prev_poses(ego_from_past: torch.Tensor) -> torch.Tensor:
 
 
 __all__ = [
+    "inside_bev_range",
     "EPS_DEPTH_M",
     "bev_cell_centers",
     "bev_reference_points",
