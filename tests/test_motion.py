@@ -10,7 +10,7 @@ import torch.nn.functional as F
 
 from pipkit import registry
 from pipkit.config import compose
-from pipkit.losses.motion import fde_winner, winner_take_all_loss
+from pipkit.losses.motion import anchor_winner, fde_winner, winner_take_all_loss
 from pipkit.models.motion import filters  # noqa: F401  (registers the entries)
 from pipkit.models.motion.decoders import RegressionDecoder, cumulate
 from pipkit.models.motion.filters import NoFilter, ScoreDistanceFilter, ScoreFilter
@@ -319,6 +319,38 @@ def test_winner_is_the_smallest_fde_not_the_smallest_ade() -> None:
     loss = winner_take_all_loss(traj, logits, **gt)
     assert loss["mot_reg"].item() == pytest.approx(0.75)
     assert loss["mode_cls"].item() == pytest.approx(F.cross_entropy(torch.tensor([[0.3, -0.2]]), torch.tensor([1])).item())
+
+
+def test_anchor_winner_is_fixed_by_the_gt_and_scaled_to_the_last_valid_step() -> None:
+    """Anchors (0,0), (12,0), (0,12) at the last of T_f = 4 steps. Agent 0 ends (+11, +1) from its centre at
+    step 3: nearest (12, 0). Agent 1 is valid for 2 steps only and ends (+5, +1): the anchors there are
+    (0,0), (6,0), (0,6), so (6, 0) wins, where the unscaled anchors would pick (0, 0). Agent 2 has no valid
+    step. The modes play no part: the same GT gives the same winners whatever the prediction."""
+    anchors = torch.tensor([[0.0, 0.0], [12.0, 0.0], [0.0, 12.0]])
+    centre = torch.tensor([[1.0, 1.0], [0.0, 0.0], [3.0, 3.0]])
+    future = torch.zeros(3, 4, 2)
+    future[0, 3] = torch.tensor([12.0, 2.0])
+    future[1, 1] = torch.tensor([5.0, 1.0])
+    valid = torch.tensor([[True] * 4, [True, True, False, False], [False] * 4])
+    winner, has = anchor_winner(anchors, centre, future, valid)
+    assert winner[:2].tolist() == [1, 1] and has.tolist() == [True, True, False]
+
+
+def test_anchor_assignment_trains_the_anchors_mode_not_the_nearest_mode() -> None:
+    """GT (5,3) -> (6,3), (7,3). Mode 0 ends exactly on the GT, mode 1 two metres off; anchors (0, 0) for
+    mode 0 and (2, 0) for mode 1. fde picks mode 0 (mot_reg 0); anchor picks mode 1, whose anchor is the GT's
+    displacement, so mot_reg is mode 1's L1, (|1-1| + |3-1|) / 2 steps = 1, and mode_cls = CE(logits, 1)."""
+    gt = one_agent_gt(0, [[6.0, 3.0], [7.0, 3.0]], [True, True])
+    traj, logits = pred_for_query2([[[1.0, 0.0], [1.0, 0.0]], [[1.0, 0.0], [3.0, 0.0]]], [0.3, -0.2])
+    assert winner_take_all_loss(traj, logits, **gt)["mot_reg"].item() == pytest.approx(0.0)
+    anchors = torch.tensor([[0.0, 0.0], [2.0, 0.0]])
+    loss = winner_take_all_loss(traj, logits, **gt, mode_assignment="anchor", anchors_m=anchors)
+    assert loss["mot_reg"].item() == pytest.approx(1.0)
+    assert loss["mode_cls"].item() == pytest.approx(F.cross_entropy(torch.tensor([[0.3, -0.2]]), torch.tensor([1])).item())
+    with pytest.raises(ValueError, match=r"anchors_m of shape \(2, 2\)"):
+        winner_take_all_loss(traj, logits, **gt, mode_assignment="anchor", anchors_m=anchors[:1])
+    with pytest.raises(ValueError, match="mode_assignment must be one of"):
+        winner_take_all_loss(traj, logits, **gt, mode_assignment="nearest")
 
 
 def test_invalid_steps_are_masked_out_of_the_l1() -> None:

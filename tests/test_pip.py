@@ -132,6 +132,37 @@ def test_zero_weight_switches_a_task_off_and_missing_head_is_an_error() -> None:
         MultiTaskLoss({"det_clss": 1.0}, no_map.model)
 
 
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (["loss.motion.assignment=nearest"], "loss.motion.assignment must be one of fde, anchor"),
+        (["loss.motion.assignment=anchor"], "loss.motion.anchors_m must be 3 finite"),
+        (["loss.motion.assignment=anchor", "loss.motion.anchors_m=[[0,0],[5,0]]"], "model.num_modes=3"),
+        (["loss.motion.assignment=anchor", "loss.motion.anchors_m=[[0,0],[5,0],[0,.inf]]"], "anchors_m must be 3 finite"),
+        (["+loss.motion.anchor=[[0,0]]"], "loss.motion has unknown keys ['anchor']"),
+    ],
+    ids=["bad-assignment", "no-anchors", "too-few-anchors", "inf-anchor", "unknown-key"],
+)
+def test_bad_motion_loss_options_fail_when_the_module_is_built(overrides: list[str], message: str) -> None:
+    """Each bad loss.motion value is a ConfigError naming the option, raised before any data is read."""
+    with pytest.raises(ConfigError) as err:
+        build_module(compose("train", [*TINY, *overrides]))
+    assert message in str(err.value)
+
+
+def test_anchor_assignment_trains_through_the_module() -> None:
+    """With assignment=anchor the module's loss has finite motion terms that reach the decoder, and the
+    anchors follow the module (a non-persistent buffer: not in the checkpoint's state_dict)."""
+    module = build_module(compose("train", [*TINY, "loss.motion.assignment=anchor",
+                                            "loss.motion.anchors_m=[[0,0],[8,0],[-8,0]]"]))
+    assert module.criterion.anchors_m.shape == (3, 2) and "criterion.anchors_m" not in module.state_dict()
+    batch = collate_samples([sample(7)])
+    losses = module.criterion(module.model(batch), batch)
+    assert torch.isfinite(losses["loss/mode_cls"]) and torch.isfinite(losses["loss/mot_reg"])
+    losses["loss/total"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in module.model.traj_decoder.cls.parameters())
+
+
 def test_one_batch_overfit_halves_the_loss() -> None:
     """Adam on one fixed batch drives the total loss down by at least half."""
     torch.manual_seed(1)

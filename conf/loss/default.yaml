@@ -16,3 +16,6 @@ det:                 # options of the detection loss (pipkit.losses.det_map.DetL
   velocity_map_loss: l1        # det_vel_map: l1 (CenterPoint; the median) | mse (half the squared error; the mean)
   heading_symmetric: false     # true: (sin, cos) scored against the nearer of yaw and yaw + pi (the box axis without its front)
   gt_in_bev_range: true        # drop GT boxes centred outside the det head's BEV range before matching (BEVFormer's ObjectRangeFilter)
+motion:              # options of the winner-take-all motion loss (pipkit.losses.motion)
+  assignment: fde    # the winning mode: fde (PIP: smallest final displacement of the current modes) | anchor (nearest of anchors_m, fixed by the GT)
+  anchors_m: null    # anchor: K x [x, y] endpoint anchors (m from the centre, ego axes, at 6 s); bench/endpoint_anchors.py clusters them

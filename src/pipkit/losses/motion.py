@@ -5,9 +5,16 @@ detection loss matched to a query (the last layer's assignment):
 
 - GT per-step offsets start at the GT box centre: ``off_t = pos_t - pos_{t-1}`` with
   ``pos_{-1}`` = the centre; ``off_t`` is valid only where both ends are (the centre always is).
-- The winner is the mode with the smallest final displacement: each mode's offsets are
-  cumulated from the GT centre (so detection error does not pick the mode) and compared
-  with the GT position at the agent's last valid step. The average displacement plays no part.
+- The winner (``assignment="fde"``, PIP's) is the mode with the smallest final displacement:
+  each mode's offsets are cumulated from the GT centre (so detection error does not pick the
+  mode) and compared with the GT position at the agent's last valid step. The average
+  displacement plays no part.
+- ``assignment="anchor"`` (MultiPath / MTR's intention points): the winner is fixed by the GT
+  alone, the mode k whose endpoint anchor ``anchors_m[k]`` (metres from the centre, ego-frame
+  axes, at the last future step) is nearest the GT displacement, each anchor scaled to the
+  agent's last valid step (a straight line at constant speed). The target of ``mode_cls`` then
+  does not move with the modes, so the score cannot chase its own regression; mode k learns
+  the futures that end near its anchor. ``bench/endpoint_anchors.py`` clusters them from a split.
 - ``mot_reg``: L1 (summed over x, y) between the winner's offsets and the GT offsets, summed
   over valid offset steps of all agents and divided by the number of valid offset steps.
 - ``mode_cls``: cross-entropy of ``mode_logits`` toward the winner, summed over agents with
@@ -149,6 +156,34 @@ def fde_winner(
     return winner, valid.any(dim=1)
 
 
+def anchor_winner(
+    anchors_m: torch.Tensor, centre: torch.Tensor, future: torch.Tensor, valid: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mode whose endpoint anchor, scaled to each agent's last valid step, is nearest its GT there.
+
+    Args:
+        anchors_m: ``(K, 2)`` displacement from the centre at the last of the T_f steps (metres,
+            ego-frame axes); at step t (0-based) anchor k stands at ``anchors_m[k] * (t + 1) / T_f``.
+        centre: ``(N, 2)``; future: ``(N, T_f, 2)``; valid: ``(N, T_f)`` bool.
+
+    Returns:
+        ``winner (N,)`` long and ``has_target (N,)`` bool, as :func:`fde_winner`.
+    """
+    t_f = valid.shape[1]
+    steps = torch.arange(1, t_f + 1, device=valid.device)
+    last = (valid.long() * steps).argmax(dim=1)  # (N,)
+    rows = torch.arange(valid.shape[0], device=valid.device)
+    gt_last = (future - centre[:, None])[rows, last]  # (N, 2)
+    fraction = ((last + 1).to(future.dtype) / t_f)[:, None, None]  # (N, 1, 1)
+    anchors = anchors_m.to(device=future.device, dtype=future.dtype)[None] * fraction  # (N, K, 2)
+    winner = (anchors - gt_last[:, None]).norm(dim=-1).argmin(dim=1)
+    return winner, valid.any(dim=1)
+
+
+ASSIGNMENTS = ("fde", "anchor")
+"""How the winner-take-all loss picks each agent's winning mode (see the module docstring)."""
+
+
 def winner_take_all_loss(
     traj: torch.Tensor,
     mode_logits: torch.Tensor,
@@ -158,13 +193,25 @@ def winner_take_all_loss(
     gt_future: Sequence[torch.Tensor],
     gt_future_valid: Sequence[torch.Tensor],
     dynamic_labels: Sequence[int] = DYNAMIC_LABELS,
+    mode_assignment: str = "fde",
+    anchors_m: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """``{"mot_reg", "mode_cls"}`` scalars; see the module docstring and :func:`gather_matched` for shapes."""
+    """``{"mot_reg", "mode_cls"}`` scalars; see the module docstring and :func:`gather_matched` for shapes.
+
+    ``mode_assignment``: one of :data:`ASSIGNMENTS`; ``"anchor"`` needs ``anchors_m (K, 2)``."""
     m = gather_matched(traj, mode_logits, assignment, gt_boxes, gt_labels, gt_future, gt_future_valid, dynamic_labels)
     pred = m.traj.float()
     centre, future = m.centre.float(), m.future.float()
     off, off_valid = gt_offsets(centre, future, m.valid)
-    winner, has_target = fde_winner(pred, centre, future, m.valid)
+    if mode_assignment == "anchor":
+        if anchors_m is None or tuple(anchors_m.shape) != (pred.shape[1], 2):
+            got = None if anchors_m is None else tuple(anchors_m.shape)
+            raise ValueError(f"motion loss: anchor assignment needs anchors_m of shape ({pred.shape[1]}, 2), got {got}")
+        winner, has_target = anchor_winner(anchors_m, centre, future, m.valid)
+    elif mode_assignment == "fde":
+        winner, has_target = fde_winner(pred, centre, future, m.valid)
+    else:
+        raise ValueError(f"motion loss: mode_assignment must be one of {ASSIGNMENTS}, got {mode_assignment!r}")
     rows = torch.arange(pred.shape[0], device=pred.device)
     best = pred[rows, winner]  # (N, T_f, 2)
     l1 = (best - off).abs().sum(dim=-1) * off_valid.to(best.dtype)  # (N, T_f)
@@ -182,6 +229,8 @@ def motion_loss(
     dynamic_labels: Sequence[int] = DYNAMIC_LABELS,
     decoder: nn.Module | None = None,
     extras: Mapping[str, torch.Tensor] | None = None,
+    mode_assignment: str = "fde",
+    anchors_m: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """:func:`winner_take_all_loss` with the GT taken from a :class:`~pipkit.data.types.Batch`,
     plus the decoder's own terms (:meth:`pipkit.bases.TrajDecoder.loss`) when it has any.
@@ -191,10 +240,11 @@ def motion_loss(
         assignment: the det loss's last-layer matching, per sample ``(pred_idx, gt_idx)``.
         batch: holds ``gt_boxes``, ``gt_labels``, ``gt_future``, ``gt_future_valid``.
         decoder: the trajectory decoder; extras: its extra outputs ``(B, N_A, ...)``.
+        mode_assignment, anchors_m: see :func:`winner_take_all_loss`.
     """
     terms = winner_take_all_loss(
         traj, mode_logits, assignment, batch.gt_boxes, batch.gt_labels, batch.gt_future, batch.gt_future_valid,
-        dynamic_labels,
+        dynamic_labels, mode_assignment, anchors_m,
     )
     if decoder is not None and getattr(decoder, "loss_terms", ()):
         matched = gather_matched(traj, mode_logits, assignment, batch.gt_boxes, batch.gt_labels, batch.gt_future,

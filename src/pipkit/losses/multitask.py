@@ -28,7 +28,7 @@ from torch import nn
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError
 from pipkit.losses.det_map import DetLoss, MapLoss
-from pipkit.losses.motion import motion_loss
+from pipkit.losses.motion import ASSIGNMENTS, motion_loss
 from pipkit.models.output import PIPOutput
 
 TASK_TERMS: dict[str, tuple[str, ...]] = {
@@ -50,6 +50,9 @@ class MultiTaskLoss(nn.Module):
         model: the model it trains (to check that every weighted task has its head).
         focal_alpha, focal_gamma: focal-loss parameters of the det and map classification.
         det, map: extra arguments of :class:`DetLoss` / :class:`MapLoss`.
+        motion: options of the winner-take-all loss: ``assignment`` (``fde`` | ``anchor``, see
+            :mod:`pipkit.losses.motion`) and ``anchors_m`` (K x [x, y] endpoint anchors in metres,
+            needed by ``anchor``; K = the model's ``num_modes``).
     """
 
     def __init__(
@@ -60,6 +63,7 @@ class MultiTaskLoss(nn.Module):
         focal_gamma: float = 2.0,
         det: Mapping[str, Any] | None = None,
         map: Mapping[str, Any] | None = None,  # noqa: A002 - the config key
+        motion: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
         decoder = getattr(model, "traj_decoder", None)
@@ -99,6 +103,8 @@ class MultiTaskLoss(nn.Module):
         if hasattr(model.map_head, "aux_repeat"):  # a head with one-to-many auxiliary queries
             map_args.setdefault("aux_repeat", model.map_head.aux_repeat)
         self.map_loss = MapLoss(model.map_range_m, **focal, **map_args) if self.active["map"] else None
+        self.mode_assignment, anchors = _motion_options(dict(motion or {}), int(getattr(model, "num_modes", 0)))
+        self.register_buffer("anchors_m", anchors, persistent=False)
 
     def forward(self, out: PIPOutput, batch: Batch) -> dict[str, torch.Tensor]:
         terms: dict[str, torch.Tensor] = {}
@@ -117,7 +123,8 @@ class MultiTaskLoss(nn.Module):
             terms.update(map_terms)
         if self.active["motion"]:
             terms.update(motion_loss(out.traj, out.mode_logits, assignment, batch, decoder=self._decoder_box[0],
-                                     extras=out.extras))
+                                     extras=out.extras, mode_assignment=self.mode_assignment,
+                                     anchors_m=self.anchors_m))
         return self.combine(terms)
 
     def combine(self, terms: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -136,3 +143,27 @@ class MultiTaskLoss(nn.Module):
             raise ConfigError("every loss weight is 0: nothing to train")
         result["loss/total"] = total
         return result
+
+
+def _motion_options(motion: dict[str, Any], num_modes: int) -> tuple[str, torch.Tensor | None]:
+    """``loss.motion`` -> (assignment, anchors ``(K, 2)`` float tensor or None); a bad value is a ConfigError."""
+    unknown = sorted(set(motion) - {"assignment", "anchors_m"})
+    if unknown:
+        raise ConfigError(f"loss.motion has unknown keys {unknown}; known: assignment, anchors_m")
+    mode = motion.get("assignment", "fde")
+    if mode not in ASSIGNMENTS:
+        raise ConfigError(f"loss.motion.assignment must be one of {', '.join(ASSIGNMENTS)}, got {mode!r}")
+    raw = motion.get("anchors_m")
+    if mode != "anchor":
+        return mode, None
+    try:
+        anchors = torch.as_tensor(raw, dtype=torch.float32)
+    except (TypeError, ValueError, RuntimeError):
+        anchors = None
+    if anchors is None or tuple(anchors.shape) != (num_modes, 2) or not bool(torch.isfinite(anchors).all()):
+        raise ConfigError(
+            f"loss.motion.anchors_m must be {num_modes} finite [x, y] pairs (one per mode, model.num_modes="
+            f"{num_modes}) for assignment=anchor, got {raw!r}; `python bench/endpoint_anchors.py --k {num_modes}` "
+            "clusters them from the train split"
+        )
+    return mode, anchors

@@ -1,0 +1,51 @@
+"""Endpoint anchors for ``loss.motion.assignment=anchor``, clustered from a split of the prepared index.
+
+    python bench/endpoint_anchors.py                 # experiment=demo's data, train split, K = 6
+    python bench/endpoint_anchors.py --k 6 --override data.num_history_frames=3
+
+Takes every GT agent of a dynamic class (every class but barrier and traffic_cone) centred
+inside the model's BEV range (``model.bev_encoder.bev_range_m``: the agents the loss trains)
+with a complete future, and its displacement from the box centre at the last future step
+(metres, ego-frame axes). K-means (:func:`pipkit.losses.anchors.kmeans_anchors`, seeded; the agents are
+:func:`~pipkit.losses.anchors.endpoint_displacements`) clusters
+them; the script prints a table (anchor, share of the agents nearest it, mean speed) and the
+``loss.motion.anchors_m=...`` override, nearest the origin first. Nothing is trained or written.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from pipkit.config import compose
+from pipkit.losses.anchors import endpoint_displacements, kmeans_anchors
+from pipkit.tasks import build_datamodule
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--k", type=int, default=6, help="number of anchors (= model.num_modes)")
+    parser.add_argument("--split", default="train", choices=("train", "val"))
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
+    args = parser.parse_args()
+    cfg = compose("train", ["experiment=demo", "data.num_workers=0", *args.override])
+    dm = build_datamodule(cfg, lightning=False)
+    dm.setup("fit")
+    points = endpoint_displacements(dm.index.split(args.split), cfg.model.bev_encoder.bev_range_m)
+    anchors = kmeans_anchors(points, args.k, seed=args.seed)
+    nearest = ((points[:, None] - anchors[None]) ** 2).sum(-1).argmin(1)
+    t_f_s = 0.5 * int(cfg.data.num_future_steps)
+    print(f"{len(points)} agents ({args.split}), K = {args.k}, horizon {t_f_s:g} s\n")
+    print("| anchor | x (m) | y (m) | share | mean speed (m/s) |\n|---|---|---|---|---|")
+    for k, (x, y) in enumerate(anchors):
+        share = float((nearest == k).mean())
+        speed = float(np.linalg.norm(points[nearest == k], axis=1).mean() / t_f_s) if (nearest == k).any() else 0.0
+        print(f"| {k} | {x:.1f} | {y:.1f} | {share:.2f} | {speed:.2f} |")
+    pairs = ",".join(f"[{x:.1f},{y:.1f}]" for x, y in anchors)
+    print(f"\nloss.motion.assignment=anchor 'loss.motion.anchors_m=[{pairs}]'")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,79 @@
+"""Endpoint anchors of the motion loss's ``assignment=anchor`` (MultiPath's anchors, MTR's intention points).
+
+:func:`kmeans_anchors` clusters GT endpoint displacements (metres from the agent's centre,
+ego-frame axes, at the last future step) into K anchors; ``bench/endpoint_anchors.py`` runs it
+on a split of the prepared index and prints them for ``loss.motion.anchors_m``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from pipkit.data.classes import DYNAMIC_LABELS
+
+
+def kmeans_anchors(points_m: np.ndarray, k: int, seed: int = 0, iterations: int = 100) -> np.ndarray:
+    """K-means (k-means++ seeding, Lloyd iterations) of 2-D points, sorted by distance from the origin.
+
+    Args:
+        points_m: ``(N, 2)`` finite endpoint displacements, N >= k.
+        k: number of anchors, >= 1.
+        seed: seeds the k-means++ draw, so the same points give the same anchors.
+        iterations: at most this many Lloyd steps (stops early when no label changes).
+
+    Returns:
+        ``(k, 2)`` float64 cluster means, the nearest to (0, 0) first. A cluster that empties
+        keeps its last mean.
+    """
+    pts = np.asarray(points_m, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"kmeans_anchors: points must be (N, 2), got {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ValueError("kmeans_anchors: points must be finite")
+    if not 1 <= int(k) <= len(pts):
+        raise ValueError(f"kmeans_anchors: k must be in 1..{len(pts)} (the number of points), got {k}")
+    rng = np.random.default_rng(seed)
+    centres = [pts[rng.integers(len(pts))]]
+    for _ in range(1, int(k)):
+        d2 = ((pts[:, None] - np.asarray(centres)[None]) ** 2).sum(-1).min(1)
+        total = d2.sum()
+        centres.append(pts[rng.choice(len(pts), p=d2 / total)] if total > 0 else pts[rng.integers(len(pts))])
+    means = np.asarray(centres)
+    labels = None
+    for _ in range(int(iterations)):
+        new = ((pts[:, None] - means[None]) ** 2).sum(-1).argmin(1)
+        if labels is not None and (new == labels).all():
+            break
+        labels = new
+        for j in range(len(means)):
+            if (labels == j).any():
+                means[j] = pts[labels == j].mean(0)
+    return means[np.argsort(np.linalg.norm(means, axis=1), kind="stable")]
+
+
+def endpoint_displacements(
+    records: Iterable[Mapping[str, Any]],
+    bev_range_m: Sequence[float],
+    dynamic_labels: Sequence[int] = DYNAMIC_LABELS,
+) -> np.ndarray:
+    """``(N, 2)`` displacement at the last future step from the box centre (metres, ego axes) of the
+    agents of ``records`` (index records: ``gt_boxes (M, 9)``, ``gt_labels (M,)``, ``gt_future (M, T_f, 2)``,
+    ``gt_future_valid (M, T_f)``) that are of a dynamic class, have a complete future and are centred
+    inside ``bev_range_m = (x_min, x_max, y_min, y_max)`` (half-open, as the BEV grid's cells)."""
+    x_min, x_max, y_min, y_max = (float(v) for v in bev_range_m)
+    out = [np.zeros((0, 2))]
+    for rec in records:
+        boxes = np.asarray(rec["gt_boxes"], np.float64).reshape(-1, 9)
+        if len(boxes) == 0:
+            continue
+        labels = np.asarray(rec["gt_labels"]).reshape(-1)
+        future = np.asarray(rec["gt_future"], np.float64).reshape(len(boxes), -1, 2)
+        valid = np.asarray(rec["gt_future_valid"], bool).reshape(len(boxes), -1)
+        cx, cy = boxes[:, 0], boxes[:, 1]
+        keep = (np.isin(labels, list(dynamic_labels)) & valid.all(1)
+                & (cx >= x_min) & (cx < x_max) & (cy >= y_min) & (cy < y_max))
+        out.append(future[keep, -1] - boxes[keep, :2])
+    return np.concatenate(out)

@@ -1,0 +1,58 @@
+"""Endpoint anchors (k-means) of the motion loss's anchor assignment, and the script that prints them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipkit.losses.anchors import endpoint_displacements, kmeans_anchors
+
+
+def test_three_separated_clusters_give_their_means_nearest_the_origin_first() -> None:
+    """Points around (0, 0), (30, 0) and (0, -10), 20 each with +-0.5 m jitter: the anchors are the three
+    cluster means (to 1e-9 of the hand mean), in order of distance from the origin; the same seed repeats."""
+    rng = np.random.default_rng(3)
+    centres = np.array([[30.0, 0.0], [0.0, 0.0], [0.0, -10.0]])
+    pts = np.concatenate([c + rng.uniform(-0.5, 0.5, size=(20, 2)) for c in centres])
+    anchors = kmeans_anchors(pts, 3, seed=0)
+    expected = np.stack([pts[20:40].mean(0), pts[40:60].mean(0), pts[0:20].mean(0)])
+    np.testing.assert_allclose(anchors, expected, atol=1e-9)
+    np.testing.assert_array_equal(kmeans_anchors(pts, 3, seed=0), anchors)
+
+
+def test_one_anchor_is_the_mean_and_k_equal_to_n_returns_the_points() -> None:
+    pts = np.array([[1.0, 2.0], [3.0, 4.0], [-2.0, 0.0]])
+    np.testing.assert_allclose(kmeans_anchors(pts, 1), [[2.0 / 3.0, 2.0]])
+    np.testing.assert_allclose(kmeans_anchors(pts, 3), [[-2.0, 0.0], [1.0, 2.0], [3.0, 4.0]])  # norms 2, 2.24, 5
+
+
+@pytest.mark.parametrize(
+    ("points", "k", "message"),
+    [
+        (np.zeros((4, 3)), 2, r"must be \(N, 2\)"),
+        (np.array([[0.0, np.nan], [1.0, 1.0]]), 1, "finite"),
+        (np.zeros((2, 2)), 3, "k must be in 1..2"),
+        (np.zeros((2, 2)), 0, "k must be in 1..2"),
+    ],
+    ids=["three-columns", "nan", "k-above-n", "k-zero"],
+)
+def test_bad_points_or_k_are_a_value_error(points: np.ndarray, k: int, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        kmeans_anchors(points, k)
+
+
+def test_endpoint_displacements_keep_dynamic_in_range_agents_with_a_full_future() -> None:
+    """Of five agents only the car at (1, 2) ending at (7, 2) is kept: the cone (class 9) is static, the
+    pedestrian (8) misses a step, the car at x = 40 lies outside x < 32 and the one at x = 32 on the
+    open edge. A record without agents adds nothing."""
+    boxes = np.zeros((5, 9))
+    boxes[:, :2] = [[1, 2], [0, 0], [3, 3], [40, 0], [32, 0]]
+    future = np.zeros((5, 2, 2))
+    future[0] = [[4, 2], [7, 2]]
+    valid = np.ones((5, 2), bool)
+    valid[2, 1] = False
+    rec = {"gt_boxes": boxes, "gt_labels": np.array([0, 9, 8, 0, 0]), "gt_future": future, "gt_future_valid": valid}
+    empty = {"gt_boxes": np.zeros((0, 9)), "gt_labels": np.zeros(0, int), "gt_future": np.zeros((0, 2, 2)),
+             "gt_future_valid": np.zeros((0, 2), bool)}
+    got = endpoint_displacements([rec, empty], (-32.0, 32.0, -32.0, 32.0))
+    np.testing.assert_allclose(got, [[6.0, 0.0]])
