@@ -28,11 +28,15 @@ demo: install
 	@echo "demo: GT pictures in $(DEMO_DIR)/"
 	$(PIPKIT) train experiment=demo
 
+# The fast tier in TEST_WORKERS pytest-xdist processes (most of its time is single-threaded CLI
+# start-up, so 2 processes on 2 cores take ~40 % less wall time); TEST_WORKERS=0 runs it in one.
+TEST_WORKERS ?= 2
+
 test: install
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 test-full: install
-	$(PY) -m pytest -q -m "slow or not slow"
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m "slow or not slow"
 
 lint: install
 	$(VENV)/bin/ruff check src tests bench

@@ -2,9 +2,17 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
+
+# Under pytest-xdist (`make test` runs 2 workers) each worker, and each CLI process it starts,
+# gets its share of the cores: torch's default of one thread per core in every worker
+# oversubscribes them. Set before any test module imports torch; an explicit setting wins.
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+if _WORKERS > 1:
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // _WORKERS)))
 
 TINY_SYNTH_OVERRIDES = dict(
     seed=7, num_train_scenes=2, num_val_scenes=1, scene_duration_s=6.0, image_width=160, image_height=90,

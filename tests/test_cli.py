@@ -212,22 +212,37 @@ def _global_step(ckpt: Path) -> int:
     return int(torch.load(ckpt, map_location="cpu", weights_only=False)["global_step"])
 
 
-def test_train_resumes_from_last_checkpoint(tmp_path: Path, tiny_synth_root: Path) -> None:
-    """`pipkit train` writes last.ckpt and CSV logs; `ckpt_path=last` continues the step count."""
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory: pytest.TempPathFactory, tiny_synth_root: Path) -> tuple[Path, Path]:
+    """``(cwd, last.ckpt)`` of `pipkit train` for 2 steps with a validation at step 2, run once per module
+    (the tests that read it share an xdist group, so one worker runs them all)."""
+    cwd = tmp_path_factory.mktemp("trained")
     data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "predict_after_fit=false"]
-    first = pipkit("train", *data, "trainer.max_steps=2", "trainer.val_check_interval=2", cwd=tmp_path, timeout=600)
+    first = pipkit("train", *data, "trainer.max_steps=2", "trainer.val_check_interval=2", cwd=cwd, timeout=600)
     assert first.returncode == 0, first.stderr[-3000:]
-    (ckpt,) = (tmp_path / "outputs" / "train").glob("*/checkpoints/last.ckpt")
+    (ckpt,) = (cwd / "outputs" / "train").glob("*/checkpoints/last.ckpt")
+    return cwd, ckpt
+
+
+@pytest.mark.xdist_group("trained_run")
+def test_train_resumes_from_last_checkpoint(tmp_path: Path, tiny_synth_root: Path, trained_run) -> None:
+    """`pipkit train` writes last.ckpt and CSV logs; `ckpt_path=last` continues the step count."""
+    cwd, ckpt = trained_run
+    data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "predict_after_fit=false"]
     assert _global_step(ckpt) == 2
-    metrics = next((tmp_path / "outputs" / "train").glob("*/csv/version_0/metrics.csv")).read_text()
+    metrics = next((cwd / "outputs" / "train").glob("*/csv/version_0/metrics.csv")).read_text()
     assert "loss/total" in metrics and "loss_weighted/mot_reg" in metrics and "val/loss" in metrics
     header = metrics.splitlines()[0].split(",")
     assert {"val/EPA", "val/minADE", "val/minFDE", "val/MR", "val/det_mAP", "val/map_mAP", "val/cv_minFDE"} <= set(header)
+    # resume in a copy of the run's outputs, so the shared run stays as the other tests expect it
+    shutil.copytree(cwd / "outputs", tmp_path / "outputs")
+    shutil.copytree(cwd / "cache", tmp_path / "cache")
+    first = next((tmp_path / "outputs" / "train").glob("*/checkpoints/last.ckpt"))
     second = pipkit("train", *data, "trainer.max_steps=4", "ckpt_path=last", cwd=tmp_path, timeout=600)
     assert second.returncode == 0, second.stderr[-3000:]
-    assert f"resuming from {ckpt}" in second.stdout
+    assert f"resuming from {first}" in second.stdout
     ckpts = sorted((tmp_path / "outputs" / "train").glob("*/checkpoints/last.ckpt"))
-    assert len(ckpts) == 2 and _global_step(ckpts[-1]) == 4
+    assert len(ckpts) == 2 and _global_step(ckpts[-1]) == 4 and _global_step(first) == 2
 
 
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it
@@ -256,15 +271,15 @@ def test_train_ddp_sim_runs_two_gloo_processes(tmp_path: Path, tiny_synth_root: 
     assert "val/EPA" in out.stdout  # the val metrics were synced over both ranks and summarized
 
 
-def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path) -> None:
+@pytest.mark.xdist_group("trained_run")
+def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, trained_run) -> None:
     """`pipkit predict ckpt_path=...` writes one record per val sample with the documented fields;
     `pipkit eval ckpt_path=...` writes metrics.json / metrics.md with the model, the baseline and the devkit."""
     import pickle
 
     data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL]
-    trained = pipkit("train", *data, "trainer.max_steps=1", "predict_after_fit=false", cwd=tmp_path, timeout=600)
-    assert trained.returncode == 0, trained.stderr[-3000:]
-    (ckpt,) = (tmp_path / "outputs" / "train").glob("*/checkpoints/last.ckpt")
+    ckpt = trained_run[1]
+    shutil.copytree(trained_run[0] / "cache", tmp_path / "cache")  # the prepared index: not built again
     target = tmp_path / "preds.pkl"
     out = pipkit("predict", *data, f"ckpt_path={ckpt}", f"out={target}", cwd=tmp_path, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
