@@ -203,6 +203,7 @@ TINY_MODEL = [
     "model.embed_dims=32", "model.num_agent_queries=12", "model.num_modes=3",
     "model.bev_encoder.bev_shape=[16,16]", "model.map_head.num_instances=6", "model.map_head.num_points=8",
     "trainer.limit_val_batches=1", "trainer.num_sanity_val_steps=0", "trainer.log_every_n_steps=1",
+    "loss.motion.anchors_m=[[0,0],[20,0],[-20,0]]",  # the demo's anchor assignment, one anchor per mode
 ]
 
 

@@ -22,6 +22,7 @@ TINY = [
     "model.embed_dims=32", "model.num_agent_queries=12", "model.num_modes=3",
     "model.bev_encoder.bev_shape=[16,16]", "model.map_head.num_instances=6", "model.map_head.num_points=8",
     "model.det_head.num_layers=2", "model.map_head.num_layers=2",
+    "loss.motion.anchors_m=[[0,0],[20,0],[-20,0]]",  # the demo's anchor assignment, one anchor per mode
 ]
 
 
@@ -136,7 +137,7 @@ def test_zero_weight_switches_a_task_off_and_missing_head_is_an_error() -> None:
     ("overrides", "message"),
     [
         (["loss.motion.assignment=nearest"], "loss.motion.assignment must be one of fde, anchor"),
-        (["loss.motion.assignment=anchor"], "loss.motion.anchors_m must be 3 finite"),
+        (["loss.motion.assignment=anchor", "loss.motion.anchors_m=null"], "loss.motion.anchors_m must be 3 finite"),
         (["loss.motion.assignment=anchor", "loss.motion.anchors_m=[[0,0],[5,0]]"], "model.num_modes=3"),
         (["loss.motion.assignment=anchor", "loss.motion.anchors_m=[[0,0],[5,0],[0,.inf]]"], "anchors_m must be 3 finite"),
         (["+loss.motion.anchor=[[0,0]]"], "loss.motion has unknown keys ['anchor']"),

@@ -33,6 +33,7 @@ model:
     num_layers: 2
     dropout: 0.0
     query_init: heatmap   # queries start on heatmap peaks: boxes learn within the CPU budget
+    heading_along_velocity_mps: 1.0  # a box moving against its (axis-only) heading turns by pi
   map_head:
     num_instances: 20
     num_points: 10
@@ -47,6 +48,16 @@ optim:
 loss:
   weights:
     det_vel_map: 1.0
+  det:
+    heading_symmetric: true  # (sin, cos) learns the box axis: heading error 0.80 -> 0.48 rad (README)
+  motion:
+    # the mode score's target is the anchor nearest the GT endpoint, not the nearest current mode:
+    # with the fde winner the score fell to ln 6 in 3 of 5 fixed-step runs, with anchors in none of 3
+    assignment: anchor
+    # `python bench/endpoint_anchors.py --k 6` on the default synthetic world's train split
+    # (k-means of 1,630 endpoints; shares 0.48, 0.06, 0.28, 0.08, 0.04, 0.07); one per mode,
+    # so an override of model.num_modes needs its own loss.motion.anchors_m
+    anchors_m: [[0.9, 2.3], [7.1, -18.3], [28.7, 0.9], [-29.9, -0.7], [-2.8, -31.3], [58.7, 0.1]]
 
 trainer:
   precision: ${cpu_precision:}  # bf16-mixed where the CPU has native bf16 (AVX-512 / AMX), else 32-true
