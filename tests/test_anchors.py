@@ -42,17 +42,18 @@ def test_bad_points_or_k_are_a_value_error(points: np.ndarray, k: int, message: 
 
 
 def test_endpoint_displacements_keep_dynamic_in_range_agents_with_a_full_future() -> None:
-    """Of five agents only the car at (1, 2) ending at (7, 2) is kept: the cone (class 9) is static, the
-    pedestrian (8) misses a step, the car at x = 40 lies outside x < 32 and the one at x = 32 on the
-    open edge. A record without agents adds nothing."""
+    """Of five agents two are kept: the car at (1, 2) ending at (7, 2), and the one at x = 32 on the grid's
+    edge (kept, as the detection loss keeps it) ending at (30, 1). The cone (class 9) is static, the
+    pedestrian (8) misses a step, the car at x = 40 lies outside x <= 32. A record without agents adds nothing."""
     boxes = np.zeros((5, 9))
     boxes[:, :2] = [[1, 2], [0, 0], [3, 3], [40, 0], [32, 0]]
     future = np.zeros((5, 2, 2))
     future[0] = [[4, 2], [7, 2]]
+    future[4] = [[31, 0], [30, 1]]
     valid = np.ones((5, 2), bool)
     valid[2, 1] = False
     rec = {"gt_boxes": boxes, "gt_labels": np.array([0, 9, 8, 0, 0]), "gt_future": future, "gt_future_valid": valid}
     empty = {"gt_boxes": np.zeros((0, 9)), "gt_labels": np.zeros(0, int), "gt_future": np.zeros((0, 2, 2)),
              "gt_future_valid": np.zeros((0, 2), bool)}
     got = endpoint_displacements([rec, empty], (-32.0, 32.0, -32.0, 32.0))
-    np.testing.assert_allclose(got, [[6.0, 0.0]])
+    np.testing.assert_allclose(got, [[6.0, 0.0], [-2.0, 1.0]])

@@ -11,8 +11,10 @@ from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
+import torch
 
 from pipkit.data.classes import DYNAMIC_LABELS
+from pipkit.models.bev.grid import inside_bev_range
 
 
 def kmeans_anchors(points_m: np.ndarray, k: int, seed: int = 0, iterations: int = 100) -> np.ndarray:
@@ -62,8 +64,8 @@ def endpoint_displacements(
     """``(N, 2)`` displacement at the last future step from the box centre (metres, ego axes) of the
     agents of ``records`` (index records: ``gt_boxes (M, 9)``, ``gt_labels (M,)``, ``gt_future (M, T_f, 2)``,
     ``gt_future_valid (M, T_f)``) that are of a dynamic class, have a complete future and are centred
-    inside ``bev_range_m = (x_min, x_max, y_min, y_max)`` (half-open, as the BEV grid's cells)."""
-    x_min, x_max, y_min, y_max = (float(v) for v in bev_range_m)
+    inside ``bev_range_m = (x_min, x_max, y_min, y_max)`` (edges included: the agents the detection
+    loss keeps, :func:`pipkit.models.bev.grid.inside_bev_range`)."""
     out = [np.zeros((0, 2))]
     for rec in records:
         boxes = np.asarray(rec["gt_boxes"], np.float64).reshape(-1, 9)
@@ -72,8 +74,7 @@ def endpoint_displacements(
         labels = np.asarray(rec["gt_labels"]).reshape(-1)
         future = np.asarray(rec["gt_future"], np.float64).reshape(len(boxes), -1, 2)
         valid = np.asarray(rec["gt_future_valid"], bool).reshape(len(boxes), -1)
-        cx, cy = boxes[:, 0], boxes[:, 1]
-        keep = (np.isin(labels, list(dynamic_labels)) & valid.all(1)
-                & (cx >= x_min) & (cx < x_max) & (cy >= y_min) & (cy < y_max))
+        inside = inside_bev_range(torch.from_numpy(boxes[:, :2]), bev_range_m).numpy()
+        keep = np.isin(labels, list(dynamic_labels)) & valid.all(1) & inside
         out.append(future[keep, -1] - boxes[keep, :2])
     return np.concatenate(out)

@@ -131,6 +131,17 @@ def gt_offsets(centre: torch.Tensor, future: torch.Tensor, valid: torch.Tensor) 
     return future - prev, valid & prev_valid
 
 
+def last_valid_displacement(
+    centre: torch.Tensor, future: torch.Tensor, valid: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``last (N,)`` index of each agent's last valid step (0 where none is) and ``(N, 2)`` its GT
+    position there minus the centre; centre ``(N, 2)``, future ``(N, T_f, 2)``, valid ``(N, T_f)``."""
+    steps = torch.arange(1, valid.shape[1] + 1, device=valid.device)
+    last = (valid.long() * steps).argmax(dim=1)
+    rows = torch.arange(valid.shape[0], device=valid.device)
+    return last, (future - centre[:, None])[rows, last]
+
+
 def fde_winner(
     traj: torch.Tensor, centre: torch.Tensor, future: torch.Tensor, valid: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -143,14 +154,11 @@ def fde_winner(
         ``winner (N,)`` long and ``has_target (N,)`` bool (the agent has a valid step; the
         winner of one without is 0 and meaningless).
     """
-    t_f = valid.shape[1]
-    steps = torch.arange(1, t_f + 1, device=valid.device)
-    last = (valid.long() * steps).argmax(dim=1)  # (N,) index of the last valid step
+    last, gt_last = last_valid_displacement(centre, future, valid)
     with torch.no_grad():
         pred_rel = traj.detach().cumsum(dim=2)  # (N, K, T_f, 2) relative to the GT centre
         rows = torch.arange(traj.shape[0], device=traj.device)
         pred_last = pred_rel[rows, :, last]  # (N, K, 2)
-        gt_last = (future - centre[:, None])[rows, last]  # (N, 2)
         fde = (pred_last - gt_last[:, None]).norm(dim=-1)  # (N, K)
         winner = fde.argmin(dim=1) if fde.shape[1] > 0 else torch.zeros_like(last)
     return winner, valid.any(dim=1)
@@ -169,12 +177,8 @@ def anchor_winner(
     Returns:
         ``winner (N,)`` long and ``has_target (N,)`` bool, as :func:`fde_winner`.
     """
-    t_f = valid.shape[1]
-    steps = torch.arange(1, t_f + 1, device=valid.device)
-    last = (valid.long() * steps).argmax(dim=1)  # (N,)
-    rows = torch.arange(valid.shape[0], device=valid.device)
-    gt_last = (future - centre[:, None])[rows, last]  # (N, 2)
-    fraction = ((last + 1).to(future.dtype) / t_f)[:, None, None]  # (N, 1, 1)
+    last, gt_last = last_valid_displacement(centre, future, valid)
+    fraction = ((last + 1).to(future.dtype) / valid.shape[1])[:, None, None]  # (N, 1, 1)
     anchors = anchors_m.to(device=future.device, dtype=future.dtype)[None] * fraction  # (N, K, 2)
     winner = (anchors - gt_last[:, None]).norm(dim=-1).argmin(dim=1)
     return winner, valid.any(dim=1)
