@@ -8,7 +8,8 @@ inside the model's BEV range (``model.bev_encoder.bev_range_m``: the agents the 
 with a complete future, and its displacement from the box centre at the last future step
 (metres, ego-frame axes). K-means (:func:`pipkit.losses.anchors.kmeans_anchors`, seeded; the agents are
 :func:`~pipkit.losses.anchors.endpoint_displacements`) clusters
-them; the script prints a table (anchor, share of the agents nearest it, mean speed) and the
+them; the script prints a table (anchor, share of the agents nearest it, mean speed), the
+entropy of the shares (what ``mode_cls`` reaches with no features) and the
 ``loss.motion.anchors_m=...`` override, nearest the origin first. Nothing is trained or written.
 """
 
@@ -43,6 +44,10 @@ def main() -> None:
         share = float((nearest == k).mean())
         speed = float(np.linalg.norm(points[nearest == k], axis=1).mean() / t_f_s) if (nearest == k).any() else 0.0
         print(f"| {k} | {x:.1f} | {y:.1f} | {share:.2f} | {speed:.2f} |")
+    shares = np.bincount(nearest, minlength=args.k) / len(points)
+    entropy = float(-(shares[shares > 0] * np.log(shares[shares > 0])).sum())
+    print(f"\nentropy of the shares: {entropy:.2f} nats (the mode_cls of a score that knows only them; "
+          f"ln {args.k} = {np.log(args.k):.2f})")
     pairs = ",".join(f"[{x:.1f},{y:.1f}]" for x, y in anchors)
     print(f"\nloss.motion.assignment=anchor 'loss.motion.anchors_m=[{pairs}]'")
 
