@@ -52,7 +52,7 @@ loss:
     heading_symmetric: true  # (sin, cos) learns the box axis: heading error 0.80 -> 0.48 rad (README)
   motion:
     # the mode score's target is the anchor nearest the GT endpoint, not the nearest current mode:
-    # with the fde winner the score fell to ln 6 in 3 of 5 fixed-step runs, with anchors in none of 3
+    # with the fde winner the score fell to ln 6 in 3 of 5 fixed-step runs, with anchors in none of 4
     assignment: anchor
     # `python bench/endpoint_anchors.py --k 6` on the default synthetic world's train split
     # (k-means of 1,630 endpoints; shares 0.48, 0.06, 0.28, 0.08, 0.04, 0.07); one per mode,
