@@ -40,11 +40,10 @@ def main() -> None:
     t_f_s = 0.5 * int(cfg.data.num_future_steps)
     print(f"{len(points)} agents ({args.split}), K = {args.k}, horizon {t_f_s:g} s\n")
     print("| anchor | x (m) | y (m) | share | mean speed (m/s) |\n|---|---|---|---|---|")
-    for k, (x, y) in enumerate(anchors):
-        share = float((nearest == k).mean())
-        speed = float(np.linalg.norm(points[nearest == k], axis=1).mean() / t_f_s) if (nearest == k).any() else 0.0
-        print(f"| {k} | {x:.1f} | {y:.1f} | {share:.2f} | {speed:.2f} |")
     shares = np.bincount(nearest, minlength=args.k) / len(points)
+    for k, (x, y) in enumerate(anchors):
+        speed = float(np.linalg.norm(points[nearest == k], axis=1).mean() / t_f_s) if shares[k] > 0 else 0.0
+        print(f"| {k} | {x:.1f} | {y:.1f} | {shares[k]:.2f} | {speed:.2f} |")
     entropy = float(-(shares[shares > 0] * np.log(shares[shares > 0])).sum())
     print(f"\nentropy of the shares: {entropy:.2f} nats (the mode_cls of a score that knows only them; "
           f"ln {args.k} = {np.log(args.k):.2f})")

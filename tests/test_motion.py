@@ -347,7 +347,7 @@ def test_anchor_assignment_trains_the_anchors_mode_not_the_nearest_mode() -> Non
     loss = winner_take_all_loss(traj, logits, **gt, mode_assignment="anchor", anchors_m=anchors)
     assert loss["mot_reg"].item() == pytest.approx(1.0)
     assert loss["mode_cls"].item() == pytest.approx(F.cross_entropy(torch.tensor([[0.3, -0.2]]), torch.tensor([1])).item())
-    with pytest.raises(ValueError, match=r"anchors_m of shape \(2, 2\)"):
+    with pytest.raises(ValueError, match=r"needs 2 finite \[x, y\] anchors \(shape \(2, 2\)\), got shape \(1, 2\)"):
         winner_take_all_loss(traj, logits, **gt, mode_assignment="anchor", anchors_m=anchors[:1])
     with pytest.raises(ValueError, match="mode_assignment must be one of"):
         winner_take_all_loss(traj, logits, **gt, mode_assignment="nearest")

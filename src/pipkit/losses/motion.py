@@ -188,6 +188,18 @@ ASSIGNMENTS = ("fde", "anchor")
 """How the winner-take-all loss picks each agent's winning mode (see the module docstring)."""
 
 
+def check_mode_assignment(mode_assignment: str, anchors_m: torch.Tensor | None, num_modes: int) -> None:
+    """ValueError unless ``mode_assignment`` is one of :data:`ASSIGNMENTS` and, for ``"anchor"``,
+    ``anchors_m`` is ``(num_modes, 2)`` and finite."""
+    if mode_assignment not in ASSIGNMENTS:
+        raise ValueError(f"mode_assignment must be one of {', '.join(ASSIGNMENTS)}, got {mode_assignment!r}")
+    if mode_assignment == "anchor":
+        shape = None if anchors_m is None else tuple(anchors_m.shape)
+        if shape != (num_modes, 2) or not bool(torch.isfinite(anchors_m).all()):
+            raise ValueError(f"anchor assignment needs {num_modes} finite [x, y] anchors (shape ({num_modes}, 2)), "
+                             f"got shape {shape}")
+
+
 def winner_take_all_loss(
     traj: torch.Tensor,
     mode_logits: torch.Tensor,
@@ -207,15 +219,11 @@ def winner_take_all_loss(
     pred = m.traj.float()
     centre, future = m.centre.float(), m.future.float()
     off, off_valid = gt_offsets(centre, future, m.valid)
+    check_mode_assignment(mode_assignment, anchors_m, pred.shape[1])
     if mode_assignment == "anchor":
-        if anchors_m is None or tuple(anchors_m.shape) != (pred.shape[1], 2):
-            got = None if anchors_m is None else tuple(anchors_m.shape)
-            raise ValueError(f"motion loss: anchor assignment needs anchors_m of shape ({pred.shape[1]}, 2), got {got}")
         winner, has_target = anchor_winner(anchors_m, centre, future, m.valid)
-    elif mode_assignment == "fde":
-        winner, has_target = fde_winner(pred, centre, future, m.valid)
     else:
-        raise ValueError(f"motion loss: mode_assignment must be one of {ASSIGNMENTS}, got {mode_assignment!r}")
+        winner, has_target = fde_winner(pred, centre, future, m.valid)
     rows = torch.arange(pred.shape[0], device=pred.device)
     best = pred[rows, winner]  # (N, T_f, 2)
     l1 = (best - off).abs().sum(dim=-1) * off_valid.to(best.dtype)  # (N, T_f)

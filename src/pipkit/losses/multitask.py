@@ -28,7 +28,7 @@ from torch import nn
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError
 from pipkit.losses.det_map import DetLoss, MapLoss
-from pipkit.losses.motion import ASSIGNMENTS, motion_loss
+from pipkit.losses.motion import ASSIGNMENTS, check_mode_assignment, motion_loss
 from pipkit.models.output import PIPOutput
 
 TASK_TERMS: dict[str, tuple[str, ...]] = {
@@ -158,12 +158,11 @@ def _motion_options(motion: dict[str, Any], num_modes: int) -> tuple[str, torch.
         return mode, None
     try:
         anchors = torch.as_tensor(raw, dtype=torch.float32)
+        check_mode_assignment(mode, anchors, num_modes)
     except (TypeError, ValueError, RuntimeError):
-        anchors = None
-    if anchors is None or tuple(anchors.shape) != (num_modes, 2) or not bool(torch.isfinite(anchors).all()):
         raise ConfigError(
             f"loss.motion.anchors_m must be {num_modes} finite [x, y] pairs (one per mode, model.num_modes="
             f"{num_modes}) for assignment=anchor, got {raw!r}; `python bench/endpoint_anchors.py --k {num_modes}` "
             "clusters them from the train split"
-        )
+        ) from None
     return mode, anchors
