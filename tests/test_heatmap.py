@@ -287,3 +287,51 @@ def test_velocity_from_map_reads_the_dense_map_at_each_box_centre() -> None:
     assert torch.allclose(boxes[..., 8:10][inside], boxes[..., :2][inside], atol=1e-4)
     boxes[..., 8:10].sum().backward()
     assert field.grad is not None and field.grad.abs().sum() > 0
+
+
+def test_velocity_correlation_feeds_the_cost_volume_to_the_velocity_head() -> None:
+    """velocity_correlation_radius=2: the velocity head's first conv takes 2C + 25 channels (the two BEVs and
+    their 5x5 cost volume). With the weights of the 2C BEV channels zeroed the map reads the cost volume
+    only: a rescaled history (same cosines) gives the same map, a shifted one another. A radius without
+    velocity_history, or a negative one, is refused."""
+    torch.manual_seed(0)
+    head = heatmap_head(dense_velocity=True, velocity_history=True, velocity_correlation_radius=2).eval()
+    first = head.velocity_map_head[0]
+    assert first.in_channels == 2 * C + 25
+    with torch.no_grad():
+        first.weight[:, : 2 * C] = 0.0
+        bev, history = torch.randn(1, C, 32, 16), torch.randn(1, C, 32, 16)
+        a = head(bev, history)["det_velocity_map"]
+        scaled = head(bev, 3.0 * history)["det_velocity_map"]
+        shifted = head(bev, history.roll(1, dims=-1))["det_velocity_map"]
+    assert a.shape == (1, 2, 32, 16)
+    assert torch.allclose(a, scaled, atol=1e-5) and (a - shifted).abs().mean() > 1e-4
+    with pytest.raises(ValueError, match="velocity_correlation_radius"):
+        heatmap_head(dense_velocity=True, velocity_correlation_radius=2)
+    with pytest.raises(ValueError, match="velocity_correlation_radius"):
+        heatmap_head(dense_velocity=True, velocity_history=True, velocity_correlation_radius=-1)
+
+
+def test_cost_volume_velocity_reads_the_shift_of_an_object_in_m_per_s() -> None:
+    """velocity_cost_volume: a static random background and one object whose feature sits at row 10 now and
+    row 11 (ego x + 2 m on this 2 m grid) a frame (0.5 s) earlier: before any training the map at the object
+    reads (-4, 0) m/s; shifted a column the other way it reads (0, +4); the background reads ~0 where each
+    cell matches itself. It needs a radius >= 1."""
+    torch.manual_seed(0)
+    head = heatmap_head(dense_velocity=True, velocity_history=True, velocity_correlation_radius=2,
+                        velocity_cost_volume=True, frame_interval_s=0.5).eval()
+    h, w = 32, 16
+    assert (BEV_RANGE[1] - BEV_RANGE[0]) / h == 2.0 and (BEV_RANGE[3] - BEV_RANGE[2]) / w == 2.0
+    background = torch.randn(1, C, h, w)
+    obj = 5.0 * torch.randn(C)
+    for (pr, pc), expected in (((11, 8), (-4.0, 0.0)), ((10, 7), (0.0, 4.0))):
+        bev, history = background.clone(), background.clone()
+        bev[0, :, 10, 8] = obj
+        history[0, :, pr, pc] = obj
+        with torch.no_grad():
+            velocity = head(bev, history)["det_velocity_map"]
+        assert velocity.shape == (1, 2, h, w)
+        assert torch.allclose(velocity[0, :, 10, 8], torch.tensor(expected), atol=0.1)
+        assert velocity[0, :, 20, 4].abs().max() < 0.1  # a background cell far from the object
+    with pytest.raises(ValueError, match="radius >= 1"):
+        heatmap_head(dense_velocity=True, velocity_history=True, velocity_cost_volume=True)

@@ -251,14 +251,20 @@ def test_a_decoder_s_own_loss_terms_are_weighted_and_named() -> None:
         MultiTaskLoss({**weights, "bogus": 1.0}, module.model)
 
 
-@pytest.mark.parametrize("encoder", ["bevformer", "lss"])
-def test_velocity_history_hands_the_aligned_previous_bev_to_the_det_head(encoder: str) -> None:
+COST_VOLUME = ["model.det_head.velocity_correlation_radius=2", "model.det_head.velocity_cost_volume=true"]
+
+
+@pytest.mark.parametrize(("encoder", "extra"), [("bevformer", []), ("lss", []), ("bevformer", COST_VOLUME)],
+                         ids=["bevformer", "lss", "bevformer-cost-volume"])
+def test_velocity_history_hands_the_aligned_previous_bev_to_the_det_head(encoder: str, extra: list[str]) -> None:
     """det_head.velocity_history=true: PIP hands the encoder's aligned previous-frame BEV to the det head,
     so the dense velocity map changes when only the history frame's images do, and the total loss
-    reaches the velocity head; with bevformer and with lss (the default forward_with_history)."""
+    reaches the velocity head; with bevformer and with lss (the default forward_with_history), and with
+    the cost-volume velocity (whose zero-initialized correction passes gradient to its last conv and the
+    temperature first)."""
     torch.manual_seed(0)
     opts = ["model/det_head=detr", "model.det_head.dense_velocity=true", "model.det_head.velocity_history=true",
-            "model.det_head.velocity_from_map=true", f"model/bev_encoder={encoder}"]
+            "model.det_head.velocity_from_map=true", f"model/bev_encoder={encoder}", *extra]
     module = build_module(compose("train", [*TINY, *opts]))
     module.eval()
     batch = collate_samples([sample(4), sample(5)])
@@ -272,4 +278,5 @@ def test_velocity_history_hands_the_aligned_previous_bev_to_the_det_head(encoder
     losses = module.criterion(module.model(batch), batch)
     losses["loss/total"].backward()
     head = module.model.det_head.velocity_map_head
-    assert all(p.grad is not None and p.grad.any() for p in head.parameters())
+    trained = [head.log_inv_temperature, *head.correction[-1].parameters()] if extra else list(head.parameters())
+    assert all(p.grad is not None and p.grad.any() for p in trained)

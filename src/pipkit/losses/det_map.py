@@ -33,6 +33,9 @@ edge and teach it a wrong positive. The returned matches index the GT as given.
   ``velocity_map_loss="mse"`` replaces the L1 by half the squared error (summed over vx, vy): the
   L1 learns the median velocity of what looks alike, 0 while most such agents stand; the squared
   error learns the mean, and pushes hardest on the fast agents it is most wrong about.
+- ``det_vel_shift`` (only for heads with ``velocity_cost_volume``): cross-entropy of the shift
+  logits at each in-range GT centre cell against the GT velocity as a soft shift target
+  (:func:`pipkit.models.heads.velocity.shift_targets`) / their number.
 - ``map_cls``: sigmoid focal loss over all instances and the 3 classes / num GT elements.
 - ``map_reg``: L1 between the matched points and the GT points (resampled to N_P and put in the
   matched, permutation-equivalent order), in coordinates **normalized to [0, 1] by
@@ -53,7 +56,7 @@ and the logs stay as they are.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -72,6 +75,7 @@ from pipkit.losses.matching import (
 )
 from pipkit.losses.normalize import global_count
 from pipkit.models.bev.grid import inside_bev_range
+from pipkit.models.heads.velocity import shift_targets
 
 VELOCITY_MAP_TARGETS: tuple[str, ...] = ("centre", "gaussian")
 VELOCITY_MAP_LOSSES: tuple[str, ...] = ("l1", "mse")
@@ -136,6 +140,8 @@ class DetLoss(nn.Module):
             (the GT centre cells, CenterPoint) or ``"gaussian"`` (every cell of each box's
             heatmap Gaussian, weighted by it).
         velocity_map_loss: ``"l1"`` (CenterPoint) or ``"mse"`` (half the squared error) for ``det_vel_map``.
+        velocity_shift: ``{radius, frame_interval_s}`` of a cost-volume velocity head, for
+            ``det_vel_shift`` (set by :class:`~pipkit.losses.multitask.MultiTaskLoss` from the head).
         heading_symmetric: score (sin, cos) against the nearer of yaw and yaw + pi.
         gt_in_bev_range: drop GT boxes centred outside ``bev_range_m`` before matching.
     """
@@ -155,12 +161,14 @@ class DetLoss(nn.Module):
         heatmap_min_radius: int = 1,
         velocity_map_target: str = "centre",
         velocity_map_loss: str = "l1",
+        velocity_shift: Mapping[str, float] | None = None,
         heading_symmetric: bool = False,
         gt_in_bev_range: bool = True,
     ) -> None:
         super().__init__()
         self.velocity_map_target = _one_of("velocity_map_target", velocity_map_target, VELOCITY_MAP_TARGETS)
         self.velocity_map_loss_kind = _one_of("velocity_map_loss", velocity_map_loss, VELOCITY_MAP_LOSSES)
+        self.velocity_shift = dict(velocity_shift) if velocity_shift else None
         self.heading_symmetric = bool(heading_symmetric)
         self.gt_in_bev_range = bool(gt_in_bev_range)
         if len(code_weights) != 10:
@@ -206,6 +214,26 @@ class DetLoss(nn.Module):
         target = boxes[keep, 7:9]
         count = global_count(pred.shape[0], device)
         return self._velocity_error(pred.float() - target).sum() / count + 0.0 * velocity_map.sum()
+
+    def velocity_shift_loss(self, shift_logits: torch.Tensor, gt_boxes: list[torch.Tensor]) -> torch.Tensor:
+        """``det_vel_shift`` of ``shift_logits (B, K, H, W)``: cross-entropy at each GT centre cell
+        against the GT velocity's soft shift target (:func:`~pipkit.models.heads.velocity.shift_targets`)."""
+        if self.bev_range_m is None or self.velocity_shift is None:
+            raise ValueError("DetLoss needs bev_range_m and velocity_shift to train shift logits")
+        grid_hw = shift_logits.shape[-2:]
+        device = shift_logits.device
+        boxes = torch.cat([g.reshape(-1, 9).to(device).float() for g in gt_boxes]) if gt_boxes else None
+        if boxes is None:
+            boxes = shift_logits.new_zeros(0, 9, dtype=torch.float32)
+        sizes = torch.tensor([g.reshape(-1, 9).shape[0] for g in gt_boxes], dtype=torch.long, device=device)
+        sample = torch.repeat_interleave(torch.arange(len(gt_boxes), device=device), sizes)
+        cell, keep = centre_cells(boxes[:, :2], grid_hw, self.bev_range_m)
+        keep &= torch.isfinite(boxes[:, 7:9]).all(dim=1)
+        logits = shift_logits[sample[keep], :, cell[keep, 0], cell[keep, 1]].float()  # (N, K)
+        target = shift_targets(boxes[keep, 7:9], int(self.velocity_shift["radius"]), grid_hw, self.bev_range_m,
+                               float(self.velocity_shift["frame_interval_s"]))
+        count = global_count(logits.shape[0], device)
+        return -(target * logits.log_softmax(dim=-1)).sum() / count + 0.0 * shift_logits.sum()
 
     def _velocity_error(self, diff: torch.Tensor) -> torch.Tensor:
         """Elementwise error of a velocity difference (m/s): ``|d|`` or ``d**2 / 2``."""
@@ -259,6 +287,7 @@ class DetLoss(nn.Module):
         gt_labels: list[torch.Tensor],
         det_heatmap: torch.Tensor | None = None,
         det_velocity_map: torch.Tensor | None = None,
+        det_velocity_logits: torch.Tensor | None = None,
     ) -> tuple[dict[str, torch.Tensor], list[DetMatch]]:
         """Losses of every layer, reduced over layers.
 
@@ -269,6 +298,7 @@ class DetLoss(nn.Module):
             gt_labels: B tensors ``(M_b,)`` long.
             det_heatmap: ``(B, C, H, W)`` heatmap logits, if the head has one.
             det_velocity_map: ``(B, 2, H, W)`` dense velocity (m/s), if the head has one.
+            det_velocity_logits: ``(B, K, H, W)`` its shift logits, if it is a cost volume's.
 
         Returns:
             ``({"det_cls", "det_reg"[, "det_heatmap"]} scalars, the last layer's per-sample
@@ -289,6 +319,8 @@ class DetLoss(nn.Module):
             terms["det_heatmap"] = self.heatmap_loss(det_heatmap, gt_boxes, gt_labels)
         if det_velocity_map is not None:
             terms["det_vel_map"] = self.velocity_map_loss(det_velocity_map, gt_boxes)
+        if det_velocity_logits is not None:
+            terms["det_vel_shift"] = self.velocity_shift_loss(det_velocity_logits, gt_boxes)
         if kept is not None:  # back to the indices of the GT as given
             matches = [DetMatch(m.pred_idx, k.nonzero().squeeze(1)[m.gt_idx.to(k.device)].to(m.gt_idx.device))
                        for m, k in zip(matches, kept, strict=True)]

@@ -32,12 +32,12 @@ from pipkit.losses.motion import ASSIGNMENTS, check_mode_assignment, motion_loss
 from pipkit.models.output import PIPOutput
 
 TASK_TERMS: dict[str, tuple[str, ...]] = {
-    "det": ("det_cls", "det_reg", "det_heatmap", "det_vel_map"),
+    "det": ("det_cls", "det_reg", "det_heatmap", "det_vel_map", "det_vel_shift"),
     "map": ("map_cls", "map_reg", "map_dir"),
     "motion": ("mot_reg", "mode_cls"),
 }
 TERMS: tuple[str, ...] = tuple(t for terms in TASK_TERMS.values() for t in terms)
-AUXILIARY_TERMS: frozenset[str] = frozenset({"det_heatmap", "det_vel_map"})
+AUXILIARY_TERMS: frozenset[str] = frozenset({"det_heatmap", "det_vel_map", "det_vel_shift"})
 """Terms that train a part of a task but do not switch the task on: with det_cls = det_reg = 0
 detection is off whatever the det_heatmap weight (the multi-task ablation needs no extra key)."""
 
@@ -97,7 +97,8 @@ class MultiTaskLoss(nn.Module):
                 )
         focal = {"focal_alpha": focal_alpha, "focal_gamma": focal_gamma}
         need_det = self.active["det"] or self.active["motion"]
-        det_args = {"bev_range_m": getattr(model.det_head, "bev_range_m", None), **dict(det or {})}
+        det_args = {"bev_range_m": getattr(model.det_head, "bev_range_m", None),
+                    "velocity_shift": _velocity_shift(model.det_head), **dict(det or {})}
         self.det_loss = DetLoss(**focal, **det_args) if need_det else None
         map_args = {"with_dir": self.weights["map_dir"] > 0, **dict(map or {})}
         if hasattr(model.map_head, "aux_repeat"):  # a head with one-to-many auxiliary queries
@@ -112,7 +113,7 @@ class MultiTaskLoss(nn.Module):
         if self.det_loss is not None:
             det_terms, matches = self.det_loss(
                 out.det_logits, out.det_boxes, batch.gt_boxes, batch.gt_labels, out.det_heatmap,
-                out.det_velocity_map,
+                out.det_velocity_map, out.det_velocity_logits,
             )
             assignment = [(m.pred_idx, m.gt_idx) for m in matches]
             if self.active["det"]:
@@ -143,6 +144,14 @@ class MultiTaskLoss(nn.Module):
             raise ConfigError("every loss weight is 0: nothing to train")
         result["loss/total"] = total
         return result
+
+
+def _velocity_shift(det_head: nn.Module | None) -> dict[str, float] | None:
+    """``{radius, frame_interval_s}`` of a det head whose velocity is a cost volume's expected shift
+    (what ``det_vel_shift`` needs to turn GT velocities into shift targets), else None."""
+    if not getattr(det_head, "velocity_cost_volume", False):
+        return None
+    return {"radius": det_head.velocity_correlation_radius, "frame_interval_s": det_head.velocity_map_head.frame_interval_s}
 
 
 def _motion_options(motion: dict[str, Any], num_modes: int) -> tuple[str, torch.Tensor | None]:

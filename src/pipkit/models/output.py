@@ -25,6 +25,8 @@ class PIPOutput:
             gradient); :func:`~pipkit.models.postprocess.postprocess` fuses it into the scores.
         det_velocity_map: ``(B, 2, H_bev, W_bev)`` dense BEV velocity (m/s, ego frame) of a head
             with ``dense_velocity``, trained at the GT centres (``det_vel_map``); None otherwise.
+        det_velocity_logits: ``(B, K, H_bev, W_bev)`` the shift logits behind that map, of a head
+            with ``velocity_cost_volume`` (``det_vel_shift``); None otherwise.
         map_logits: ``(L_map, B, N_I, 3)`` class logits.
         map_pts: ``(L_map, B, N_I, N_P, 2)`` points, ego frame, metres.
         map_logits_aux: ``(L_map, B, N_aux, 3)`` logits of a map head's one-to-many auxiliary
@@ -45,6 +47,7 @@ class PIPOutput:
     det_heatmap: torch.Tensor | None = None
     det_query_scores: torch.Tensor | None = None
     det_velocity_map: torch.Tensor | None = None
+    det_velocity_logits: torch.Tensor | None = None
     map_logits: torch.Tensor | None = None
     map_pts: torch.Tensor | None = None
     map_logits_aux: torch.Tensor | None = None

@@ -176,6 +176,7 @@ class PIP(nn.Module):
             out.det_logits, out.det_boxes = det["det_logits"], det["det_boxes"]
             out.det_heatmap, out.det_query_scores = det.get("det_heatmap"), det.get("det_query_scores")
             out.det_velocity_map = det.get("det_velocity_map")
+            out.det_velocity_logits = det.get("det_velocity_logits")
         if maps is not None:
             out.map_logits, out.map_pts = maps["map_logits"], maps["map_pts"]
             out.map_logits_aux, out.map_pts_aux = maps.get("map_logits_aux"), maps.get("map_pts_aux")

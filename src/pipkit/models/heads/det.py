@@ -49,6 +49,8 @@ from pipkit.models.heads.common import (
     normalized_to_metres,
     sine_embedding,
 )
+from pipkit.models.heads.velocity import CostVolumeVelocity
+from pipkit.models.ops.correlation import correlation_shifts, local_correlation
 from pipkit.registry import register
 
 BOX_CODE_SIZE = 10
@@ -163,6 +165,18 @@ class DETRDetHead(DetHead):
         velocity_from_map: each box's velocity is the dense velocity map at the box centre
             (bilinear) plus the query's own velocity output (CenterPoint reads velocity from the
             dense head at the peak). Needs ``dense_velocity``.
+        velocity_correlation_radius: r > 0 also feeds the velocity head the cosine similarity
+            of each current cell with the aligned previous BEV's cells within r cells
+            (:func:`~pipkit.models.ops.local_correlation`, (2r + 1)**2 channels): an object's
+            displacement between the frames, hence its velocity, shows as which channel peaks.
+            With 2 m cells and 0.5 s between frames, r = 3 covers 12 m/s. 0: off. Needs
+            ``velocity_history``.
+        velocity_cost_volume: the velocity map is the softmax-expected shift of that cost
+            volume in m/s (:class:`~pipkit.models.heads.velocity.CostVolumeVelocity`) instead of
+            a conv regression; needs ``velocity_correlation_radius`` >= 1. ``velocity_scale_mps``
+            does not apply to it.
+        frame_interval_s: seconds between the previous and the current frame, for
+            ``velocity_cost_volume`` (nuScenes key frames: 0.5 times ``data.history_stride``).
         heading_along_velocity_mps: when set, a box that moves at least this fast against its
             predicted heading is turned by pi (:func:`orient_along_velocity`): for a heading
             learnt up to its sign (``loss.det.heading_symmetric``), the velocity tells front
@@ -187,6 +201,9 @@ class DETRDetHead(DetHead):
         velocity_history: bool = False,
         velocity_from_map: bool = False,
         heading_along_velocity_mps: float | None = None,
+        velocity_correlation_radius: int = 0,
+        velocity_cost_volume: bool = False,
+        frame_interval_s: float = 0.5,
     ) -> None:
         super().__init__()
         if query_init not in QUERY_INITS:
@@ -227,11 +244,22 @@ class DETRDetHead(DetHead):
         if heading_along_velocity_mps is not None and not heading_along_velocity_mps >= 0:
             raise ValueError(f"heading_along_velocity_mps must be >= 0 or null, got {heading_along_velocity_mps}")
         self.heading_along_velocity_mps = heading_along_velocity_mps
-        self.velocity_map_head = (
-            _velocity_map_head(2 * embed_dims, embed_dims, 3) if velocity_history
-            else _velocity_map_head(embed_dims, embed_dims, 1) if dense_velocity
-            else None
-        )
+        if velocity_correlation_radius < 0 or (velocity_correlation_radius and not velocity_history):
+            raise ValueError(
+                "velocity_correlation_radius must be >= 0 and needs velocity_history=true, got "
+                f"{velocity_correlation_radius} with velocity_history={velocity_history}"
+            )
+        self.velocity_correlation_radius = int(velocity_correlation_radius)
+        self.velocity_cost_volume = bool(velocity_cost_volume)
+        num_shifts = len(correlation_shifts(self.velocity_correlation_radius)) if velocity_correlation_radius else 0
+        if velocity_cost_volume:
+            self.velocity_map_head = CostVolumeVelocity(
+                embed_dims, self.velocity_correlation_radius, frame_interval_s, self.bev_range_m
+            )
+        elif velocity_history:
+            self.velocity_map_head = _velocity_map_head(2 * embed_dims + num_shifts, embed_dims, 3)
+        else:
+            self.velocity_map_head = _velocity_map_head(embed_dims, embed_dims, 1) if dense_velocity else None
         self.ref_pos_mlp = mlp(embed_dims, embed_dims, embed_dims, 2)
         self.layers = nn.ModuleList(
             DecoderLayer(embed_dims, num_heads, num_points, 2 * embed_dims, dropout) for _ in range(num_layers)
@@ -273,8 +301,13 @@ class DETRDetHead(DetHead):
         if (history_bev is not None) != self.needs_history_bev:
             raise ValueError("detr: history_bev is " + ("required (velocity_history=true)" if self.needs_history_bev
                                                         else "only taken with velocity_history=true"))
-        if self.velocity_map_head is not None:
+        if self.velocity_cost_volume:
+            extra["det_velocity_map"], extra["det_velocity_logits"] = self.velocity_map_head(bev, history_bev)
+        elif self.velocity_map_head is not None:
             vel_in = bev if history_bev is None else torch.cat([bev, history_bev], dim=1)
+            if self.velocity_correlation_radius:
+                corr = local_correlation(bev, history_bev, self.velocity_correlation_radius)
+                vel_in = torch.cat([vel_in, corr.to(vel_in.dtype)], dim=1)
             extra["det_velocity_map"] = self.velocity_map_head(vel_in) * self.velocity_scale_mps
         velocity_map = extra["det_velocity_map"] if self.velocity_from_map else None
         if self.query_init == "heatmap":
