@@ -18,8 +18,8 @@ from __future__ import annotations
 import argparse
 
 import torch
-
 from diagnose_agents import checkpoint_and_data
+
 from pipkit.data.classes import DYNAMIC_LABELS
 from pipkit.losses.heatmap import centre_cells
 from pipkit.models.bev.grid import inside_bev_range

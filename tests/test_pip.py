@@ -251,17 +251,18 @@ def test_a_decoder_s_own_loss_terms_are_weighted_and_named() -> None:
         MultiTaskLoss({**weights, "bogus": 1.0}, module.model)
 
 
+REGRESSED = ["model.det_head.velocity_correlation_radius=0", "model.det_head.velocity_cost_volume=false"]
 COST_VOLUME = ["model.det_head.velocity_correlation_radius=2", "model.det_head.velocity_cost_volume=true"]
 
 
-@pytest.mark.parametrize(("encoder", "extra"), [("bevformer", []), ("lss", []), ("bevformer", COST_VOLUME)],
+@pytest.mark.parametrize(("encoder", "extra"), [("bevformer", REGRESSED), ("lss", REGRESSED), ("bevformer", COST_VOLUME)],
                          ids=["bevformer", "lss", "bevformer-cost-volume"])
 def test_velocity_history_hands_the_aligned_previous_bev_to_the_det_head(encoder: str, extra: list[str]) -> None:
     """det_head.velocity_history=true: PIP hands the encoder's aligned previous-frame BEV to the det head,
     so the dense velocity map changes when only the history frame's images do, and the total loss
     reaches the velocity head; with bevformer and with lss (the default forward_with_history), and with
     the cost-volume velocity (whose zero-initialized correction passes gradient to its last conv and the
-    temperature first)."""
+    temperature first; its loss adds det_vel_shift)."""
     torch.manual_seed(0)
     opts = ["model/det_head=detr", "model.det_head.dense_velocity=true", "model.det_head.velocity_history=true",
             "model.det_head.velocity_from_map=true", f"model/bev_encoder={encoder}", *extra]
@@ -277,6 +278,8 @@ def test_velocity_history_hands_the_aligned_previous_bev_to_the_det_head(encoder
     module.train()
     losses = module.criterion(module.model(batch), batch)
     losses["loss/total"].backward()
+    cost_volume = extra is COST_VOLUME
+    assert ("loss/det_vel_shift" in losses) == cost_volume  # the shift cross-entropy, from the default weights
     head = module.model.det_head.velocity_map_head
-    trained = [head.log_inv_temperature, *head.correction[-1].parameters()] if extra else list(head.parameters())
+    trained = [head.log_inv_temperature, *head.correction[-1].parameters()] if cost_volume else list(head.parameters())
     assert all(p.grad is not None and p.grad.any() for p in trained)

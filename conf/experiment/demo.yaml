@@ -7,7 +7,9 @@ defaults:
   # velocity from comparing the current BEV with the aligned previous one, and trajectories
   # that start from it: the variant that first moved the predicted speed off 0 here (README)
   - override /model/bev_encoder: bevformer_fusion
-  - override /model/det_head: detr_velocity
+  # ... read as the expected shift of the two BEVs' cost volume, trained by det_vel_shift: on the
+  # AVX2 machine fast agents 0.07 -> 3.2 m/s, cosine 0.72 -> 0.93 (README)
+  - override /model/det_head: detr_cost_volume
   - override /model/traj_decoder: regression_cv
 
 data:
@@ -34,10 +36,6 @@ model:
     dropout: 0.0
     query_init: heatmap   # queries start on heatmap peaks: boxes learn within the CPU budget
     heading_along_velocity_mps: 1.0  # a box moving against its (axis-only) heading turns by pi
-    # velocity = the softmax-expected shift of a 7x7 cost volume of the two BEVs (up to 12 m/s per
-    # axis), trained by det_vel_shift: fast agents 0.07 -> 3.2 m/s, cosine 0.72 -> 0.93 (README)
-    velocity_correlation_radius: 3
-    velocity_cost_volume: true
   map_head:
     num_instances: 20
     num_points: 10

@@ -201,19 +201,24 @@ class DetLoss(nn.Module):
             raise ValueError("DetLoss needs bev_range_m to train a dense velocity map")
         if self.velocity_map_target == "gaussian":
             return self._gaussian_velocity_loss(velocity_map, gt_boxes)
-        h, w = velocity_map.shape[-2:]
-        device = velocity_map.device
+        sample, cell, boxes = self._gt_centres(gt_boxes, velocity_map.shape[-2:], velocity_map.device)
+        pred = velocity_map[sample, :, cell[:, 0], cell[:, 1]]  # (N, 2)
+        count = global_count(pred.shape[0], velocity_map.device)
+        return self._velocity_error(pred.float() - boxes[:, 7:9]).sum() / count + 0.0 * velocity_map.sum()
+
+    def _gt_centres(
+        self, gt_boxes: list[torch.Tensor], grid_hw: Sequence[int], device: torch.device
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The GT boxes with a finite velocity centred inside the grid: their sample index ``(N,)``,
+        centre cell ``(N, 2)`` (row, col) and the boxes ``(N, 9)`` float."""
         boxes = torch.cat([g.reshape(-1, 9).to(device).float() for g in gt_boxes]) if gt_boxes else None
         if boxes is None:
-            boxes = velocity_map.new_zeros(0, 9)
+            boxes = torch.zeros(0, 9, device=device)
         sizes = torch.tensor([g.reshape(-1, 9).shape[0] for g in gt_boxes], dtype=torch.long, device=device)
         sample = torch.repeat_interleave(torch.arange(len(gt_boxes), device=device), sizes)
-        cell, keep = centre_cells(boxes[:, :2], (h, w), self.bev_range_m)
+        cell, keep = centre_cells(boxes[:, :2], grid_hw, self.bev_range_m)
         keep &= torch.isfinite(boxes[:, 7:9]).all(dim=1)
-        pred = velocity_map[sample[keep], :, cell[keep, 0], cell[keep, 1]]  # (N, 2)
-        target = boxes[keep, 7:9]
-        count = global_count(pred.shape[0], device)
-        return self._velocity_error(pred.float() - target).sum() / count + 0.0 * velocity_map.sum()
+        return sample[keep], cell[keep], boxes[keep]
 
     def velocity_shift_loss(self, shift_logits: torch.Tensor, gt_boxes: list[torch.Tensor]) -> torch.Tensor:
         """``det_vel_shift`` of ``shift_logits (B, K, H, W)``: cross-entropy at each GT centre cell
@@ -221,18 +226,11 @@ class DetLoss(nn.Module):
         if self.bev_range_m is None or self.velocity_shift is None:
             raise ValueError("DetLoss needs bev_range_m and velocity_shift to train shift logits")
         grid_hw = shift_logits.shape[-2:]
-        device = shift_logits.device
-        boxes = torch.cat([g.reshape(-1, 9).to(device).float() for g in gt_boxes]) if gt_boxes else None
-        if boxes is None:
-            boxes = shift_logits.new_zeros(0, 9, dtype=torch.float32)
-        sizes = torch.tensor([g.reshape(-1, 9).shape[0] for g in gt_boxes], dtype=torch.long, device=device)
-        sample = torch.repeat_interleave(torch.arange(len(gt_boxes), device=device), sizes)
-        cell, keep = centre_cells(boxes[:, :2], grid_hw, self.bev_range_m)
-        keep &= torch.isfinite(boxes[:, 7:9]).all(dim=1)
-        logits = shift_logits[sample[keep], :, cell[keep, 0], cell[keep, 1]].float()  # (N, K)
-        target = shift_targets(boxes[keep, 7:9], int(self.velocity_shift["radius"]), grid_hw, self.bev_range_m,
+        sample, cell, boxes = self._gt_centres(gt_boxes, grid_hw, shift_logits.device)
+        logits = shift_logits[sample, :, cell[:, 0], cell[:, 1]].float()  # (N, K)
+        target = shift_targets(boxes[:, 7:9], int(self.velocity_shift["radius"]), grid_hw, self.bev_range_m,
                                float(self.velocity_shift["frame_interval_s"]))
-        count = global_count(logits.shape[0], device)
+        count = global_count(logits.shape[0], shift_logits.device)
         return -(target * logits.log_softmax(dim=-1)).sum() / count + 0.0 * shift_logits.sum()
 
     def _velocity_error(self, diff: torch.Tensor) -> torch.Tensor:

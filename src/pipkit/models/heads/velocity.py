@@ -84,14 +84,18 @@ class CostVolumeVelocity(nn.Module):
         return velocity.to(bev.dtype), logits
 
 
+def _cell_m(grid_hw: Sequence[int], bev_range_m: Sequence[float]) -> torch.Tensor:
+    """``(2,)`` metres per cell along the rows (ego x) and the columns (ego y)."""
+    x_min, x_max, y_min, y_max = (float(v) for v in bev_range_m)
+    return torch.tensor([(x_max - x_min) / grid_hw[0], (y_max - y_min) / grid_hw[1]])
+
+
 def shift_velocities_mps(
     radius: int, grid_hw: Sequence[int], bev_range_m: Sequence[float], frame_interval_s: float
 ) -> torch.Tensor:
     """``(K, 2)`` ego (vx, vy) m/s of each shift of :func:`~pipkit.models.ops.correlation_shifts`:
     an object now at a cell that sat (dy, dx) cells away one frame earlier (rows: ego x, columns: ego y)."""
-    x_min, x_max, y_min, y_max = (float(v) for v in bev_range_m)
-    cell_m = torch.tensor([(x_max - x_min) / grid_hw[0], (y_max - y_min) / grid_hw[1]])
-    return -correlation_shifts(radius).float() * cell_m / float(frame_interval_s)
+    return -correlation_shifts(radius).float() * _cell_m(grid_hw, bev_range_m) / float(frame_interval_s)
 
 
 def shift_targets(
@@ -105,8 +109,7 @@ def shift_targets(
     integer shifts, so the softmax-expected velocity of the target is the (clamped) GT
     velocity. Rows sum to 1.
     """
-    x_min, x_max, y_min, y_max = (float(v) for v in bev_range_m)
-    cell_m = velocity_mps.new_tensor([(x_max - x_min) / grid_hw[0], (y_max - y_min) / grid_hw[1]])
+    cell_m = _cell_m(grid_hw, bev_range_m).to(velocity_mps)
     shift = (-velocity_mps * float(frame_interval_s) / cell_m).clamp(-radius, radius)  # (N, 2) cells
     low = shift.floor().clamp(-radius, radius - 1)
     frac = shift - low
