@@ -151,7 +151,8 @@ def _velocity_shift(det_head: nn.Module | None) -> dict[str, float] | None:
     (what ``det_vel_shift`` needs to turn GT velocities into shift targets), else None."""
     if not getattr(det_head, "velocity_cost_volume", False):
         return None
-    return {"radius": det_head.velocity_correlation_radius, "frame_interval_s": det_head.velocity_map_head.frame_interval_s}
+    head = det_head.velocity_map_head
+    return {"radius": head.radius, "frame_interval_s": head.frame_interval_s}
 
 
 def _motion_options(motion: dict[str, Any], num_modes: int) -> tuple[str, torch.Tensor | None]:

@@ -49,7 +49,7 @@ from pipkit.models.heads.common import (
     normalized_to_metres,
     sine_embedding,
 )
-from pipkit.models.heads.velocity import CostVolumeVelocity
+from pipkit.models.heads.velocity import CostVolumeVelocity, dilated_conv_head
 from pipkit.models.ops.correlation import correlation_shifts, local_correlation
 from pipkit.registry import register
 
@@ -122,17 +122,6 @@ def orient_along_velocity(boxes: torch.Tensor, min_speed_mps: float) -> torch.Te
     flip = (velocity.norm(dim=-1) >= min_speed_mps) & (along < 0)
     sign = 1.0 - 2.0 * flip.to(boxes.dtype).detach()
     return torch.cat([boxes[..., :6], sin_cos * sign[..., None], velocity], dim=-1)
-
-
-def _velocity_map_head(in_channels: int, embed_dims: int, num_convs: int) -> nn.Sequential:
-    """(B, in_channels, H, W) -> (B, 2, H, W): ``num_convs`` 3x3 convs to ``embed_dims`` channels
-    (dilations 1, 2, 4, ...) with GroupNorm and ReLU, then a 1x1 conv to (vx, vy)."""
-    c = embed_dims
-    layers: list[nn.Module] = []
-    for i in range(num_convs):
-        layers += [nn.Conv2d(in_channels if i == 0 else c, c, 3, padding=2**i, dilation=2**i),
-                   nn.GroupNorm(math.gcd(32, c), c), nn.ReLU(inplace=True)]
-    return nn.Sequential(*layers, nn.Conv2d(c, 2, 1))
 
 
 @register("det_head", "detr")
@@ -257,9 +246,9 @@ class DETRDetHead(DetHead):
                 embed_dims, self.velocity_correlation_radius, frame_interval_s, self.bev_range_m
             )
         elif velocity_history:
-            self.velocity_map_head = _velocity_map_head(2 * embed_dims + num_shifts, embed_dims, 3)
+            self.velocity_map_head = dilated_conv_head(2 * embed_dims + num_shifts, embed_dims, 3, 2)
         else:
-            self.velocity_map_head = _velocity_map_head(embed_dims, embed_dims, 1) if dense_velocity else None
+            self.velocity_map_head = dilated_conv_head(embed_dims, embed_dims, 1, 2) if dense_velocity else None
         self.ref_pos_mlp = mlp(embed_dims, embed_dims, embed_dims, 2)
         self.layers = nn.ModuleList(
             DecoderLayer(embed_dims, num_heads, num_points, 2 * embed_dims, dropout) for _ in range(num_layers)

@@ -29,6 +29,16 @@ from torch import nn
 from pipkit.models.ops.correlation import correlation_shifts, local_correlation
 
 
+def dilated_conv_head(in_channels: int, channels: int, num_convs: int, out_channels: int) -> nn.Sequential:
+    """(B, in_channels, H, W) -> (B, out_channels, H, W): ``num_convs`` 3x3 convs to ``channels``
+    (dilations 1, 2, 4, ...) with GroupNorm and ReLU, then a 1x1 conv (the velocity heads' stack)."""
+    layers: list[nn.Module] = []
+    for i in range(num_convs):
+        layers += [nn.Conv2d(in_channels if i == 0 else channels, channels, 3, padding=2**i, dilation=2**i),
+                   nn.GroupNorm(math.gcd(32, channels), channels), nn.ReLU(inplace=True)]
+    return nn.Sequential(*layers, nn.Conv2d(channels, out_channels, 1))
+
+
 class CostVolumeVelocity(nn.Module):
     """``(bev, history_bev)`` -> velocity map ``(B, 2, H, W)`` (m/s, ego x / y).
 
@@ -58,20 +68,16 @@ class CostVolumeVelocity(nn.Module):
             raise ValueError(f"frame_interval_s must be positive, got {frame_interval_s}")
         self.radius, self.frame_interval_s = int(radius), float(frame_interval_s)
         self.bev_range_m = tuple(float(v) for v in bev_range_m)
-        self.register_buffer("shifts", correlation_shifts(self.radius).float(), persistent=False)
-        k, c = len(self.shifts), embed_dims
-        layers: list[nn.Module] = []
-        for i in range(num_convs):
-            layers += [nn.Conv2d(2 * c + k if i == 0 else c, c, 3, padding=2**i, dilation=2**i),
-                       nn.GroupNorm(math.gcd(32, c), c), nn.ReLU(inplace=True)]
-        self.correction = nn.Sequential(*layers, nn.Conv2d(c, k, 1))
+        k, c = (2 * self.radius + 1) ** 2, embed_dims
+        self.correction = dilated_conv_head(2 * c + k, c, num_convs, k)
         nn.init.zeros_(self.correction[-1].weight)
         nn.init.zeros_(self.correction[-1].bias)
         self.log_inv_temperature = nn.Parameter(torch.tensor(-math.log(temperature)))
 
     def shift_velocities_mps(self, grid_hw: Sequence[int]) -> torch.Tensor:
-        """``(K, 2)`` ego (vx, vy) in m/s of an object that sat ``shifts[k]`` cells away one frame earlier."""
-        return shift_velocities_mps(self.radius, grid_hw, self.bev_range_m, self.frame_interval_s).to(self.shifts)
+        """``(K, 2)`` ego (vx, vy) in m/s of an object that sat ``correlation_shifts(radius)[k]`` cells
+        away one frame earlier."""
+        return shift_velocities_mps(self.radius, grid_hw, self.bev_range_m, self.frame_interval_s)
 
     def forward(self, bev: torch.Tensor, history_bev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(velocity (B, 2, H, W) m/s, shift logits (B, K, H, W))``; the BEVs are detached, so
@@ -80,7 +86,7 @@ class CostVolumeVelocity(nn.Module):
         corr = local_correlation(bev, history_bev, self.radius).to(bev.dtype)  # (B, K, H, W)
         logits = corr * self.log_inv_temperature.exp() + self.correction(torch.cat([bev, history_bev, corr], dim=1))
         prob = logits.float().softmax(dim=1)
-        velocity = torch.einsum("bkhw,kd->bdhw", prob, self.shift_velocities_mps(bev.shape[-2:]).float())
+        velocity = torch.einsum("bkhw,kd->bdhw", prob, self.shift_velocities_mps(bev.shape[-2:]).to(prob.device))
         return velocity.to(bev.dtype), logits
 
 
@@ -124,4 +130,4 @@ def shift_targets(
     return target
 
 
-__all__ = ["CostVolumeVelocity", "shift_targets", "shift_velocities_mps"]
+__all__ = ["CostVolumeVelocity", "dilated_conv_head", "shift_targets", "shift_velocities_mps"]
