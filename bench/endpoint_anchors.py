@@ -2,11 +2,13 @@
 
     python bench/endpoint_anchors.py                 # experiment=demo's data, train split, K = 6
     python bench/endpoint_anchors.py --k 6 --override data.num_history_frames=3
+    python bench/endpoint_anchors.py --frame agent   # for model.traj_decoder.agent_frame=true
 
 Takes every GT agent of a dynamic class (every class but barrier and traffic_cone) centred
 inside the model's BEV range (``model.bev_encoder.bev_range_m``: the agents the loss trains)
 with a complete future, and its displacement from the box centre at the last future step
-(metres, ego-frame axes). K-means (:func:`pipkit.losses.anchors.kmeans_anchors`, seeded; the agents are
+(metres, ego-frame axes; with ``--frame agent`` each agent's frame, x along its GT velocity or,
+below 1 m/s, its box yaw). K-means (:func:`pipkit.losses.anchors.kmeans_anchors`, seeded; the agents are
 :func:`~pipkit.losses.anchors.endpoint_displacements`) clusters
 them; the script prints a table (anchor, share of the agents nearest it, mean speed), the
 entropy of the shares (what ``mode_cls`` reaches with no features) and the
@@ -29,12 +31,14 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=6, help="number of anchors (= model.num_modes)")
     parser.add_argument("--split", default="train", choices=("train", "val"))
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--frame", default="ego", choices=("ego", "agent"), help="the anchors' axes")
     parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
     args = parser.parse_args()
     cfg = compose("train", ["experiment=demo", "data.num_workers=0", *args.override])
     dm = build_datamodule(cfg, lightning=False)
     dm.setup("fit")
-    points = endpoint_displacements(dm.index.split(args.split), cfg.model.bev_encoder.bev_range_m)
+    points = endpoint_displacements(dm.index.split(args.split), cfg.model.bev_encoder.bev_range_m,
+                                    frame=args.frame, min_speed_mps=float(cfg.model.traj_decoder.frame_min_speed_mps))
     anchors = kmeans_anchors(points, args.k, seed=args.seed)
     nearest = ((points[:, None] - anchors[None]) ** 2).sum(-1).argmin(1)
     t_f_s = 0.5 * int(cfg.data.num_future_steps)
@@ -48,7 +52,8 @@ def main() -> None:
     print(f"\nentropy of the shares: {entropy:.2f} nats (the mode_cls of a score that knows only them; "
           f"ln {args.k} = {np.log(args.k):.2f})")
     pairs = ",".join(f"[{x:.1f},{y:.1f}]" for x, y in anchors)
-    print(f"\nloss.motion.assignment=anchor 'loss.motion.anchors_m=[{pairs}]'")
+    frame = " loss.motion.anchor_frame=agent model.traj_decoder.agent_frame=true" if args.frame == "agent" else ""
+    print(f"\nloss.motion.assignment=anchor 'loss.motion.anchors_m=[{pairs}]'{frame}")
 
 
 if __name__ == "__main__":

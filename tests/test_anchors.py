@@ -57,3 +57,22 @@ def test_endpoint_displacements_keep_dynamic_in_range_agents_with_a_full_future(
              "gt_future_valid": np.zeros((0, 2), bool)}
     got = endpoint_displacements([rec, empty], (-32.0, 32.0, -32.0, 32.0))
     np.testing.assert_allclose(got, [[6.0, 0.0], [-2.0, 1.0]])
+
+
+def test_endpoint_displacements_in_the_agent_frame_rotate_by_the_velocity_or_the_yaw() -> None:
+    """frame=agent: a car driving along -x at 8 m/s ends (-40, +3) from its centre: forward 40 m, 3 m to
+    its right, i.e. (40, -3) in its frame. A car standing (0.5 m/s < 1 m/s) with yaw +pi/2 ends (-2, 1):
+    its frame's x is the ego +y, so (1, 2). The ego-frame call returns the raw displacements."""
+    boxes = np.zeros((2, 9))
+    boxes[0, 7:9] = [-8.0, 0.0]
+    boxes[1, 6], boxes[1, 7:9] = np.pi / 2, [0.0, 0.5]
+    future = np.zeros((2, 2, 2))
+    future[0, -1], future[1, -1] = [-40.0, 3.0], [-2.0, 1.0]
+    rec = {"gt_boxes": boxes, "gt_labels": np.array([0, 0]), "gt_future": future,
+           "gt_future_valid": np.ones((2, 2), bool)}
+    bev = (-32.0, 32.0, -32.0, 32.0)
+    np.testing.assert_allclose(endpoint_displacements([rec], bev, frame="agent"), [[40.0, -3.0], [1.0, 2.0]],
+                               atol=1e-9)
+    np.testing.assert_allclose(endpoint_displacements([rec], bev), [[-40.0, 3.0], [-2.0, 1.0]])
+    with pytest.raises(ValueError, match="frame must be ego or agent"):
+        endpoint_displacements([rec], bev, frame="world")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 
 import pytest
 import torch
@@ -14,6 +15,7 @@ from pipkit.losses.motion import anchor_winner, fde_winner, winner_take_all_loss
 from pipkit.models.motion import filters  # noqa: F401  (registers the entries)
 from pipkit.models.motion.decoders import RegressionDecoder, cumulate
 from pipkit.models.motion.filters import NoFilter, ScoreDistanceFilter, ScoreFilter
+from pipkit.models.motion.frame import agent_frame_yaw, rotate_xy
 from pipkit.models.motion.interactor import MotionInteractor, _MapCrossAttention, masked_softmax
 from pipkit.models.motion.vectornet import VectorNetEncoder
 from pipkit.models.output import MotionContext
@@ -271,6 +273,67 @@ def test_velocity_input_lets_offsets_and_scores_depend_on_the_agents_velocity() 
     assert torch.equal(plain(q, slow)["traj"], plain(q, fast)["traj"])
     with pytest.raises(ValueError, match="agent_velocity_mps"):
         dec(q, None)
+
+
+def _frame_ctx(velocity: torch.Tensor, yaw: torch.Tensor | None) -> MotionContext:
+    return MotionContext(agent_xy=torch.zeros(B, N_A, 2), map_pts=torch.zeros(B, 1, 2, 2),
+                         map_mask=torch.zeros(B, N_A, 1, dtype=torch.bool), map_scores=torch.zeros(B, 1),
+                         agent_velocity_mps=velocity, agent_yaw_rad=yaw)
+
+
+def test_agent_frame_yaw_follows_the_velocity_and_falls_back_to_the_box_yaw() -> None:
+    """(3, 4) m/s -> atan2(4, 3); (0, -2) -> -pi/2; (0.3, 0.4) = 0.5 m/s < 1 -> the box yaw 1.2; and
+    rotate_xy turns (1, 0) by pi/2 into (0, 1) and back."""
+    velocity = torch.tensor([[3.0, 4.0], [0.0, -2.0], [0.3, 0.4]])
+    yaw = agent_frame_yaw(velocity, torch.tensor([0.0, 0.0, 1.2]), min_speed_mps=1.0)
+    assert torch.allclose(yaw, torch.tensor([math.atan2(4.0, 3.0), -math.pi / 2, 1.2]))
+    turned = rotate_xy(torch.tensor([[1.0, 0.0]]), torch.tensor([math.pi / 2]))
+    assert torch.allclose(turned, torch.tensor([[0.0, 1.0]]), atol=1e-7)
+    assert torch.allclose(rotate_xy(turned, torch.tensor([-math.pi / 2])), torch.tensor([[1.0, 0.0]]), atol=1e-7)
+
+
+def test_agent_frame_decoder_turns_its_modes_with_the_agents_velocity() -> None:
+    """agent_frame: the same queries with the velocity turned by 90 degrees (speed kept) give every mode's
+    offsets turned by 90 degrees and the same mode scores, as the MLPs see the velocity in the agent's
+    frame; the decoder returns the frame's yaw. Off, the offsets do not turn. A context without the box
+    yaw is an error."""
+    torch.manual_seed(0)
+    kwargs = dict(embed_dims=C, num_modes=K, num_future_steps=T_F, velocity_input=True, velocity_prior=True)
+    dec = RegressionDecoder(**kwargs, agent_frame=True)
+    q = torch.randn(B, N_A, K, 2 * C)
+    velocity = torch.randn(B, N_A, 2) * 3 + torch.tensor([6.0, 0.0])
+    turned = torch.stack([-velocity[..., 1], velocity[..., 0]], dim=-1)  # +90 degrees
+    yaw = torch.zeros(B, N_A)
+    a, b = dec(q, _frame_ctx(velocity, yaw)), dec(q, _frame_ctx(turned, yaw))
+    rotated = torch.stack([-a["traj"][..., 1], a["traj"][..., 0]], dim=-1)
+    assert torch.allclose(b["traj"], rotated, atol=1e-4)
+    assert torch.allclose(a["mode_logits"], b["mode_logits"], atol=1e-5)
+    assert torch.allclose(a["agent_frame_yaw_rad"], torch.atan2(velocity[..., 1], velocity[..., 0]))
+    plain = RegressionDecoder(**kwargs)
+    plain.load_state_dict(dec.state_dict())
+    c, d = plain(q, _frame_ctx(velocity, yaw)), plain(q, _frame_ctx(turned, yaw))
+    assert not torch.allclose(d["traj"], torch.stack([-c["traj"][..., 1], c["traj"][..., 0]], dim=-1), atol=1e-2)
+    assert "agent_frame_yaw_rad" not in c
+    with pytest.raises(ValueError, match="agent_yaw_rad"):
+        dec(q, _frame_ctx(velocity, None))
+    with pytest.raises(ValueError, match="frame_min_speed_mps"):
+        RegressionDecoder(**kwargs, agent_frame=True, frame_min_speed_mps=-1.0)
+
+
+def test_anchor_winner_in_the_agent_frame_rotates_the_gt_into_it() -> None:
+    """Anchors (0, 0), (30, 0) and (0, 30) in the agent frame. An agent whose frame points along -x (yaw pi)
+    and which ends (-29, 1) from its centre has gone 29 m forward: anchor 1, where the ego-axis
+    comparison picks anchor 0 (nearest to (-29, 1)). One with yaw -pi/2 (facing ego -y, so ego +x is its
+    left) ending (2, -28) went 28 m forward and 2 m left, (28, 2) in its frame: anchor 1 again, where
+    the ego axes pick anchor 0 as well."""
+    anchors = torch.tensor([[0.0, 0.0], [30.0, 0.0], [0.0, 30.0]])
+    centre = torch.zeros(2, 2)
+    future = torch.zeros(2, 3, 2)
+    future[0, -1], future[1, -1] = torch.tensor([-29.0, 1.0]), torch.tensor([2.0, -28.0])
+    valid = torch.ones(2, 3, dtype=torch.bool)
+    winner, _ = anchor_winner(anchors, centre, future, valid, torch.tensor([math.pi, -math.pi / 2]))
+    assert winner.tolist() == [1, 1]
+    assert anchor_winner(anchors, centre, future, valid)[0].tolist() == [0, 0]
 
 
 def test_cumulate_hand_case_and_broadcast_of_the_start() -> None:

@@ -141,8 +141,17 @@ def test_zero_weight_switches_a_task_off_and_missing_head_is_an_error() -> None:
         (["loss.motion.assignment=anchor", "loss.motion.anchors_m=[[0,0],[5,0]]"], "model.num_modes=3"),
         (["loss.motion.assignment=anchor", "loss.motion.anchors_m=[[0,0],[5,0],[0,.inf]]"], "anchors_m must be 3 finite"),
         (["+loss.motion.anchor=[[0,0]]"], "loss.motion has unknown keys ['anchor']"),
+        (["loss.motion.assignment=anchor", "loss.motion.anchor_frame=world"],
+         "loss.motion.anchor_frame must be one of ego, agent"),
+        (["loss.motion.assignment=anchor", "model.traj_decoder.agent_frame=false", "loss.motion.anchor_frame=agent"],
+         "loss.motion.anchor_frame=agent but the trajectory decoder predicts in the ego frame"),
+        (["loss.motion.assignment=anchor", "model.traj_decoder.agent_frame=true", "loss.motion.anchor_frame=ego"],
+         "loss.motion.anchor_frame=ego but the trajectory decoder predicts in the agent frame"),
+        (["loss.motion.assignment=fde", "loss.motion.anchor_frame=agent"],
+         "loss.motion.anchor_frame=agent needs loss.motion.assignment=anchor"),
     ],
-    ids=["bad-assignment", "no-anchors", "too-few-anchors", "inf-anchor", "unknown-key"],
+    ids=["bad-assignment", "no-anchors", "too-few-anchors", "inf-anchor", "unknown-key", "bad-frame",
+         "agent-anchors-ego-decoder", "ego-anchors-agent-decoder", "agent-frame-without-anchors"],
 )
 def test_bad_motion_loss_options_fail_when_the_module_is_built(overrides: list[str], message: str) -> None:
     """Each bad loss.motion value is a ConfigError naming the option, raised before any data is read."""
@@ -151,11 +160,16 @@ def test_bad_motion_loss_options_fail_when_the_module_is_built(overrides: list[s
     assert message in str(err.value)
 
 
-def test_anchor_assignment_trains_through_the_module() -> None:
-    """With assignment=anchor the module's loss has finite motion terms that reach the decoder, and the
-    anchors follow the module (a non-persistent buffer: not in the checkpoint's state_dict)."""
+@pytest.mark.parametrize("frame", ["ego", "agent"])
+def test_anchor_assignment_trains_through_the_module(frame: str) -> None:
+    """With assignment=anchor (anchors in the ego or the agent frame) the module's loss has finite motion
+    terms that reach the decoder, and the anchors follow the module (a non-persistent buffer: not in the
+    checkpoint's state_dict)."""
     module = build_module(compose("train", [*TINY, "loss.motion.assignment=anchor",
-                                            "loss.motion.anchors_m=[[0,0],[8,0],[-8,0]]"]))
+                                            "loss.motion.anchors_m=[[0,0],[8,0],[-8,0]]",
+                                            f"model.traj_decoder.agent_frame={frame == 'agent'}",
+                                            f"loss.motion.anchor_frame={frame}"]))
+    assert module.criterion.anchor_frame == frame
     assert module.criterion.anchors_m.shape == (3, 2) and "criterion.anchors_m" not in module.state_dict()
     batch = collate_samples([sample(7)])
     losses = module.criterion(module.model(batch), batch)

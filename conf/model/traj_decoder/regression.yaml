@@ -9,3 +9,5 @@ offset_scale_m: 1.0      # metres per output unit (1.0: raw metres)
 velocity_prior: false    # true: offsets are residuals from the det head's constant-velocity path
 step_s: 0.5              # seconds between future steps (2 Hz), for velocity_prior
 velocity_input: false    # true: the MLPs also read the det head's velocity (vx, vy, speed) / 5 m/s
+agent_frame: false       # true: offsets (and velocity features) in each agent's frame, x along its predicted velocity (or box yaw when slower than frame_min_speed_mps)
+frame_min_speed_mps: 1.0

@@ -1,7 +1,7 @@
 """Endpoint anchors of the motion loss's ``assignment=anchor`` (MultiPath's anchors, MTR's intention points).
 
 :func:`kmeans_anchors` clusters GT endpoint displacements (metres from the agent's centre,
-ego-frame axes, at the last future step) into K anchors; ``bench/endpoint_anchors.py`` runs it
+ego-frame or agent-frame axes, at the last future step) into K anchors; ``bench/endpoint_anchors.py`` runs it
 on a split of the prepared index and prints them for ``loss.motion.anchors_m``.
 """
 
@@ -15,6 +15,7 @@ import torch
 
 from pipkit.data.classes import DYNAMIC_LABELS
 from pipkit.models.bev.grid import inside_bev_range
+from pipkit.models.motion.frame import agent_frame_yaw, rotate_xy
 
 
 def kmeans_anchors(points_m: np.ndarray, k: int, seed: int = 0, iterations: int = 100) -> np.ndarray:
@@ -60,12 +61,21 @@ def endpoint_displacements(
     records: Iterable[Mapping[str, Any]],
     bev_range_m: Sequence[float],
     dynamic_labels: Sequence[int] = DYNAMIC_LABELS,
+    frame: str = "ego",
+    min_speed_mps: float = 1.0,
 ) -> np.ndarray:
-    """``(N, 2)`` displacement at the last future step from the box centre (metres, ego axes) of the
-    agents of ``records`` (index records: ``gt_boxes (M, 9)``, ``gt_labels (M,)``, ``gt_future (M, T_f, 2)``,
-    ``gt_future_valid (M, T_f)``) that are of a dynamic class, have a complete future and are centred
-    inside ``bev_range_m = (x_min, x_max, y_min, y_max)`` (edges included: the agents the detection
-    loss keeps, :func:`pipkit.models.bev.grid.inside_bev_range`)."""
+    """``(N, 2)`` displacement at the last future step from the box centre (metres) of the
+    agents of ``records`` (index records: ``gt_boxes (M, 9)`` x, y, z, w, l, h, yaw, vx, vy,
+    ``gt_labels (M,)``, ``gt_future (M, T_f, 2)``, ``gt_future_valid (M, T_f)``) that are of a
+    dynamic class, have a complete future and are centred inside ``bev_range_m = (x_min, x_max,
+    y_min, y_max)`` (edges included: the agents the detection loss keeps,
+    :func:`pipkit.models.bev.grid.inside_bev_range`).
+
+    ``frame="ego"``: ego axes. ``frame="agent"``: each agent's frame
+    (:func:`pipkit.models.motion.frame.agent_frame_yaw` of its GT velocity and yaw, with
+    ``min_speed_mps``), the axes of a decoder with ``agent_frame``."""
+    if frame not in ("ego", "agent"):
+        raise ValueError(f"endpoint_displacements: frame must be ego or agent, got {frame!r}")
     out = [np.zeros((0, 2))]
     for rec in records:
         boxes = np.asarray(rec["gt_boxes"], np.float64).reshape(-1, 9)
@@ -76,5 +86,9 @@ def endpoint_displacements(
         valid = np.asarray(rec["gt_future_valid"], bool).reshape(len(boxes), -1)
         inside = inside_bev_range(torch.from_numpy(boxes[:, :2]), bev_range_m).numpy()
         keep = np.isin(labels, list(dynamic_labels)) & valid.all(1) & inside
-        out.append(future[keep, -1] - boxes[keep, :2])
+        shift = torch.from_numpy(future[keep, -1] - boxes[keep, :2])
+        if frame == "agent":
+            kept = torch.from_numpy(boxes[keep])
+            shift = rotate_xy(shift, -agent_frame_yaw(kept[:, 7:9], kept[:, 6], min_speed_mps))
+        out.append(shift.numpy())
     return np.concatenate(out)

@@ -15,6 +15,10 @@ detection loss matched to a query (the last layer's assignment):
   agent's last valid step (a straight line at constant speed). The target of ``mode_cls`` then
   does not move with the modes, so the score cannot chase its own regression; mode k learns
   the futures that end near its anchor. ``bench/endpoint_anchors.py`` clusters them from a split.
+  With ``anchor_frame="agent"`` the anchors are in each agent's frame (x along the way it moves)
+  and the GT displacement is rotated into the frame the decoder predicts in (its
+  ``agent_frame_yaw_rad`` output, :mod:`pipkit.models.motion.frame`) before the nearest anchor
+  is taken, so mode k means the same manoeuvre for every agent whichever way it heads.
 - ``mot_reg``: L1 (summed over x, y) between the winner's offsets and the GT offsets, summed
   over valid offset steps of all agents and divided by the number of valid offset steps.
 - ``mode_cls``: cross-entropy of ``mode_logits`` toward the winner, summed over agents with
@@ -37,6 +41,7 @@ from torch import nn
 from pipkit.data.classes import DYNAMIC_LABELS
 from pipkit.data.types import Batch
 from pipkit.losses.normalize import global_count
+from pipkit.models.motion.frame import rotate_xy
 
 
 @dataclass
@@ -165,19 +170,25 @@ def fde_winner(
 
 
 def anchor_winner(
-    anchors_m: torch.Tensor, centre: torch.Tensor, future: torch.Tensor, valid: torch.Tensor
+    anchors_m: torch.Tensor, centre: torch.Tensor, future: torch.Tensor, valid: torch.Tensor,
+    frame_yaw_rad: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The mode whose endpoint anchor, scaled to each agent's last valid step, is nearest its GT there.
 
     Args:
         anchors_m: ``(K, 2)`` displacement from the centre at the last of the T_f steps (metres,
-            ego-frame axes); at step t (0-based) anchor k stands at ``anchors_m[k] * (t + 1) / T_f``.
+            ego-frame axes, or agent-frame axes with ``frame_yaw_rad``); at step t (0-based)
+            anchor k stands at ``anchors_m[k] * (t + 1) / T_f``.
         centre: ``(N, 2)``; future: ``(N, T_f, 2)``; valid: ``(N, T_f)`` bool.
+        frame_yaw_rad: ``(N,)`` yaw of each agent's frame (ego frame): the GT displacement is
+            rotated by minus it before it is compared with the anchors. None: ego axes.
 
     Returns:
         ``winner (N,)`` long and ``has_target (N,)`` bool, as :func:`fde_winner`.
     """
     last, gt_last = last_valid_displacement(centre, future, valid)
+    if frame_yaw_rad is not None:
+        gt_last = rotate_xy(gt_last, -frame_yaw_rad.to(gt_last))
     fraction = ((last + 1).to(future.dtype) / valid.shape[1])[:, None, None]  # (N, 1, 1)
     anchors = anchors_m.to(device=future.device, dtype=future.dtype)[None] * fraction  # (N, K, 2)
     winner = (anchors - gt_last[:, None]).norm(dim=-1).argmin(dim=1)
@@ -186,6 +197,10 @@ def anchor_winner(
 
 ASSIGNMENTS = ("fde", "anchor")
 """How the winner-take-all loss picks each agent's winning mode (see the module docstring)."""
+ANCHOR_FRAMES = ("ego", "agent")
+"""The axes of ``anchors_m`` (see the module docstring)."""
+FRAME_YAW_KEY = "agent_frame_yaw_rad"
+"""The decoder output ``(B, N_A)`` that ``anchor_frame="agent"`` rotates the GT by."""
 
 
 def check_mode_assignment(mode_assignment: str, anchors_m: torch.Tensor | None, num_modes: int) -> None:
@@ -211,17 +226,21 @@ def winner_take_all_loss(
     dynamic_labels: Sequence[int] = DYNAMIC_LABELS,
     mode_assignment: str = "fde",
     anchors_m: torch.Tensor | None = None,
+    frame_yaw_rad: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
     """``{"mot_reg", "mode_cls"}`` scalars; see the module docstring and :func:`gather_matched` for shapes.
 
-    ``mode_assignment``: one of :data:`ASSIGNMENTS`; ``"anchor"`` needs ``anchors_m (K, 2)``."""
-    m = gather_matched(traj, mode_logits, assignment, gt_boxes, gt_labels, gt_future, gt_future_valid, dynamic_labels)
+    ``mode_assignment``: one of :data:`ASSIGNMENTS`; ``"anchor"`` needs ``anchors_m (K, 2)``.
+    ``frame_yaw_rad``: ``(B, N_A)`` each query's agent-frame yaw, for anchors in the agent frame."""
+    extras = {FRAME_YAW_KEY: frame_yaw_rad} if frame_yaw_rad is not None else None
+    m = gather_matched(traj, mode_logits, assignment, gt_boxes, gt_labels, gt_future, gt_future_valid, dynamic_labels,
+                       extras)
     pred = m.traj.float()
     centre, future = m.centre.float(), m.future.float()
     off, off_valid = gt_offsets(centre, future, m.valid)
     check_mode_assignment(mode_assignment, anchors_m, pred.shape[1])
     if mode_assignment == "anchor":
-        winner, has_target = anchor_winner(anchors_m, centre, future, m.valid)
+        winner, has_target = anchor_winner(anchors_m, centre, future, m.valid, m.extras.get(FRAME_YAW_KEY))
     else:
         winner, has_target = fde_winner(pred, centre, future, m.valid)
     rows = torch.arange(pred.shape[0], device=pred.device)
@@ -243,6 +262,7 @@ def motion_loss(
     extras: Mapping[str, torch.Tensor] | None = None,
     mode_assignment: str = "fde",
     anchors_m: torch.Tensor | None = None,
+    anchor_frame: str = "ego",
 ) -> dict[str, torch.Tensor]:
     """:func:`winner_take_all_loss` with the GT taken from a :class:`~pipkit.data.types.Batch`,
     plus the decoder's own terms (:meth:`pipkit.bases.TrajDecoder.loss`) when it has any.
@@ -253,10 +273,18 @@ def motion_loss(
         batch: holds ``gt_boxes``, ``gt_labels``, ``gt_future``, ``gt_future_valid``.
         decoder: the trajectory decoder; extras: its extra outputs ``(B, N_A, ...)``.
         mode_assignment, anchors_m: see :func:`winner_take_all_loss`.
+        anchor_frame: one of :data:`ANCHOR_FRAMES`; ``"agent"`` reads the frame from
+            ``extras[FRAME_YAW_KEY]`` (a decoder with ``agent_frame``).
     """
+    frame_yaw = None
+    if anchor_frame == "agent":
+        if extras is None or FRAME_YAW_KEY not in extras:
+            raise ValueError(f"anchor_frame='agent' needs the decoder output {FRAME_YAW_KEY!r} "
+                             "(model.traj_decoder.agent_frame=true)")
+        frame_yaw = extras[FRAME_YAW_KEY]
     terms = winner_take_all_loss(
         traj, mode_logits, assignment, batch.gt_boxes, batch.gt_labels, batch.gt_future, batch.gt_future_valid,
-        dynamic_labels, mode_assignment, anchors_m,
+        dynamic_labels, mode_assignment, anchors_m, frame_yaw,
     )
     if decoder is not None and getattr(decoder, "loss_terms", ()):
         matched = gather_matched(traj, mode_logits, assignment, batch.gt_boxes, batch.gt_labels, batch.gt_future,

@@ -28,7 +28,7 @@ from torch import nn
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError
 from pipkit.losses.det_map import DetLoss, MapLoss
-from pipkit.losses.motion import ASSIGNMENTS, check_mode_assignment, motion_loss
+from pipkit.losses.motion import ANCHOR_FRAMES, ASSIGNMENTS, check_mode_assignment, motion_loss
 from pipkit.models.output import PIPOutput
 
 TASK_TERMS: dict[str, tuple[str, ...]] = {
@@ -51,8 +51,9 @@ class MultiTaskLoss(nn.Module):
         focal_alpha, focal_gamma: focal-loss parameters of the det and map classification.
         det, map: extra arguments of :class:`DetLoss` / :class:`MapLoss`.
         motion: options of the winner-take-all loss: ``assignment`` (``fde`` | ``anchor``, see
-            :mod:`pipkit.losses.motion`) and ``anchors_m`` (K x [x, y] endpoint anchors in metres,
-            needed by ``anchor``; K = the model's ``num_modes``).
+            :mod:`pipkit.losses.motion`), ``anchors_m`` (K x [x, y] endpoint anchors in metres,
+            needed by ``anchor``; K = the model's ``num_modes``) and ``anchor_frame`` (``ego`` |
+            ``agent``: the anchors' axes, which must be the trajectory decoder's frame).
     """
 
     def __init__(
@@ -105,6 +106,7 @@ class MultiTaskLoss(nn.Module):
             map_args.setdefault("aux_repeat", model.map_head.aux_repeat)
         self.map_loss = MapLoss(model.map_range_m, **focal, **map_args) if self.active["map"] else None
         self.mode_assignment, anchors = _motion_options(dict(motion or {}), int(getattr(model, "num_modes", 0)))
+        self.anchor_frame = _anchor_frame(dict(motion or {}), getattr(model, "traj_decoder", None))
         self.register_buffer("anchors_m", anchors, persistent=False)
 
     def forward(self, out: PIPOutput, batch: Batch) -> dict[str, torch.Tensor]:
@@ -125,7 +127,7 @@ class MultiTaskLoss(nn.Module):
         if self.active["motion"]:
             terms.update(motion_loss(out.traj, out.mode_logits, assignment, batch, decoder=self._decoder_box[0],
                                      extras=out.extras, mode_assignment=self.mode_assignment,
-                                     anchors_m=self.anchors_m))
+                                     anchors_m=self.anchors_m, anchor_frame=self.anchor_frame))
         return self.combine(terms)
 
     def combine(self, terms: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -155,11 +157,31 @@ def _velocity_shift(det_head: nn.Module | None) -> dict[str, float] | None:
     return {"radius": head.radius, "frame_interval_s": head.frame_interval_s}
 
 
+def _anchor_frame(motion: dict[str, Any], decoder: nn.Module | None) -> str:
+    """``loss.motion.anchor_frame``, checked against the decoder's frame; a mismatch is a ConfigError."""
+    frame = motion.get("anchor_frame", "ego")
+    if frame not in ANCHOR_FRAMES:
+        raise ConfigError(f"loss.motion.anchor_frame must be one of {', '.join(ANCHOR_FRAMES)}, got {frame!r}")
+    if motion.get("assignment", "fde") != "anchor":
+        if frame != "ego":
+            raise ConfigError("loss.motion.anchor_frame=agent needs loss.motion.assignment=anchor")
+        return frame
+    decoder_frame = "agent" if getattr(decoder, "agent_frame", False) else "ego"
+    if frame != decoder_frame:
+        raise ConfigError(
+            f"loss.motion.anchor_frame={frame} but the trajectory decoder predicts in the {decoder_frame} frame "
+            f"(model.traj_decoder.agent_frame={decoder_frame == 'agent'}); the anchors must be in the decoder's "
+            "frame (`python bench/endpoint_anchors.py --frame agent` clusters agent-frame anchors)"
+        )
+    return frame
+
+
 def _motion_options(motion: dict[str, Any], num_modes: int) -> tuple[str, torch.Tensor | None]:
     """``loss.motion`` -> (assignment, anchors ``(K, 2)`` float tensor or None); a bad value is a ConfigError."""
-    unknown = sorted(set(motion) - {"assignment", "anchors_m"})
+    known = ("assignment", "anchors_m", "anchor_frame")
+    unknown = sorted(set(motion) - set(known))
     if unknown:
-        raise ConfigError(f"loss.motion has unknown keys {unknown}; known: assignment, anchors_m")
+        raise ConfigError(f"loss.motion has unknown keys {unknown}; known: {', '.join(known)}")
     mode = motion.get("assignment", "fde")
     if mode not in ASSIGNMENTS:
         raise ConfigError(f"loss.motion.assignment must be one of {', '.join(ASSIGNMENTS)}, got {mode!r}")

@@ -70,6 +70,7 @@ class MotionContext:
             interaction).
         map_scores: ``(B, N_I)`` each instance's max class probability (1 for GT elements).
         agent_velocity_mps: ``(B, N_A, 2)`` the det head's predicted velocity (detached), or None.
+        agent_yaw_rad: ``(B, N_A)`` the det head's predicted box yaw (detached), or None.
     """
 
     agent_xy: torch.Tensor
@@ -77,6 +78,7 @@ class MotionContext:
     map_mask: torch.Tensor
     map_scores: torch.Tensor
     agent_velocity_mps: torch.Tensor | None = None
+    agent_yaw_rad: torch.Tensor | None = None
 
     def agent_centric_map(self) -> torch.Tensor:
         """``(B, N_A, N_I, N_P, 2)`` map points relative to each agent (p_M - p_A)."""

@@ -209,9 +209,10 @@ class PIP(nn.Module):
             map_scores=map_scores,
             map_valid=map_valid,
         )
+        boxes = det["det_boxes"][-1].detach()  # (B, N_A, 10): ... sin, cos, vx, vy
         context = MotionContext(
             agent_xy=agent_xy, map_pts=map_pts, map_mask=inter["mask"], map_scores=map_scores,
-            agent_velocity_mps=det["det_boxes"][-1, ..., 8:10].detach(),
+            agent_velocity_mps=boxes[..., 8:10], agent_yaw_rad=torch.atan2(boxes[..., 6], boxes[..., 7]),
         )
         dec = self.traj_decoder(inter["motion_queries"], context)
         out.traj, out.mode_logits = dec["traj"], dec["mode_logits"]

@@ -4,6 +4,12 @@ Input: the Motion Interactor's ``motion_queries (B, N_A, K, 2 * embed_dims)`` (c
 self- and cross-attention halves). Output: ``traj (B, N_A, K, T_f, 2)`` per-step offsets in
 metres along the ego-frame axes (step t is pos_t - pos_{t-1}, pos_{-1} the agent centre) and
 ``mode_logits (B, N_A, K)``. :func:`cumulate` turns offsets into absolute positions.
+
+With ``agent_frame`` the MLP's offsets (and its velocity input) are in each agent's frame
+(:mod:`pipkit.models.motion.frame`: x along its predicted velocity, or its box yaw when it
+stands) and are rotated to the ego axes; the frame's yaw is returned as
+``agent_frame_yaw_rad (B, N_A)``, which the anchor assignment of the motion loss reads with
+``loss.motion.anchor_frame=agent``.
 """
 
 from __future__ import annotations
@@ -12,6 +18,7 @@ import torch
 from torch import nn
 
 from pipkit.bases import TrajDecoder
+from pipkit.models.motion.frame import agent_frame_yaw, rotate_xy
 from pipkit.models.output import MotionContext, cumulate  # noqa: F401  (cumulate re-exported)
 from pipkit.registry import register
 
@@ -53,6 +60,11 @@ class RegressionDecoder(TrajDecoder):
             as ``(vx, vy, speed) / 5 m/s``), so the offsets and the mode scores can depend on
             which way and how fast the det head saw the agent move (the motion queries come from
             the det queries, which need not carry it).
+        agent_frame: the MLP's offsets and velocity features are in each agent's frame (x along
+            its predicted velocity where it moves at ``frame_min_speed_mps`` or faster, else
+            along its predicted box yaw), rotated to the ego axes after the MLP; needs
+            ``context.agent_velocity_mps`` and ``context.agent_yaw_rad``. Off: ego axes (PIP).
+        frame_min_speed_mps: the speed from which the velocity gives the agent frame.
     """
 
     def __init__(
@@ -65,6 +77,8 @@ class RegressionDecoder(TrajDecoder):
         velocity_prior: bool = False,
         step_s: float = 0.5,
         velocity_input: bool = False,
+        agent_frame: bool = False,
+        frame_min_speed_mps: float = 1.0,
     ) -> None:
         super().__init__()
         self.in_dims = 2 * int(embed_dims)
@@ -77,6 +91,9 @@ class RegressionDecoder(TrajDecoder):
             raise ValueError(f"step_s must be positive, got {step_s}")
         self.velocity_prior, self.step_s = bool(velocity_prior), float(step_s)
         self.velocity_input = bool(velocity_input)
+        if not frame_min_speed_mps >= 0:
+            raise ValueError(f"frame_min_speed_mps must be >= 0, got {frame_min_speed_mps}")
+        self.agent_frame, self.frame_min_speed_mps = bool(agent_frame), float(frame_min_speed_mps)
         hidden = int(hidden_dims) if hidden_dims is not None else self.in_dims
         mlp_in = self.in_dims + (3 if self.velocity_input else 0)
         self.reg = _mlp(mlp_in, hidden, self.num_future_steps * 2)
@@ -84,10 +101,12 @@ class RegressionDecoder(TrajDecoder):
         self.cls = _mlp(mlp_in, hidden, 1, out_bias=False)
 
     def forward(self, motion_queries: torch.Tensor, context: MotionContext | None = None) -> dict[str, torch.Tensor]:
-        """``motion_queries (B, N_A, K, 2C)`` -> ``traj (B, N_A, K, T_f, 2)``, ``mode_logits (B, N_A, K)``.
+        """``motion_queries (B, N_A, K, 2C)`` -> ``traj (B, N_A, K, T_f, 2)``, ``mode_logits (B, N_A, K)``
+        (and ``agent_frame_yaw_rad (B, N_A)`` with ``agent_frame``).
 
-        ``context`` is used only by ``velocity_prior`` (its ``agent_velocity_mps``): the queries
-        already carry the map through the interactor."""
+        ``context`` is used only for the agent's velocity and yaw (``velocity_prior``,
+        ``velocity_input``, ``agent_frame``): the queries already carry the map through the
+        interactor."""
         if motion_queries.dim() != 4 or motion_queries.shape[-1] != self.in_dims:
             raise ValueError(
                 f"regression decoder expects (B, N_A, K, {self.in_dims}) = 2 * embed_dims channels, "
@@ -96,16 +115,25 @@ class RegressionDecoder(TrajDecoder):
         if motion_queries.shape[2] != self.num_modes:
             raise ValueError(f"regression decoder built for {self.num_modes} modes, got {motion_queries.shape[2]}")
         velocity = None
-        if self.velocity_prior or self.velocity_input:
+        if self.velocity_prior or self.velocity_input or self.agent_frame:
             if context is None or context.agent_velocity_mps is None:
-                raise ValueError("regression decoder with velocity_prior / velocity_input needs "
+                raise ValueError("regression decoder with velocity_prior / velocity_input / agent_frame needs "
                                  "MotionContext.agent_velocity_mps")
             velocity = context.agent_velocity_mps.to(motion_queries)  # (B, N_A, 2)
+        extras: dict[str, torch.Tensor] = {}
+        if self.agent_frame:
+            if context.agent_yaw_rad is None:
+                raise ValueError("regression decoder with agent_frame needs MotionContext.agent_yaw_rad")
+            yaw = agent_frame_yaw(velocity, context.agent_yaw_rad.to(velocity), self.frame_min_speed_mps)
+            extras["agent_frame_yaw_rad"] = yaw
         x = motion_queries
         if self.velocity_input:
-            feats = torch.cat([velocity, velocity.norm(dim=-1, keepdim=True)], dim=-1) / VELOCITY_UNIT_MPS
+            v_in = rotate_xy(velocity, -yaw) if self.agent_frame else velocity
+            feats = torch.cat([v_in, velocity.norm(dim=-1, keepdim=True)], dim=-1) / VELOCITY_UNIT_MPS
             x = torch.cat([x, feats[:, :, None].expand(-1, -1, x.shape[2], -1)], dim=-1)
         traj = self.reg(x).unflatten(-1, (self.num_future_steps, 2)) * self.offset_scale_m
+        if self.agent_frame:
+            traj = rotate_xy(traj, yaw)
         if self.velocity_prior:
             traj = traj + (velocity * self.step_s)[:, :, None, None, :]
-        return {"traj": traj, "mode_logits": self.cls(x).squeeze(-1)}
+        return {"traj": traj, "mode_logits": self.cls(x).squeeze(-1), **extras}
