@@ -23,7 +23,9 @@ model:
   num_agent_queries: 60
   num_heads: 4
   backbone:
-    num_levels: 1
+    # strides 8 and 16: the stride-8 map gives the BEV 4x the image cells to sample (the 6 cameras'
+    # stride-16 maps hold 396); with map_reg 2.0 below, val det mAP 0.081 -> 0.090, map 0.013 -> 0.020 (README)
+    num_levels: 2
     max_stride: 16
   bev_encoder:
     bev_shape: [32, 32]
@@ -50,6 +52,9 @@ optim:
 loss:
   weights:
     det_vel_map: 1.0
+    # the paper's 0.4 leaves the map's point L1 (normalized coordinates) flat at 0.20 from the
+    # second third of the run; 2.0 (MapTR's points : classes = 5 : 2) brings it to 0.17 (README)
+    map_reg: 2.0
   det:
     heading_symmetric: true  # (sin, cos) learns the box axis: heading error 0.80 -> 0.48 rad (README)
   motion:
