@@ -65,6 +65,23 @@ def test_bad_config_fails_before_any_work(tmp_path: Path, args: list[str], needl
     assert not (tmp_path / "world").exists() and not (tmp_path / "cache").exists()
 
 
+@pytest.mark.parametrize(
+    ("override", "needle"),
+    [
+        ("model.det_head.frame_interval_s=0", "det_head 'detr': frame_interval_s must be positive, got 0"),
+        ("model.bev_encoder.bev_shape=[0,0]", "bev_encoder 'bevformer': bev_shape must be 2 positive integers"),
+        ("data.history_stride=0", "data.history_stride must be an integer >= 1, got 0"),
+    ],
+    ids=["component-value", "bev-shape", "resolver-value"],
+)
+def test_a_bad_model_value_is_one_line_before_any_work(tmp_path: Path, override: str, needle: str) -> None:
+    """A value a component's constructor (or a config resolver) refuses is one line naming it, not a
+    traceback, and no run directory or table is written."""
+    out = pipkit("bench", *TINY_MODEL, "device=cpu", override, f"out={tmp_path / 'b' / 'bench.json'}", cwd=tmp_path)
+    assert_one_line_error(out, needle)
+    assert not (tmp_path / "b").exists()
+
+
 def test_synth_writes_a_world_and_reuses_it(tmp_path: Path) -> None:
     """`pipkit synth root=DIR seed=N` writes a nuScenes-format root; a second call reuses it."""
     root = tmp_path / "world"

@@ -126,3 +126,11 @@ def test_experiment_overrides_top_level_values() -> None:
     assert base.predict_after_fit is False and demo.predict_after_fit is True
     assert demo.optim.lr != base.optim.lr
     assert compose("train", ["experiment=demo", "optim.lr=0.5"]).optim.lr == 0.5
+
+
+@pytest.mark.parametrize(("stride", "interval_s"), [(1, 0.5), (2, 1.0), (3, 1.5)])
+def test_the_cost_volume_frame_interval_follows_the_history_stride(stride: int, interval_s: float) -> None:
+    """The det head's frame_interval_s is 0.5 s key frames times data.history_stride, so a longer stride
+    does not silently halve the velocity the cost volume reads."""
+    cfg = compose("train", ["experiment=demo", f"data.history_stride={stride}"])
+    assert cfg.model.det_head.frame_interval_s == pytest.approx(interval_s)

@@ -129,6 +129,27 @@ def test_bad_arguments_name_the_argument() -> None:
         reg.build("traj_decoder", {"hidden_dim": 3})
 
 
+def test_a_constructors_value_error_names_the_component() -> None:
+    """A ValueError from a component's own check of a value becomes one ConfigError line prefixed with the
+    kind and name (the CLI prints it without a traceback); it is still a ValueError; other errors pass as is."""
+
+    class Picky(MapFilter):
+        def __init__(self, tau: float = 0.5) -> None:
+            super().__init__()
+            if not 0 <= tau <= 1:
+                raise ValueError(f"tau must be in [0, 1], got {tau}")
+            if tau == 1:
+                raise RuntimeError("a bug, not a config value")
+
+    reg = fresh()
+    reg.add("map_filter", "picky", Picky)
+    with pytest.raises(ConfigError, match=r"^map_filter 'picky': tau must be in \[0, 1\], got 3$") as err:
+        reg.build("map_filter", {"name": "picky", "tau": 3})
+    assert isinstance(err.value, ValueError) and isinstance(err.value.__cause__, ValueError)
+    with pytest.raises(RuntimeError, match="a bug"):
+        reg.build("map_filter", {"name": "picky", "tau": 1})
+
+
 def test_build_accepts_omegaconf_nodes() -> None:
     """Config nodes from Hydra (DictConfig) build the same as dicts."""
     from omegaconf import OmegaConf

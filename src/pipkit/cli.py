@@ -147,15 +147,34 @@ def _guarded(task: Callable) -> Callable:
     """Wrap a Hydra task so a PipkitError inside it exits with one line, even in a multirun."""
 
     def guarded(cfg) -> None:
+        from omegaconf.errors import InterpolationResolutionError
+
         try:
             _check_required(cfg)
             task(cfg)
         except PipkitError as exc:
             _fail(exc)
+        except InterpolationResolutionError as exc:  # a resolver's own check of a value
+            cause = _pipkit_cause(exc)
+            if cause is None:
+                raise
+            _fail(cause)
 
     guarded.__name__ = task.__name__
     guarded.__module__ = task.__module__
     return guarded
+
+
+def _pipkit_cause(exc: BaseException) -> PipkitError | None:
+    """The PipkitError that ``exc`` was raised from (its ``__cause__`` / ``__context__`` chain), or None."""
+    seen: set[int] = set()
+    current: BaseException | None = exc
+    while current is not None and id(current) not in seen:
+        if isinstance(current, PipkitError):
+            return current
+        seen.add(id(current))
+        current = current.__cause__ or current.__context__
+    return None
 
 
 def _check_required(cfg) -> None:

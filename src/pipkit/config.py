@@ -39,6 +39,20 @@ def cpu_precision() -> str:
 
 OmegaConf.register_new_resolver("cpu_precision", cpu_precision, replace=True)
 
+KEY_FRAME_INTERVAL_S = 0.5
+"""Seconds between nuScenes key frames (2 Hz); the synthetic world writes the same rate."""
+
+
+def history_interval_s(history_stride: int) -> float:
+    """Seconds between two consecutive history frames taken every ``history_stride`` key frames
+    (the config resolver ``${history_interval_s:${data.history_stride}}``)."""
+    if isinstance(history_stride, bool) or not isinstance(history_stride, int) or history_stride < 1:
+        raise ConfigError(f"data.history_stride must be an integer >= 1, got {history_stride!r}")
+    return KEY_FRAME_INTERVAL_S * history_stride
+
+
+OmegaConf.register_new_resolver("history_interval_s", history_interval_s, replace=True)
+
 
 def config_root() -> Path:
     """The directory of ``train.yaml``: ``pipkit/conf`` in a wheel, ``<repo>/conf`` in a checkout."""

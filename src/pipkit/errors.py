@@ -18,6 +18,12 @@ class ConfigError(PipkitError):
     """An unknown config key, a wrong value type or an unknown config option."""
 
 
+class ComponentValueError(ConfigError, ValueError):
+    """A registered component refused a value of its config when it was built (its constructor's
+    ValueError, prefixed with the component's kind and name); still a ValueError for code that
+    builds components directly."""
+
+
 class RegistryError(PipkitError, KeyError):
     """An unknown or duplicate registry name, or a built object of the wrong type."""
 

@@ -37,7 +37,7 @@ from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any, TypeVar
 
-from pipkit.errors import ConfigError, RegistryError
+from pipkit.errors import ComponentValueError, ConfigError, PipkitError, RegistryError
 
 ENTRY_POINT_GROUP = "pipkit.plugins"
 DISABLE_AUTOLOAD_ENV = "PIPKIT_DISABLE_PLUGIN_AUTOLOAD"
@@ -266,7 +266,12 @@ class Registry:
         entry = self.get(kind, name)
         params.update(extra)
         _check_arguments(entry, params)
-        obj = entry.factory(**params)
+        try:
+            obj = entry.factory(**params)
+        except PipkitError:
+            raise
+        except ValueError as exc:  # a constructor's check of a config value: one line, no traceback
+            raise ComponentValueError(f"{kind} '{name}': {exc}") from exc
         base = KINDS[kind].base
         if not isinstance(obj, base):
             raise RegistryError(

@@ -38,6 +38,8 @@ def bev_cell_centers(
     dtype: torch.dtype = torch.float32,
 ) -> torch.Tensor:
     """Ego (x, y) of every cell centre: ``(H_bev, W_bev, 2)`` metres."""
+    if len(bev_shape) != 2 or not all(int(n) >= 1 for n in bev_shape):
+        raise ValueError(f"bev_shape must be two positive cell counts [H_bev, W_bev], got {list(bev_shape)}")
     h, w = int(bev_shape[0]), int(bev_shape[1])
     x_min, x_max, y_min, y_max = _check_range(bev_range_m)
     xs = x_min + (torch.arange(h, device=device, dtype=dtype) + 0.5) * ((x_max - x_min) / h)
