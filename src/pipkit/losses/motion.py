@@ -276,6 +276,8 @@ def motion_loss(
         anchor_frame: one of :data:`ANCHOR_FRAMES`; ``"agent"`` reads the frame from
             ``extras[FRAME_YAW_KEY]`` (a decoder with ``agent_frame``).
     """
+    if anchor_frame not in ANCHOR_FRAMES:
+        raise ValueError(f"anchor_frame must be one of {', '.join(ANCHOR_FRAMES)}, got {anchor_frame!r}")
     frame_yaw = None
     if anchor_frame == "agent":
         if extras is None or FRAME_YAW_KEY not in extras:
