@@ -18,8 +18,9 @@ cosine between predicted and GT velocity.
 Read it as: ``speed_pred`` near 0 while ``cos_velocity`` is high means the direction is
 perceived but not the magnitude (an L1 loss predicts the median speed, 0 when most similar
 agents stand); ``|sin,cos|`` near 0 means the heading is not perceived at all.
-The data config is composed from ``experiment=demo`` plus ``--override``; the model comes from
-the checkpoint. It also prints how many of the GT boxes it read lie inside the grid. A fixed seed picks the samples, so two checkpoints see the same ones.
+The data config is composed from ``experiment=demo`` with the checkpoint's history length and
+stride (a checkpoint from before 2026-12-17 14:30 UTC records no stride: 1), plus ``--override``;
+the model comes from the checkpoint. It also prints how many of the GT boxes it read lie inside the grid. A fixed seed picks the samples, so two checkpoints see the same ones.
 """
 
 from __future__ import annotations
@@ -100,13 +101,16 @@ def table(rows: dict[str, list[torch.Tensor]], title: str) -> str:
 
 
 def checkpoint_and_data(ckpt: str, overrides: list[str], batch_size: int):
-    """(the checkpoint's model in eval mode, the set-up ``experiment=demo`` data module with
-    ``overrides``), on 2 threads, with the sample-picking seed fixed."""
+    """(the checkpoint's model in eval mode, the set-up ``experiment=demo`` data module with the
+    model's history length and stride, then ``overrides``), on 2 threads, with the sample-picking
+    seed fixed."""
     torch.set_num_threads(2)
-    cfg = compose("train", ["experiment=demo", "data.num_workers=0", f"data.batch_size={batch_size}", *overrides])
+    model, _, _ = load_checkpoint_model(ckpt)
+    own = [f"data.num_history_frames={model.num_history_frames}", f"data.history_stride={model.history_stride}"]
+    cfg = compose("train", ["experiment=demo", "data.num_workers=0", f"data.batch_size={batch_size}", *own,
+                            *overrides])
     dm = build_datamodule(cfg)
     dm.setup("fit")
-    model, _, _ = load_checkpoint_model(ckpt)
     torch.manual_seed(0)
     return model, dm
 

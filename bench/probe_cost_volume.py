@@ -7,7 +7,7 @@ For the dynamic GT agents centred inside the BEV grid of the first ``--samples``
 (the same seed-fixed ones as ``diagnose_agents.py``) it takes the cosine cost volume between the
 current BEV and the aligned previous one at the agent's GT centre cell
 (:func:`pipkit.models.ops.local_correlation`) and turns its argmax, and its softmax expectation
-at a few temperatures, into a velocity (shift x cell / 0.5 s, the sign of
+at a few temperatures, into a velocity (shift x cell / (0.5 s x the checkpoint's history stride), the sign of
 :func:`pipkit.models.heads.velocity.shift_velocities_mps`). It prints, for agents faster than
 5 m/s and for standing ones (< 0.5 m/s), the mean speed read, the cosine to the GT velocity and
 the median error. The model must compare two frames (``velocity_history``).
@@ -47,7 +47,7 @@ def main() -> None:
         for batch in dm.dataloader("val", shuffle=True):
             bev, history = model.encode_with_history(batch)
             corr = local_correlation(bev.float(), history.float(), args.radius)
-            table = shift_velocities_mps(args.radius, bev.shape[-2:], bev_range, 0.5)
+            table = shift_velocities_mps(args.radius, bev.shape[-2:], bev_range, 0.5 * model.history_stride)
             for b, boxes in enumerate(batch.gt_boxes):
                 keep = inside_bev_range(boxes[:, :2], bev_range) & torch.isin(batch.gt_labels[b], dynamic)
                 cell, inside = centre_cells(boxes[:, :2], bev.shape[-2:], bev_range)

@@ -309,6 +309,11 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
     assert rec["boxes"].shape[1] == 9 and rec["trajs"].shape[1:] == (3, 12, 2)
     missing = pipkit("predict", *data, f"ckpt_path={tmp_path / 'nope.ckpt'}", cwd=tmp_path)
     assert_one_line_error(missing, "nope.ckpt")
+    # the demo's frames are 2 key frames apart: data 1 apart would halve the velocity it reads
+    other = pipkit("predict", *data, f"ckpt_path={ckpt}", "data.history_stride=1", f"out={tmp_path / 'other.pkl'}",
+                   cwd=tmp_path, timeout=600)
+    assert_one_line_error(other, "was trained with data.history_stride=2", "add data.history_stride=2")
+    assert not (tmp_path / "other.pkl").exists()
 
     ev = pipkit("eval", *data, f"ckpt_path={ckpt}", "metrics.protocol=vad", cwd=tmp_path, timeout=600)
     assert ev.returncode == 0, ev.stderr[-3000:]

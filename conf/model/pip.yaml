@@ -16,6 +16,7 @@ num_agent_queries: 300   # N_A
 num_modes: 6             # K (= N_mode)
 num_future_steps: ${data.num_future_steps}   # T_f
 num_history_frames: ${data.num_history_frames}
+history_stride: ${data.history_stride}       # recorded: predicting from a checkpoint checks the data against it
 num_cameras: 6           # N_v
 map_range_m: ${data.map_range_m}
 num_heads: 8

@@ -118,8 +118,20 @@ def _viz_predictor(cfg: DictConfig, needs_motion: str | None = None):
     if needs_motion and not model.has_motion:
         raise PipkitError(f"{needs_motion}: the checkpoint's model has no motion head")
     cfg.data.num_history_frames = model.num_history_frames
+    cfg.data.history_stride = model.history_stride
     cfg.data.num_future_steps = model.num_future_steps
     return model, post_cfg
+
+
+def check_history_stride(model, cfg: DictConfig, ckpt: str) -> None:
+    """ConfigError unless ``cfg.data.history_stride`` is the one ``model`` was trained with: frames
+    at another interval make the velocity it reads from two BEVs wrong without any other sign."""
+    trained = int(getattr(model, "history_stride", 1))
+    if int(cfg.data.history_stride) != trained:
+        raise ConfigError(
+            f"ckpt_path={ckpt} was trained with data.history_stride={trained} but the data has "
+            f"data.history_stride={cfg.data.history_stride}; add data.history_stride={trained}"
+        )
 
 
 def _viz_dataset(cfg: DictConfig):
@@ -482,6 +494,7 @@ def predict(cfg: DictConfig) -> None:
     dm = build_datamodule(cfg)
     dm.setup("predict")
     module = PIPModule.load_from_checkpoint(ckpt, map_location="cpu")
+    check_history_stride(module.model, cfg, ckpt)
     trainer = build_trainer(cfg, logger=False, callbacks=[])
     loader = dm.dataloader(cfg.split, shuffle=False)
     preds = [p.to_numpy() for batch in trainer.predict(module, dataloaders=loader) for p in batch]
@@ -510,6 +523,7 @@ def evaluate(cfg: DictConfig) -> None:
     dm = build_datamodule(cfg)
     dm.setup("test")
     module = PIPModule.load_from_checkpoint(ckpt, map_location="cpu", metrics=_container(cfg.metrics))
+    check_history_stride(module.model, cfg, ckpt)
     collector = DevkitResultsCollector()
     trainer = build_trainer(cfg, callbacks=[collector])
     logged = trainer.test(module, dataloaders=dm.dataloader(cfg.split, shuffle=False), verbose=False)[0]

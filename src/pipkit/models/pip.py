@@ -38,6 +38,9 @@ class PIP(nn.Module):
         num_future_steps: T_f.
         map_range_m: (x_min, x_max, y_min, y_max) the map head covers (the data's range).
         num_cameras, num_history_frames: what a batch must hold (checked on every batch).
+        history_stride: key frames between the history frames it was trained on
+            (``data.history_stride``); kept so that predicting with a checkpoint can refuse
+            data whose frames lie at other intervals (the velocity it reads would be wrong).
         agent_wise_normalization, interaction_pe, motion_map_interaction: the paper's
             ablation switches of the Motion Interactor.
         map_source: ``predicted`` (map queries) or ``gt``: the HD-map row of the paper's Table 2,
@@ -63,6 +66,7 @@ class PIP(nn.Module):
         map_range_m: Sequence[float] = (-30.0, 30.0, -15.0, 15.0),
         num_cameras: int = 6,
         num_history_frames: int = 3,
+        history_stride: int = 1,
         agent_wise_normalization: bool = True,
         interaction_pe: bool = True,
         motion_map_interaction: bool = True,
@@ -74,6 +78,7 @@ class PIP(nn.Module):
             raise ConfigError(f"model.map_source must be one of {', '.join(MAP_SOURCES)}, got '{map_source}'")
         self.num_cameras = int(num_cameras)
         self.num_history_frames = int(num_history_frames)
+        self.history_stride = int(history_stride)
         self.num_modes = int(num_modes)
         self.num_future_steps = int(num_future_steps)
         self.map_source = map_source
