@@ -16,8 +16,8 @@ data:
   image_size: [96, 176]
   num_history_frames: 2
   # the previous frame 1 s back (2 key frames): a 6.7 m/s car moves 3.4 cells of 2 m between the two
-  # BEVs instead of 1.7, so the cost volume reads its direction better (fast agents' velocity cosine
-  # 0.86 -> 0.96 median, run K in the README); det_head.frame_interval_s follows the stride
+  # BEVs instead of 1.7, so the cost volume reads its direction better (fast agents' best-scored mode
+  # 25-29 m -> 22 m from the GT, run K in the README); det_head.frame_interval_s follows the stride
   history_stride: 2
   batch_size: 2
   num_workers: 2
