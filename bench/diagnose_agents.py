@@ -15,6 +15,11 @@ predicted and with the GT velocity, every path started at the GT centre (so perc
 position does not enter the FDE columns). The same for the agents faster than 5 m/s, with the
 cosine between predicted and GT velocity.
 
+Below the fast agents' table: how many of them have their velocity reversed (cosine < 0) or
+near the GT's direction, how often each mode scores highest, and where each mode ends in the GT
+frame (x along the GT velocity), medians: a mode that ends as far ahead as the GT yet far from it
+is sent the wrong way by the agent's perceived velocity.
+
 Read it as: ``speed_pred`` near 0 while ``cos_velocity`` is high means the direction is
 perceived but not the magnitude (an L1 loss predicts the median speed, 0 when most similar
 agents stand); ``|sin,cos|`` near 0 means the heading is not perceived at all.
@@ -34,6 +39,7 @@ from pipkit.config import compose
 from pipkit.data.classes import DYNAMIC_LABELS
 from pipkit.losses.matching import match_detections
 from pipkit.models.bev.grid import inside_bev_range
+from pipkit.models.motion.frame import rotate_xy
 from pipkit.models.output import cumulate
 from pipkit.tasks import build_datamodule, load_checkpoint_model
 
@@ -88,12 +94,39 @@ def agent_rows(out, batch, b: int, step_s: float, bev_range_m) -> dict[str, torc
         rows["fde_top_mode_m"] = fde.gather(1, top[:, None]).squeeze(1)
         top3 = out.mode_logits[b, q].topk(min(3, fde.shape[1]), dim=-1).indices
         rows["minfde_top3_m"] = fde.gather(1, top3).min(-1).values
+        # per-mode detail ("_" columns: not in the tables), in the GT frame: x along the GT velocity
+        yaw = torch.atan2(gt[:, 8], gt[:, 7])
+        ends = rotate_xy(paths[:, :, -1] - start[:, None], -yaw[:, None])  # (n, K, 2)
+        rows["_top_mode"], rows["_mode_fde_m"] = top, fde
+        rows["_mode_end_ahead_m"], rows["_mode_end_left_m"] = ends[..., 0], ends[..., 1]
+        rows["_gt_end_ahead_m"] = rotate_xy(future[:, -1] - start, -yaw)[:, 0]
     return rows
+
+
+def mode_detail(rows: dict[str, list[torch.Tensor]]) -> str:
+    """For the agents of ``rows`` (the fast ones): how their velocity's direction is spread, which mode
+    scores highest, and where each mode ends in the GT frame (ahead / to the left, medians)."""
+    cos = torch.cat(rows["cos_velocity"])
+    lines = [f"velocity cosine to the GT: < 0 (reversed) {int((cos < 0).sum())}, < 0.7 {int((cos < 0.7).sum())}, "
+             f"> 0.9 {int((cos > 0.9).sum())} of {len(cos)}"]
+    if "_top_mode" not in rows or not rows["_top_mode"]:
+        return "\n".join(lines)
+    top = torch.cat(rows["_top_mode"])
+    fde, ahead, left = (torch.cat(rows[k]) for k in ("_mode_fde_m", "_mode_end_ahead_m", "_mode_end_left_m"))
+    lines.append(f"highest-scored mode (count per mode): {torch.bincount(top, minlength=fde.shape[1]).tolist()}")
+    lines.append(f"GT end ahead, median: {torch.cat(rows['_gt_end_ahead_m']).median().item():.1f} m")
+    lines.append(f"{'mode':>4s} {'ahead_m':>8s} {'left_m':>8s} {'fde_m':>8s}  (medians, GT frame: x along the GT velocity)")
+    for k in range(fde.shape[1]):
+        lines.append(f"{k:4d} {ahead[:, k].median().item():8.1f} {left[:, k].median().item():8.1f} "
+                     f"{fde[:, k].median().item():8.1f}")
+    return "\n".join(lines)
 
 
 def table(rows: dict[str, list[torch.Tensor]], title: str) -> str:
     lines = [f"{title}", f"{'column':22s} {'mean':>8s} {'median':>8s} {'n':>5s}"]
     for name, parts in rows.items():
+        if name.startswith("_"):
+            continue
         x = torch.cat(parts) if parts else torch.zeros(0)
         if len(x):
             lines.append(f"{name:22s} {x.mean().item():8.2f} {x.median().item():8.2f} {len(x):5d}")
@@ -150,6 +183,8 @@ def main() -> None:
     print(table(every, f"matched dynamic agents, {args.split}, {seen} samples ({args.ckpt})"))
     print()
     print(table(fast, f"of them faster than {FAST_MPS:g} m/s"))
+    print()
+    print(mode_detail(fast))
 
 
 if __name__ == "__main__":

@@ -33,8 +33,8 @@ from torch import nn
 from pipkit.bases import BEVEncoder
 from pipkit.errors import ConfigError
 from pipkit.models.bev.grid import (
-    bev_cell_centers,
     bev_reference_points,
+    check_bev_grid,
     cur_from_prev_poses,
     pillar_points,
     project_to_images,
@@ -297,11 +297,7 @@ class BEVFormerEncoder(BEVEncoder):
         super().__init__()
         self.history_grad = bool(history_grad)
         self.embed_dims = self.bev_channels = int(embed_dims)
-        if len(bev_shape) != 2 or min(int(v) for v in bev_shape) < 1:
-            raise ValueError(f"bev_shape must be 2 positive integers, got {list(bev_shape)}")
-        self.bev_shape = (int(bev_shape[0]), int(bev_shape[1]))
-        bev_cell_centers(self.bev_shape, bev_range_m)  # checks bev_range_m (min < max)
-        self.bev_range_m = tuple(float(v) for v in bev_range_m)
+        self.bev_shape, self.bev_range_m = check_bev_grid(bev_shape, bev_range_m)
         self.pillar_heights_m = tuple(float(v) for v in pillar_heights_m)
         self.num_levels, self.num_heads = int(num_levels), int(num_heads)
         if len(self.bev_range_m) != 4 or len(bev_shape) != 2:

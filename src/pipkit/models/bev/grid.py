@@ -31,6 +31,19 @@ def _check_range(bev_range_m: Sequence[float]) -> tuple[float, float, float, flo
     return x_min, x_max, y_min, y_max
 
 
+def check_bev_grid(
+    bev_shape: Sequence[int], bev_range_m: Sequence[float]
+) -> tuple[tuple[int, int], tuple[float, float, float, float]]:
+    """``(bev_shape, bev_range_m)`` as ints / floats, or a ValueError naming the bad one: 2 positive
+    cell counts, and ``(x_min, x_max, y_min, y_max)`` with min < max. Every BEV encoder checks its grid so."""
+    shape = tuple(int(v) for v in bev_shape)
+    if len(shape) != 2 or min(shape) < 1:
+        raise ValueError(f"bev_shape must be 2 positive integers, got {list(bev_shape)}")
+    if len(bev_range_m) != 4:
+        raise ValueError(f"bev_range_m must be [x_min, x_max, y_min, y_max], got {list(bev_range_m)}")
+    return (shape[0], shape[1]), _check_range(bev_range_m)
+
+
 def bev_cell_centers(
     bev_shape: Sequence[int],
     bev_range_m: Sequence[float],
@@ -38,10 +51,7 @@ def bev_cell_centers(
     dtype: torch.dtype = torch.float32,
 ) -> torch.Tensor:
     """Ego (x, y) of every cell centre: ``(H_bev, W_bev, 2)`` metres."""
-    if len(bev_shape) != 2 or not all(int(n) >= 1 for n in bev_shape):
-        raise ValueError(f"bev_shape must be two positive cell counts [H_bev, W_bev], got {list(bev_shape)}")
-    h, w = int(bev_shape[0]), int(bev_shape[1])
-    x_min, x_max, y_min, y_max = _check_range(bev_range_m)
+    (h, w), (x_min, x_max, y_min, y_max) = check_bev_grid(bev_shape, bev_range_m)
     xs = x_min + (torch.arange(h, device=device, dtype=dtype) + 0.5) * ((x_max - x_min) / h)
     ys = y_min + (torch.arange(w, device=device, dtype=dtype) + 0.5) * ((y_max - y_min) / w)
     gx, gy = torch.meshgrid(xs, ys, indexing="ij")

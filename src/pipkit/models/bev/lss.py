@@ -40,15 +40,8 @@ from torch import nn
 
 from pipkit.bases import BEVEncoder
 from pipkit.errors import ConfigError
-from pipkit.models.bev.grid import ego_xy_to_cell, warp_bev
+from pipkit.models.bev.grid import check_bev_grid, ego_xy_to_cell, warp_bev
 from pipkit.registry import register
-
-
-def _ints(name: str, owner: str, values: Sequence[int], n: int) -> tuple[int, ...]:
-    out = tuple(int(v) for v in values)
-    if len(out) != n or min(out) < 1:
-        raise ValueError(f"{owner}: {name} must be {n} positive integers, got {list(values)}")
-    return out
 
 
 def _check_common(
@@ -63,12 +56,10 @@ def _check_common(
     """Validate the arguments every lifted encoder has; returns (bev_shape, bev_range_m)."""
     if int(embed_dims) < 1:
         raise ValueError(f"{owner}: embed_dims must be >= 1, got {embed_dims}")
-    shape = _ints("bev_shape", owner, bev_shape, 2)
-    rng = tuple(float(v) for v in bev_range_m)
-    if len(rng) != 4 or not (rng[1] > rng[0] and rng[3] > rng[2]):
-        raise ValueError(
-            f"{owner}: bev_range_m must be [x_min, x_max, y_min, y_max] with min < max, got {list(bev_range_m)}"
-        )
+    try:
+        shape, rng = check_bev_grid(bev_shape, bev_range_m)
+    except ValueError as exc:
+        raise ValueError(f"{owner}: {exc}") from None
     if int(feature_level) < 0:
         raise ValueError(f"{owner}: feature_level must be >= 0, got {feature_level}")
     if int(num_layers) < 1:
