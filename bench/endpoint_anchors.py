@@ -23,6 +23,7 @@ import numpy as np
 
 from pipkit.config import compose
 from pipkit.losses.anchors import endpoint_displacements, kmeans_anchors
+from pipkit.models.motion.frame import FRAMES
 from pipkit.tasks import build_datamodule
 
 
@@ -31,7 +32,7 @@ def main() -> None:
     parser.add_argument("--k", type=int, default=6, help="number of anchors (= model.num_modes)")
     parser.add_argument("--split", default="train", choices=("train", "val"))
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--frame", default="ego", choices=("ego", "agent"), help="the anchors' axes")
+    parser.add_argument("--frame", default="ego", choices=FRAMES, help="the anchors' axes")
     parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
     args = parser.parse_args()
     cfg = compose("train", ["experiment=demo", "data.num_workers=0", *args.override])

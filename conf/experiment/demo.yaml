@@ -57,7 +57,7 @@ loss:
   weights:
     det_vel_map: 1.0
     # the paper's 0.4 leaves the map's point L1 (normalized coordinates) flat at 0.20 from the
-    # second third of the run; 2.0 (MapTR's points : classes = 5 : 2) brings it to 0.17 (README)
+    # second third of the run; 2.0 (MapTR's points : classes = 5 : 2) brings it to 0.17-0.19 (README)
     map_reg: 2.0
   det:
     heading_symmetric: true  # (sin, cos) learns the box axis: heading error 0.80 -> 0.48 rad (README)

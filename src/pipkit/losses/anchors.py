@@ -15,7 +15,7 @@ import torch
 
 from pipkit.data.classes import DYNAMIC_LABELS
 from pipkit.models.bev.grid import inside_bev_range
-from pipkit.models.motion.frame import agent_frame_yaw, rotate_xy
+from pipkit.models.motion.frame import FRAMES, agent_frame_yaw, rotate_xy
 
 
 def kmeans_anchors(points_m: np.ndarray, k: int, seed: int = 0, iterations: int = 100) -> np.ndarray:
@@ -74,7 +74,7 @@ def endpoint_displacements(
     ``frame="ego"``: ego axes. ``frame="agent"``: each agent's frame
     (:func:`pipkit.models.motion.frame.agent_frame_yaw` of its GT velocity and yaw, with
     ``min_speed_mps``), the axes of a decoder with ``agent_frame``."""
-    if frame not in ("ego", "agent"):
+    if frame not in FRAMES:
         raise ValueError(f"endpoint_displacements: frame must be ego or agent, got {frame!r}")
     out = [np.zeros((0, 2))]
     for rec in records:

@@ -41,7 +41,7 @@ from torch import nn
 from pipkit.data.classes import DYNAMIC_LABELS
 from pipkit.data.types import Batch
 from pipkit.losses.normalize import global_count
-from pipkit.models.motion.frame import rotate_xy
+from pipkit.models.motion.frame import FRAMES, rotate_xy
 
 
 @dataclass
@@ -197,7 +197,7 @@ def anchor_winner(
 
 ASSIGNMENTS = ("fde", "anchor")
 """How the winner-take-all loss picks each agent's winning mode (see the module docstring)."""
-ANCHOR_FRAMES = ("ego", "agent")
+ANCHOR_FRAMES = FRAMES
 """The axes of ``anchors_m`` (see the module docstring)."""
 FRAME_YAW_KEY = "agent_frame_yaw_rad"
 """The decoder output ``(B, N_A)`` that ``anchor_frame="agent"`` rotates the GT by."""

@@ -15,6 +15,9 @@ from __future__ import annotations
 
 import torch
 
+FRAMES = ("ego", "agent")
+"""The axes motion offsets and endpoint anchors may be in: the ego's, or each agent's (this module)."""
+
 
 def agent_frame_yaw(velocity_mps: torch.Tensor, yaw_rad: torch.Tensor, min_speed_mps: float) -> torch.Tensor:
     """``(...)`` yaw (rad, ego frame) of each agent's frame.
@@ -39,4 +42,4 @@ def rotate_xy(xy: torch.Tensor, yaw_rad: torch.Tensor) -> torch.Tensor:
     return torch.stack([cos * x - sin * y, sin * x + cos * y], dim=-1)
 
 
-__all__ = ["agent_frame_yaw", "rotate_xy"]
+__all__ = ["FRAMES", "agent_frame_yaw", "rotate_xy"]
