@@ -14,7 +14,7 @@ from omegaconf import OmegaConf
 from pipkit import registry
 from pipkit.config import compose
 from pipkit.errors import ConfigError
-from pipkit.models.backbones import ResNet18, ResNet50
+from pipkit.models.backbones import ResNet18, ResNet50, ResNetLite
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -27,6 +27,9 @@ pytestmark = pytest.mark.usefixtures("one_thread")
         (ResNet18, 1, 16, (64, 64)),
         (ResNet18, 4, 32, (35, 61)),
         (ResNet50, 3, 32, (48, 80)),
+        (ResNetLite, 2, 16, (96, 176)),
+        (ResNetLite, 3, 32, (35, 61)),
+        (ResNetLite, 1, 8, (64, 64)),
     ],
 )
 def test_output_shapes_and_strides(cls, num_levels: int, max_stride: int, size_hw: tuple[int, int]) -> None:
@@ -155,14 +158,38 @@ def test_frozen_stages_and_norm_eval() -> None:
     assert ne.lateral.training
 
 
-@pytest.mark.parametrize("name", ["resnet18", "resnet50"])
+def test_lite_stages_follow_max_stride_and_widths() -> None:
+    """resnet_lite builds one stage per stride up to max_stride, of the given widths and block count,
+    and the neck reads the last num_levels of them."""
+    net = ResNetLite(out_channels=16, num_levels=2, max_stride=16, stage_channels=[8, 12, 20, 40], blocks_per_stage=2)
+    assert len(net.stages) == 3 and [len(s) for s in net.stages] == [2, 2, 2]
+    assert [s[-1].bn2.num_features for s in net.stages] == [8, 12, 20]
+    assert [c.in_channels for c in net.lateral] == [12, 20]
+    with torch.no_grad():
+        out = net(torch.randn(1, 3, 32, 48))
+    assert [tuple(o.shape) for o in out] == [(1, 16, 4, 6), (1, 16, 2, 3)]
+
+
+def test_lite_bad_widths_name_the_option() -> None:
+    """Too few or non-positive stage widths, or no blocks, fail when built with the option named."""
+    with pytest.raises(ValueError, match="stage_channels needs 3"):
+        ResNetLite(max_stride=16, stage_channels=[8, 16])
+    with pytest.raises(ValueError, match="stage_channels"):
+        ResNetLite(max_stride=8, stage_channels=[8, 0])
+    with pytest.raises(ValueError, match="blocks_per_stage"):
+        ResNetLite(blocks_per_stage=0)
+    with pytest.raises(ConfigError, match="max_stride"):
+        ResNetLite(max_stride=64)
+
+
+@pytest.mark.parametrize("name", ["resnet18", "resnet50", "resnet_lite"])
 def test_config_keys_are_the_constructor_arguments(name: str) -> None:
     """conf/model/backbone/<name>.yaml has exactly the constructor's arguments, and builds through the
     registry with out_channels interpolated from model.embed_dims."""
     cfg = compose("train", [f"model/backbone={name}", "model.embed_dims=32"])
     node = OmegaConf.to_container(cfg.model.backbone, resolve=True)
-    cls = {"resnet18": ResNet18, "resnet50": ResNet50}[name]
+    cls = {"resnet18": ResNet18, "resnet50": ResNet50, "resnet_lite": ResNetLite}[name]
     params = [p for p in inspect.signature(cls.__init__).parameters if p != "self"]
     assert sorted(k for k in node if k != "name") == sorted(params)
-    net = registry.build("backbone", {**node, "frozen_stages": -1})
+    net = registry.build("backbone", {**node, **({"frozen_stages": -1} if "frozen_stages" in node else {})})
     assert isinstance(net, cls) and net.out_channels == 32 and len(net.strides) == node["num_levels"]

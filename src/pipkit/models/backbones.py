@@ -82,13 +82,7 @@ class ResNetFPN(Backbone):
         used = self.stage_names[-self.num_levels :]
         in_channels = [_stage_channels(getattr(self.trunk, n)) for n in used]
         self.used_stages = used
-        self.lateral = nn.ModuleList(nn.Conv2d(c, self.out_channels, 1) for c in in_channels)
-        self.smooth = nn.ModuleList(
-            nn.Conv2d(self.out_channels, self.out_channels, 3, padding=1) for _ in in_channels
-        )
-        for conv in [*self.lateral, *self.smooth]:
-            nn.init.xavier_uniform_(conv.weight)
-            nn.init.zeros_(conv.bias)
+        self.lateral, self.smooth = _fpn_neck(in_channels, self.out_channels)
         self.pretrained = pretrained
         if pretrained is not None:
             load_trunk_checkpoint(self.trunk, pretrained, self._full_keys)
@@ -137,11 +131,26 @@ class ResNetFPN(Backbone):
         for name in self.stage_names:
             x = getattr(t, name)(x)
             stage_out[name] = x
-        laterals = [conv(stage_out[n]) for conv, n in zip(self.lateral, self.used_stages, strict=True)]
-        for i in range(len(laterals) - 2, -1, -1):  # top-down: coarse -> fine
-            up = F.interpolate(laterals[i + 1], size=laterals[i].shape[-2:], mode="nearest")
-            laterals[i] = laterals[i] + up
-        return [conv(x) for conv, x in zip(self.smooth, laterals, strict=True)]
+        return _fpn_top_down(self.lateral, self.smooth, [stage_out[n] for n in self.used_stages])
+
+
+def _fpn_neck(in_channels: list[int], out_channels: int) -> tuple[nn.ModuleList, nn.ModuleList]:
+    """The neck's 1x1 lateral and 3x3 smoothing convolutions, one pair per used stage."""
+    lateral = nn.ModuleList(nn.Conv2d(c, out_channels, 1) for c in in_channels)
+    smooth = nn.ModuleList(nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in in_channels)
+    for conv in [*lateral, *smooth]:
+        nn.init.xavier_uniform_(conv.weight)
+        nn.init.zeros_(conv.bias)
+    return lateral, smooth
+
+
+def _fpn_top_down(lateral: nn.ModuleList, smooth: nn.ModuleList, stage_feats: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Stage maps (finest first) -> ``out_channels`` maps with the coarse levels added top-down."""
+    laterals = [conv(x) for conv, x in zip(lateral, stage_feats, strict=True)]
+    for i in range(len(laterals) - 2, -1, -1):  # top-down: coarse -> fine
+        up = F.interpolate(laterals[i + 1], size=laterals[i].shape[-2:], mode="nearest")
+        laterals[i] = laterals[i] + up
+    return [conv(x) for conv, x in zip(smooth, laterals, strict=True)]
 
 
 def _level_strides(num_levels: int, max_stride: int) -> tuple[int, ...]:
@@ -258,4 +267,88 @@ class ResNet50(ResNetFPN):
         super().__init__(50, pretrained, out_channels, num_levels, max_stride, frozen_stages, norm_eval)
 
 
-__all__ = ["ResNetFPN", "ResNet18", "ResNet50", "load_trunk_checkpoint", "STAGE_STRIDES"]
+@register("backbone", "resnet_lite")
+class ResNetLite(Backbone):
+    """A narrow residual trunk (torchvision ``BasicBlock`` stages of chosen widths) + the FPN neck.
+
+    For CPU budgets: a 3x3 stem to stride 2, a strided 3x3 convolution to stride 4, then one
+    stage per stride 4, 8, 16, 32 (up to ``max_stride``) of ``blocks_per_stage`` BasicBlocks
+    with ``stage_channels`` widths. With widths (32, 64, 128) and one block each, a forward and
+    backward pass over 12 demo images takes about a fifth of ResNet-18's up to ``layer3``
+    (README). No pretrained weights exist for it: it always starts at random.
+
+    ``forward(imgs (N, 3, H, W)) -> [(N, out_channels, H / s, W / s) for s in strides]``, as
+    :class:`ResNetFPN`.
+
+    Args:
+        out_channels: C of every output level.
+        num_levels: number of output maps (1 to 4).
+        max_stride: stride of the coarsest output (4, 8, 16 or 32).
+        stage_channels: widths of the stages at strides 4, 8, 16, 32 (at least as many as the
+            stages up to ``max_stride``).
+        blocks_per_stage: BasicBlocks in each stage (>= 1).
+        stem_channels: width of the stride-2 stem.
+    """
+
+    def __init__(
+        self,
+        out_channels: int = 64,
+        num_levels: int = 2,
+        max_stride: int = 16,
+        stage_channels: tuple[int, ...] | list[int] = (32, 64, 128, 256),
+        blocks_per_stage: int = 1,
+        stem_channels: int = 24,
+    ) -> None:
+        super().__init__()
+        self.strides = _level_strides(int(num_levels), int(max_stride))
+        self.out_channels, self.num_levels = int(out_channels), len(self.strides)
+        num_stages = [s for s in STAGE_STRIDES.values()].index(int(max_stride)) + 1
+        widths = [int(c) for c in stage_channels]
+        if len(widths) < num_stages or min(widths[:num_stages]) < 1:
+            raise ValueError(
+                f"stage_channels needs {num_stages} positive widths for max_stride {max_stride}, got {list(stage_channels)}"
+            )
+        if int(blocks_per_stage) < 1 or int(stem_channels) < 1:
+            raise ValueError(
+                f"blocks_per_stage and stem_channels must be >= 1, got {blocks_per_stage}, {stem_channels}"
+            )
+        stem = int(stem_channels)
+        self.stem = nn.Sequential(
+            _conv_bn_relu(3, stem, stride=2), _conv_bn_relu(stem, widths[0], stride=2)
+        )
+        self.stages = nn.ModuleList()
+        in_c = widths[0]
+        for i, width in enumerate(widths[:num_stages]):
+            self.stages.append(_basic_stage(in_c, width, 1 if i == 0 else 2, int(blocks_per_stage)))
+            in_c = width
+        self.lateral, self.smooth = _fpn_neck(widths[num_stages - self.num_levels : num_stages], self.out_channels)
+
+    def forward(self, imgs: torch.Tensor) -> list[torch.Tensor]:
+        """``imgs (N, 3, H, W)`` -> list of ``(N, out_channels, h_l, w_l)``, finest first."""
+        if imgs.dim() != 4 or imgs.shape[1] != 3:
+            raise ValueError(f"backbone expects images (N, 3, H, W), got {tuple(imgs.shape)}")
+        x = self.stem(imgs)
+        outs = []
+        for stage in self.stages:
+            x = stage(x)
+            outs.append(x)
+        return _fpn_top_down(self.lateral, self.smooth, outs[-self.num_levels :])
+
+
+def _conv_bn_relu(in_c: int, out_c: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(in_c, out_c, 3, stride=stride, padding=1, bias=False), nn.BatchNorm2d(out_c), nn.ReLU(inplace=True)
+    )
+
+
+def _basic_stage(in_c: int, out_c: int, stride: int, num_blocks: int) -> nn.Sequential:
+    """``num_blocks`` torchvision BasicBlocks, the first with ``stride`` and a 1x1 projection if needed."""
+    down = None
+    if stride != 1 or in_c != out_c:
+        down = nn.Sequential(nn.Conv2d(in_c, out_c, 1, stride=stride, bias=False), nn.BatchNorm2d(out_c))
+    blocks = [torchvision.models.resnet.BasicBlock(in_c, out_c, stride=stride, downsample=down)]
+    blocks += [torchvision.models.resnet.BasicBlock(out_c, out_c) for _ in range(num_blocks - 1)]
+    return nn.Sequential(*blocks)
+
+
+__all__ = ["ResNetFPN", "ResNet18", "ResNet50", "ResNetLite", "load_trunk_checkpoint", "STAGE_STRIDES"]
