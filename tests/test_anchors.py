@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipkit.losses.anchors import endpoint_displacements, kmeans_anchors
+from pipkit.losses.anchors import endpoint_displacements, kmeans_anchors, symmetric_copies
 
 
 def test_three_separated_clusters_give_their_means_nearest_the_origin_first() -> None:
@@ -76,3 +76,35 @@ def test_endpoint_displacements_in_the_agent_frame_rotate_by_the_velocity_or_the
     np.testing.assert_allclose(endpoint_displacements([rec], bev), [[-40.0, 3.0], [-2.0, 1.0]])
     with pytest.raises(ValueError, match="frame must be ego or agent"):
         endpoint_displacements([rec], bev, frame="world")
+
+
+@pytest.mark.parametrize(
+    ("symmetry", "expected"),
+    [
+        ("none", [[3.0, 1.0]]),
+        ("mirror", [[3.0, 1.0], [3.0, -1.0]]),
+        ("rot4", [[3.0, 1.0], [-1.0, 3.0], [-3.0, -1.0], [1.0, -3.0]]),
+    ],
+    ids=["none", "mirror", "rot4"],
+)
+def test_symmetric_copies_by_hand(symmetry: str, expected: list[list[float]]) -> None:
+    """(3, 1) mirrored is (3, -1); turned left by 90, 180, 270 degrees it is (-1, 3), (-3, -1), (1, -3)."""
+    np.testing.assert_allclose(symmetric_copies(np.array([[3.0, 1.0]]), symmetry), expected, atol=1e-12)
+
+
+def test_rot4_anchors_cover_a_direction_the_points_lack() -> None:
+    """Endpoints only standing or 30 m ahead give no anchor to the left; with rot4 copies, K = 5 gives
+    the standing cluster and one anchor 30 m along each of the four axes."""
+    rng = np.random.default_rng(0)
+    pts = np.concatenate([rng.normal(0, 0.3, (40, 2)), [30.0, 0.0] + rng.normal(0, 0.3, (40, 2))])
+    plain = kmeans_anchors(pts, 2, seed=0)
+    assert not (plain[:, 1] > 10).any()
+    anchors = kmeans_anchors(symmetric_copies(pts, "rot4"), 5, seed=0)
+    assert np.linalg.norm(anchors[0]) < 0.5
+    ends = sorted(map(tuple, np.round(anchors[1:] / 30.0)))
+    assert ends == [(-1.0, 0.0), (0.0, -1.0), (0.0, 1.0), (1.0, 0.0)]
+
+
+def test_unknown_symmetry_is_a_value_error() -> None:
+    with pytest.raises(ValueError, match="symmetry must be one of none, mirror, rot4"):
+        symmetric_copies(np.zeros((1, 2)), "rot8")

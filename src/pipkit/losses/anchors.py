@@ -57,6 +57,33 @@ def kmeans_anchors(points_m: np.ndarray, k: int, seed: int = 0, iterations: int 
     return means[np.argsort(np.linalg.norm(means, axis=1), kind="stable")]
 
 
+SYMMETRIES: tuple[str, ...] = ("none", "mirror", "rot4")
+"""Copies :func:`symmetric_copies` can add before clustering."""
+
+
+def symmetric_copies(points_m: np.ndarray, symmetry: str = "none") -> np.ndarray:
+    """``points_m (N, 2)`` and their images under a symmetry of the scene, stacked.
+
+    ``none``: the points alone ``(N, 2)``. ``mirror``: with their left-right mirror
+    ``(x, -y)``, ``(2N, 2)``. ``rot4``: with their rotations by 90, 180 and 270 degrees about
+    the origin, ``(4N, 2)``: the anchors of a street grid then have a mode for each of its four
+    directions, though most agents of a split may drive along the ego's road (a train split
+    where crossing traffic is rare gives no anchor to the left otherwise, and an agent driving
+    that way gets "stand" as its nearest anchor).
+    """
+    pts = np.asarray(points_m, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"symmetric_copies: points must be (N, 2), got {pts.shape}")
+    if symmetry == "none":
+        return pts
+    if symmetry == "mirror":
+        return np.concatenate([pts, pts * np.array([1.0, -1.0])])
+    if symmetry == "rot4":
+        x, y = pts[:, 0], pts[:, 1]
+        return np.concatenate([pts, np.stack([-y, x], 1), -pts, np.stack([y, -x], 1)])
+    raise ValueError(f"symmetric_copies: symmetry must be one of {', '.join(SYMMETRIES)}, got {symmetry!r}")
+
+
 def endpoint_displacements(
     records: Iterable[Mapping[str, Any]],
     bev_range_m: Sequence[float],
