@@ -38,6 +38,7 @@ import torch
 from pipkit.config import compose
 from pipkit.data.classes import DYNAMIC_LABELS
 from pipkit.losses.matching import match_detections
+from pipkit.losses.motion import FRAME_YAW_KEY, anchor_winner
 from pipkit.models.bev.grid import inside_bev_range
 from pipkit.models.motion.frame import rotate_xy
 from pipkit.models.output import cumulate
@@ -54,9 +55,11 @@ def _unit(v: torch.Tensor) -> torch.Tensor:
     return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-6)
 
 
-def agent_rows(out, batch, b: int, step_s: float, bev_range_m) -> dict[str, torch.Tensor] | None:
+def agent_rows(out, batch, b: int, step_s: float, bev_range_m,
+               anchors_m: torch.Tensor | None = None) -> dict[str, torch.Tensor] | None:
     """Per matched dynamic agent of sample ``b`` centred inside ``bev_range_m`` with a full future: one value
-    per column."""
+    per column. With the checkpoint's ``anchors_m (K, 2)`` (``loss.motion.assignment=anchor``) also the
+    mode the score is trained to pick, the anchor nearest the GT endpoint (in the decoder's frame)."""
     inside = inside_bev_range(batch.gt_boxes[b][:, :2], bev_range_m).nonzero()[:, 0]
     match = match_detections(out.det_logits[-1, b], out.det_boxes[-1, b], batch.gt_boxes[b][inside],
                              batch.gt_labels[b][inside])
@@ -100,6 +103,11 @@ def agent_rows(out, batch, b: int, step_s: float, bev_range_m) -> dict[str, torc
         rows["_top_mode"], rows["_mode_fde_m"] = top, fde
         rows["_mode_end_ahead_m"], rows["_mode_end_left_m"] = ends[..., 0], ends[..., 1]
         rows["_gt_end_ahead_m"] = rotate_xy(future[:, -1] - start, -yaw)[:, 0]
+        if anchors_m is not None:
+            frame_yaw = out.extras.get(FRAME_YAW_KEY)
+            target, _ = anchor_winner(anchors_m, start, future, batch.gt_future_valid[b][g],
+                                      None if frame_yaw is None else frame_yaw[b, q])
+            rows["_target_mode"] = target
     return rows
 
 
@@ -114,6 +122,11 @@ def mode_detail(rows: dict[str, list[torch.Tensor]]) -> str:
     top = torch.cat(rows["_top_mode"])
     fde, ahead, left = (torch.cat(rows[k]) for k in ("_mode_fde_m", "_mode_end_ahead_m", "_mode_end_left_m"))
     lines.append(f"highest-scored mode (count per mode): {torch.bincount(top, minlength=fde.shape[1]).tolist()}")
+    if rows.get("_target_mode"):
+        target = torch.cat(rows["_target_mode"])
+        lines.append(f"score's target, the anchor nearest the GT end (count per mode): "
+                     f"{torch.bincount(target, minlength=fde.shape[1]).tolist()}; "
+                     f"highest-scored = target for {int((top == target).sum())} of {len(top)}")
     lines.append(f"GT end ahead, median: {torch.cat(rows['_gt_end_ahead_m']).median().item():.1f} m")
     lines.append(f"{'mode':>4s} {'ahead_m':>8s} {'left_m':>8s} {'fde_m':>8s}  (medians, GT frame: x along the GT velocity)")
     for k in range(fde.shape[1]):
@@ -135,17 +148,20 @@ def table(rows: dict[str, list[torch.Tensor]], title: str) -> str:
 
 def checkpoint_and_data(ckpt: str, overrides: list[str], batch_size: int):
     """(the checkpoint's model in eval mode, the set-up ``experiment=demo`` data module with the
-    model's history length and stride, then ``overrides``), on 2 threads, with the sample-picking
-    seed fixed."""
+    model's history length and stride, then ``overrides``, and the checkpoint's endpoint anchors
+    ``(K, 2)`` or None where its loss does not assign by anchor), on 2 threads, with the
+    sample-picking seed fixed."""
     torch.set_num_threads(2)
-    model, _, _ = load_checkpoint_model(ckpt)
+    model, _, hparams = load_checkpoint_model(ckpt)
     own = [f"data.num_history_frames={model.num_history_frames}", f"data.history_stride={model.history_stride}"]
     cfg = compose("train", ["experiment=demo", "data.num_workers=0", f"data.batch_size={batch_size}", *own,
                             *overrides])
     dm = build_datamodule(cfg)
     dm.setup("fit")
     torch.manual_seed(0)
-    return model, dm
+    motion = dict((hparams.get("loss") or {}).get("motion") or {})
+    anchors = motion.get("anchors_m") if motion.get("assignment") == "anchor" else None
+    return model, dm, None if anchors is None else torch.tensor(anchors, dtype=torch.float32)
 
 
 def main() -> None:
@@ -155,7 +171,7 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=40)
     parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
     args = parser.parse_args()
-    model, dm = checkpoint_and_data(args.ckpt, args.override, batch_size=2)
+    model, dm, anchors = checkpoint_and_data(args.ckpt, args.override, batch_size=2)
     loader = dm.dataloader(args.split, shuffle=True)
     step_s = 0.5
     every: dict[str, list[torch.Tensor]] = {}
@@ -165,7 +181,7 @@ def main() -> None:
         for batch in loader:
             out = model(batch)
             for b in range(len(batch.gt_boxes)):
-                rows = agent_rows(out, batch, b, step_s, model.det_head.bev_range_m)
+                rows = agent_rows(out, batch, b, step_s, model.det_head.bev_range_m, anchors)
                 if rows is None:
                     continue
                 quick = rows["speed_gt_mps"] > FAST_MPS

@@ -182,7 +182,7 @@ def main() -> None:
                         choices=["current", "concat", "corr", "fusion"])
     parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
     args = parser.parse_args()
-    model, dm = checkpoint_and_data(args.ckpt, args.override, batch_size=4)
+    model, dm, _ = checkpoint_and_data(args.ckpt, args.override, batch_size=4)
     train = collect(model, dm.dataloader("train", shuffle=True), args.train_samples)
     val = collect(model, dm.dataloader("val", shuffle=True), args.val_samples)
     rows = {"zero": score(lambda s: torch.zeros(len(s), 2, *val["current"].shape[-2:]), val)}

@@ -35,7 +35,7 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=120)
     parser.add_argument("--radius", type=int, default=3)
     args = parser.parse_args()
-    model, dm = checkpoint_and_data(args.ckpt, [], batch_size=2)
+    model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
     if not getattr(model, "wants_history_bev", False):
         raise SystemExit(f"{args.ckpt}: the model does not compare two frames (det_head.velocity_history=false)")
     bev_range = model.det_head.bev_range_m
