@@ -341,6 +341,32 @@ def test_temporal_conv_fusion_starts_as_the_identity_and_then_reads_the_aligned_
     assert delta_fused > delta_plain
 
 
+def test_without_temporal_self_attention_each_frame_is_its_own_bev() -> None:
+    """temporal_self_attention=False: the current BEV of a 2-frame input is exactly the BEV of the current
+    frame given alone (T_h = 1), whatever the history frame holds, and the returned history BEV is the
+    previous frame's alone; with TSA (the default) the history frame changes the current BEV."""
+    torch.manual_seed(0)
+    image_hw = (64, 112)
+    args = dict(bev_shape=(10, 12), bev_range_m=(-30.0, 30.0, -30.0, 30.0))
+    alone, tsa = small_encoder(temporal_self_attention=False, **args).eval(), small_encoder(**args).eval()
+    tsa.load_state_dict(alone.state_dict())
+    feats, img_from_ego, ego_from_past = make_inputs(1, 2, image_hw, (16, 32))
+    eye = torch.eye(4).expand(1, 2, 4, 4).clone()
+    with torch.no_grad():
+        bev, history = alone(feats, img_from_ego, eye, image_hw, return_history=True)
+        current_only = alone([f[:, 1:] for f in feats], img_from_ego[:, 1:], eye[:, 1:], image_hw)
+        previous_only = alone([f[:, :1] for f in feats], img_from_ego[:, :1], eye[:, :1], image_hw)
+        assert torch.allclose(bev, current_only, atol=1e-6)
+        assert torch.allclose(history, previous_only, atol=1e-5)
+        other = [f.clone() for f in feats]
+        for f in other:
+            f[:, 0] = torch.randn_like(f[:, 0])
+        assert torch.allclose(alone(other, img_from_ego, ego_from_past, image_hw),
+                              alone(feats, img_from_ego, ego_from_past, image_hw), atol=1e-6)
+        assert not torch.allclose(tsa(other, img_from_ego, ego_from_past, image_hw),
+                                  tsa(feats, img_from_ego, ego_from_past, image_hw), atol=1e-4)
+
+
 def test_temporal_conv_fusion_with_one_frame_and_a_bad_count() -> None:
     """With T_h = 1 the current BEV stands in for the past (finite output of the contract's shape);
     a negative temporal_conv_layers is a ConfigError naming the key."""

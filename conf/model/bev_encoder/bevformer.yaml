@@ -10,3 +10,4 @@ num_levels: ${model.backbone.num_levels}
 dropout: 0.1
 history_grad: true       # false: history BEVs built without gradients, as BEVFormer (cheaper; see bench/bench_bev.py)
 temporal_conv_layers: 0   # BEVDet4D-style concat fusion of the aligned previous BEV: n dilated 3x3 convs (0: TSA only, as BEVFormer)
+temporal_self_attention: true  # false: each frame's BEV from its own images alone; the history enters through temporal_conv_layers only

@@ -278,6 +278,11 @@ class BEVFormerEncoder(BEVEncoder):
             +-(2**n - 1) cells) -> added to the current BEV (last conv zero-initialized, so it
             starts as the identity), so a cell can compare where things are now with where they
             were.
+        temporal_self_attention: True (BEVFormer): the current frame's layers attend to the aligned
+            previous BEV. False: each frame's BEV is built from its own images alone (TSA attends
+            to the frame's own queries), so the history reaches the current BEV only through
+            ``temporal_conv_layers``, and a head that compares the current BEV with the previous
+            one (a cost volume) sees two frames that were not mixed before the fusion.
     """
 
     def __init__(
@@ -293,9 +298,11 @@ class BEVFormerEncoder(BEVEncoder):
         dropout: float = 0.1,
         history_grad: bool = True,
         temporal_conv_layers: int = 0,
+        temporal_self_attention: bool = True,
     ) -> None:
         super().__init__()
         self.history_grad = bool(history_grad)
+        self.temporal_self_attention = bool(temporal_self_attention)
         self.embed_dims = self.bev_channels = int(embed_dims)
         self.bev_shape, self.bev_range_m = check_bev_grid(bev_shape, bev_range_m)
         self.pillar_heights_m = tuple(float(v) for v in pillar_heights_m)
@@ -426,7 +433,8 @@ class BEVFormerEncoder(BEVEncoder):
                 bev = queries
                 for layer in self.layers:
                     bev = layer(
-                        bev, pos, prev, ref_2d, self.bev_shape, level_feats, ref_cam[:, t], visible[:, t]
+                        bev, pos, prev if self.temporal_self_attention else None, ref_2d, self.bev_shape,
+                        level_feats, ref_cam[:, t], visible[:, t],
                     )
             aligned, prev = prev, bev
         grid = bev.transpose(1, 2).reshape(b, self.embed_dims, h, w)
