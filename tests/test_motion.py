@@ -275,6 +275,44 @@ def test_velocity_input_lets_offsets_and_scores_depend_on_the_agents_velocity() 
         dec(q, None)
 
 
+def test_anchor_input_gives_each_mode_its_anchor_relative_to_the_cv_endpoint() -> None:
+    """anchors_m: the MLPs take 2C + 6 inputs; moving one mode's anchor changes that mode's offsets and
+    score alone. Wrong anchors and anchors without velocity_input are errors naming the option."""
+    torch.manual_seed(0)
+    anchors = [[0.0, 0.0], [20.0, 0.0], [-20.0, 0.0], [0.0, 20.0]]
+    dec = RegressionDecoder(embed_dims=C, num_modes=K, num_future_steps=T_F, velocity_input=True, anchors_m=anchors)
+    assert dec.reg[0].in_features == 2 * C + 6 and dec.cls[0].in_features == 2 * C + 6
+    ctx = _frame_ctx(torch.full((B, N_A, 2), 3.0), None)
+    q = torch.randn(B, N_A, K, 2 * C)
+    before = dec(q, ctx)
+    dec.anchors_m[3] = torch.tensor([0.0, -20.0])
+    after = dec(q, ctx)
+    assert torch.equal(after["traj"][:, :, :3], before["traj"][:, :, :3])
+    assert torch.equal(after["mode_logits"][:, :, :3], before["mode_logits"][:, :, :3])
+    assert not torch.allclose(after["traj"][:, :, 3], before["traj"][:, :, 3])
+    assert not torch.allclose(after["mode_logits"][:, :, 3], before["mode_logits"][:, :, 3])
+    with pytest.raises(ValueError, match="anchors_m must be 4 finite"):
+        RegressionDecoder(embed_dims=C, num_modes=K, num_future_steps=T_F, velocity_input=True, anchors_m=anchors[:3])
+    with pytest.raises(ValueError, match="anchors_m needs velocity_input"):
+        RegressionDecoder(embed_dims=C, num_modes=K, num_future_steps=T_F, anchors_m=anchors)
+
+
+def test_anchor_features_by_hand() -> None:
+    """The anchor features of a (6, 0) m/s agent over T_F = 6 steps of 0.5 s (CV end (18, 0) m): for the
+    anchor (20, 0) they are (2, 0, 2) / 20 m; read off the MLP's input through a forward hook."""
+    dec = RegressionDecoder(embed_dims=C, num_modes=K, num_future_steps=T_F, velocity_input=True,
+                            anchors_m=[[0.0, 0.0], [20.0, 0.0], [-20.0, 0.0], [0.0, 20.0]])
+    seen = {}
+    dec.cls.register_forward_pre_hook(lambda m, inp: seen.__setitem__("x", inp[0]))
+    velocity = torch.zeros(B, N_A, 2)
+    velocity[..., 0] = 6.0
+    dec(torch.zeros(B, N_A, K, 2 * C), _frame_ctx(velocity, None))
+    feats = seen["x"][0, 0, :, -3:]
+    expected = torch.tensor([[-18.0, 0.0, 18.0], [2.0, 0.0, 2.0], [-38.0, 0.0, 38.0],
+                             [-18.0, 20.0, math.hypot(18.0, 20.0)]]) / 20.0
+    assert torch.allclose(feats, expected, atol=1e-6)
+
+
 def _frame_ctx(velocity: torch.Tensor, yaw: torch.Tensor | None) -> MotionContext:
     return MotionContext(agent_xy=torch.zeros(B, N_A, 2), map_pts=torch.zeros(B, 1, 2, 2),
                          map_mask=torch.zeros(B, N_A, 1, dtype=torch.bool), map_scores=torch.zeros(B, 1),

@@ -11,3 +11,4 @@ step_s: 0.5              # seconds between future steps (2 Hz), for velocity_pri
 velocity_input: false    # true: the MLPs also read the det head's velocity (vx, vy, speed) / 5 m/s
 agent_frame: false       # true: offsets (and velocity features) in each agent's frame, x along its predicted velocity (or box yaw when slower than frame_min_speed_mps)
 frame_min_speed_mps: 1.0
+anchors_m: null          # K endpoint anchors (the motion loss's loss.motion.anchors_m): each mode's MLPs also read its anchor relative to the constant-velocity endpoint (needs velocity_input)

@@ -37,6 +37,8 @@ def _mlp(in_dims: int, hidden_dims: int, out_dims: int, out_bias: bool = True) -
 
 VELOCITY_UNIT_MPS = 5.0
 """Scale of the velocity features of ``velocity_input``."""
+ANCHOR_UNIT_M = 20.0
+"""Scale of the anchor features of ``anchors_m``."""
 
 
 @register("traj_decoder", "regression")
@@ -65,6 +67,13 @@ class RegressionDecoder(TrajDecoder):
             along its predicted box yaw), rotated to the ego axes after the MLP; needs
             ``context.agent_velocity_mps`` and ``context.agent_yaw_rad``. Off: ego axes (PIP).
         frame_min_speed_mps: the speed from which the velocity gives the agent frame.
+        anchors_m: ``(K, 2)`` endpoint anchors, one per mode (the motion loss's
+            ``loss.motion.anchors_m``, in the decoder's frame), or None. Given, both MLPs of mode
+            k also read where its anchor lies from the constant-velocity endpoint (velocity ×
+            the horizon; needs ``velocity_input``): ``(a_k - v T, |a_k - v T|) / 20 m``, so the
+            score can rank the modes by how well each one's manoeuvre fits the perceived motion
+            (MTR's intention queries carry their intention point likewise), rather than learn
+            which learnt mode query means which direction.
     """
 
     def __init__(
@@ -79,6 +88,7 @@ class RegressionDecoder(TrajDecoder):
         velocity_input: bool = False,
         agent_frame: bool = False,
         frame_min_speed_mps: float = 1.0,
+        anchors_m: list[list[float]] | None = None,
     ) -> None:
         super().__init__()
         self.in_dims = 2 * int(embed_dims)
@@ -95,7 +105,17 @@ class RegressionDecoder(TrajDecoder):
             raise ValueError(f"frame_min_speed_mps must be >= 0, got {frame_min_speed_mps}")
         self.agent_frame, self.frame_min_speed_mps = bool(agent_frame), float(frame_min_speed_mps)
         hidden = int(hidden_dims) if hidden_dims is not None else self.in_dims
-        mlp_in = self.in_dims + (3 if self.velocity_input else 0)
+        anchors = None
+        if anchors_m is not None:
+            anchors = torch.as_tensor(anchors_m, dtype=torch.float32)
+            if anchors.shape != (self.num_modes, 2) or not torch.isfinite(anchors).all():
+                raise ValueError(f"anchors_m must be {self.num_modes} finite (x, y) pairs (one per mode), "
+                                 f"got {anchors_m}")
+            if not self.velocity_input:
+                raise ValueError("anchors_m needs velocity_input=true (its features are relative to the "
+                                 "constant-velocity endpoint)")
+        self.register_buffer("anchors_m", anchors, persistent=False)
+        mlp_in = self.in_dims + (3 if self.velocity_input else 0) + (3 if anchors is not None else 0)
         self.reg = _mlp(mlp_in, hidden, self.num_future_steps * 2)
         # no output bias: a bias shared by the K modes cancels in the softmax over modes
         self.cls = _mlp(mlp_in, hidden, 1, out_bias=False)
@@ -131,6 +151,10 @@ class RegressionDecoder(TrajDecoder):
             v_in = rotate_xy(velocity, -yaw) if self.agent_frame else velocity
             feats = torch.cat([v_in, velocity.norm(dim=-1, keepdim=True)], dim=-1) / VELOCITY_UNIT_MPS
             x = torch.cat([x, feats[:, :, None].expand(-1, -1, x.shape[2], -1)], dim=-1)
+            if self.anchors_m is not None:
+                horizon_s = self.step_s * self.num_future_steps
+                gap = self.anchors_m.to(v_in)[None, None] - (v_in * horizon_s)[:, :, None]  # (B, N_A, K, 2)
+                x = torch.cat([x, torch.cat([gap, gap.norm(dim=-1, keepdim=True)], dim=-1) / ANCHOR_UNIT_M], dim=-1)
         traj = self.reg(x).unflatten(-1, (self.num_future_steps, 2)) * self.offset_scale_m
         if self.agent_frame:
             traj = rotate_xy(traj, yaw)
