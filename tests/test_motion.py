@@ -293,6 +293,9 @@ def test_anchor_input_gives_each_mode_its_anchor_relative_to_the_cv_endpoint() -
     assert not torch.allclose(after["mode_logits"][:, :, 3], before["mode_logits"][:, :, 3])
     with pytest.raises(ValueError, match="anchors_m must be 4 finite"):
         RegressionDecoder(embed_dims=C, num_modes=K, num_future_steps=T_F, velocity_input=True, anchors_m=anchors[:3])
+    with pytest.raises(ValueError, match="anchors_m must be 4 finite"):
+        RegressionDecoder(embed_dims=C, num_modes=K, num_future_steps=T_F, velocity_input=True,
+                          anchors_m=[*anchors[:3], ["far", 0.0]])
     with pytest.raises(ValueError, match="anchors_m needs velocity_input"):
         RegressionDecoder(embed_dims=C, num_modes=K, num_future_steps=T_F, anchors_m=anchors)
 

@@ -10,7 +10,13 @@ defaults:
   # ... read as the expected shift of the two BEVs' cost volume, trained by det_vel_shift: on the
   # AVX2 machine fast agents 0.07 -> 3.2 m/s, cosine 0.72 -> 0.93 (README)
   - override /model/det_head: detr_cost_volume
+  # (which, given the anchors below, also reads each mode's anchor relative to the constant-velocity
+  # endpoint: fast agents' minFDE 15.1 -> 8.9 m median, all agents' best-scored mode 10.6 -> 7.2 m,
+  # run S in the README)
   - override /model/traj_decoder: regression_cv
+  # a narrow residual trunk: a demo step 1.16 -> 0.57 s, so ~1.4x the steps in the 9 minutes, and
+  # val det mAP 0.109 -> 0.147, map 0.019 -> 0.028 (run M in the README)
+  - override /model/backbone: resnet_lite
 
 data:
   image_size: [96, 176]
@@ -59,16 +65,21 @@ loss:
     # the paper's 0.4 leaves the map's point L1 (normalized coordinates) flat at 0.20 from the
     # second third of the run; 2.0 (MapTR's points : classes = 5 : 2) brings it to 0.17-0.19 (README)
     map_reg: 2.0
+    # the score picks among the anchors' manoeuvres: 1.0 against the default 0.5 gave fast agents'
+    # best-scored mode 22.5 -> 19.6 m from the GT (runs S, T in the README; T also got 13 % more steps)
+    mode_cls: 1.0
   det:
     heading_symmetric: true  # (sin, cos) learns the box axis: heading error 0.80 -> 0.48 rad (README)
   motion:
     # the mode score's target is the anchor nearest the GT endpoint, not the nearest current mode:
     # with the fde winner the score fell to ln 6 in 3 of 5 fixed-step runs, with anchors in none of 4
     assignment: anchor
-    # `python bench/endpoint_anchors.py --k 6` on the default synthetic world's train split
-    # (k-means of 1,630 endpoints; shares 0.48, 0.06, 0.28, 0.08, 0.04, 0.07); one per mode,
-    # so an override of model.num_modes needs its own loss.motion.anchors_m
-    anchors_m: [[0.9, 2.3], [7.1, -18.3], [28.7, 0.9], [-29.9, -0.7], [-2.8, -31.3], [58.7, 0.1]]
+    # `python bench/endpoint_anchors.py --symmetry rot4` on the default synthetic world's train split
+    # (k-means of its 1,630 endpoints and their quarter turns: stand, ahead 23 m, right, left, behind
+    # 33 m, ahead 47.5 m; shares 0.46, 0.23, 0.07, 0.03, 0.07, 0.14). Without the turns there is no
+    # anchor to the left (crossing traffic is rare in train) and val's left-movers get "stand". One per
+    # mode, so an override of model.num_modes needs its own loss.motion.anchors_m
+    anchors_m: [[-0.6, -0.1], [23.3, 0.7], [0.1, -33.3], [-0.5, 33.3], [-33.4, -0.2], [47.5, -0.1]]
 
 trainer:
   precision: ${cpu_precision:}  # bf16-mixed where the CPU has native bf16 (AVX-512 / AMX), else 32-true

@@ -105,7 +105,7 @@ class MultiTaskLoss(nn.Module):
         if hasattr(model.map_head, "aux_repeat"):  # a head with one-to-many auxiliary queries
             map_args.setdefault("aux_repeat", model.map_head.aux_repeat)
         self.map_loss = MapLoss(model.map_range_m, **focal, **map_args) if self.active["map"] else None
-        self.mode_assignment, anchors = _motion_options(dict(motion or {}), int(getattr(model, "num_modes", 0)))
+        self.mode_assignment, anchors = check_motion_options(dict(motion or {}), int(getattr(model, "num_modes", 0)))
         self.anchor_frame = _anchor_frame(dict(motion or {}), getattr(model, "traj_decoder", None))
         self.register_buffer("anchors_m", anchors, persistent=False)
 
@@ -176,8 +176,11 @@ def _anchor_frame(motion: dict[str, Any], decoder: nn.Module | None) -> str:
     return frame
 
 
-def _motion_options(motion: dict[str, Any], num_modes: int) -> tuple[str, torch.Tensor | None]:
-    """``loss.motion`` -> (assignment, anchors ``(K, 2)`` float tensor or None); a bad value is a ConfigError."""
+def check_motion_options(motion: dict[str, Any], num_modes: int) -> tuple[str, torch.Tensor | None]:
+    """``loss.motion`` -> (assignment, anchors ``(K, 2)`` float tensor or None); a bad value is a ConfigError.
+
+    The module runs it before it builds the model, so a bad ``loss.motion.anchors_m`` is named as the
+    loss's option, not as the decoder's ``anchors_m`` that ``regression_cv`` interpolates from it."""
     known = ("assignment", "anchors_m", "anchor_frame")
     unknown = sorted(set(motion) - set(known))
     if unknown:

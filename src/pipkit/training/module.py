@@ -13,7 +13,7 @@ from torch import nn
 
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError, PipkitError
-from pipkit.losses.multitask import MultiTaskLoss
+from pipkit.losses.multitask import MultiTaskLoss, check_motion_options
 from pipkit.models.pip import PIP
 from pipkit.models.postprocess import Predictions, postprocess
 
@@ -53,6 +53,8 @@ class PIPModule(L.LightningModule):
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
+        # the loss's own options first: regression_cv's anchors_m comes from loss.motion.anchors_m
+        check_motion_options(dict(dict(loss).get("motion") or {}), int(dict(model).get("num_modes", 0)))
         self.model = PIP(**dict(model))
         self.criterion = MultiTaskLoss(model=self.model, **dict(loss))
         self.optim_cfg = {"lr": 2e-4, "weight_decay": 0.01, "warmup_steps": 100, "min_lr_ratio": 0.01,

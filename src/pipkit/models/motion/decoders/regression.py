@@ -107,7 +107,10 @@ class RegressionDecoder(TrajDecoder):
         hidden = int(hidden_dims) if hidden_dims is not None else self.in_dims
         anchors = None
         if anchors_m is not None:
-            anchors = torch.as_tensor(anchors_m, dtype=torch.float32)
+            try:
+                anchors = torch.as_tensor(anchors_m, dtype=torch.float32)
+            except (TypeError, ValueError, RuntimeError):
+                anchors = torch.full((0,), float("nan"))
             if anchors.shape != (self.num_modes, 2) or not torch.isfinite(anchors).all():
                 raise ValueError(f"anchors_m must be {self.num_modes} finite (x, y) pairs (one per mode), "
                                  f"got {anchors_m}")
