@@ -43,9 +43,7 @@ def main() -> None:
     print(f"{len(images)} + {len(images)} images {height}x{width}, 2 threads, median of {args.repeats}\n")
     print("| backbone | parameters (M) | forward (no grad) + forward + backward (ms) |\n|---|---|---|")
     for name in args.names:
-        cfg = compose("train", ["experiment=demo", f"model/backbone={name}",
-                                f"model.backbone.num_levels={demo.model.backbone.num_levels}",
-                                f"model.backbone.max_stride={demo.model.backbone.max_stride}"])
+        cfg = compose("train", ["experiment=demo", f"model/backbone={name}"])  # keeps the demo's levels
         net = registry.build("backbone", OmegaConf.to_container(cfg.model.backbone, resolve=True)).train()
         times = [step_s(net, images) for _ in range(args.repeats + 2)][2:]
         params = sum(p.numel() for p in net.parameters()) / 1e6

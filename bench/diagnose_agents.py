@@ -16,7 +16,8 @@ position does not enter the FDE columns). The same for the agents faster than 5 
 cosine between predicted and GT velocity.
 
 Below the fast agents' table: how many of them have their velocity reversed (cosine < 0) or
-near the GT's direction, how often each mode scores highest, and where each mode ends in the GT
+near the GT's direction, how often each mode scores highest (and, for a checkpoint whose loss assigns by
+anchor, how often that is the score's target, the anchor nearest the GT end), and where each mode ends in the GT
 frame (x along the GT velocity), medians: a mode that ends as far ahead as the GT yet far from it
 is sent the wrong way by the agent's perceived velocity.
 

@@ -273,9 +273,10 @@ class ResNetLite(Backbone):
 
     For CPU budgets: a 3x3 stem to stride 2, a strided 3x3 convolution to stride 4, then one
     stage per stride 4, 8, 16, 32 (up to ``max_stride``) of ``blocks_per_stage`` BasicBlocks
-    with ``stage_channels`` widths. With widths (32, 64, 128) and one block each, a forward and
-    backward pass over 12 demo images takes about a fifth of ResNet-18's up to ``layer3``
-    (README). No pretrained weights exist for it: it always starts at random.
+    with ``stage_channels`` widths. With widths (32, 64, 128) and one block each, the demo's
+    backbone work per step takes about a quarter of ResNet-18's up to ``layer3``
+    (``python bench/bench_backbones.py``). No pretrained weights exist for it: it always starts
+    at random.
 
     ``forward(imgs (N, 3, H, W)) -> [(N, out_channels, H / s, W / s) for s in strides]``, as
     :class:`ResNetFPN`.
@@ -302,7 +303,7 @@ class ResNetLite(Backbone):
         super().__init__()
         self.strides = _level_strides(int(num_levels), int(max_stride))
         self.out_channels, self.num_levels = int(out_channels), len(self.strides)
-        num_stages = [s for s in STAGE_STRIDES.values()].index(int(max_stride)) + 1
+        num_stages = list(STAGE_STRIDES.values()).index(int(max_stride)) + 1
         widths = [int(c) for c in stage_channels]
         if len(widths) < num_stages or min(widths[:num_stages]) < 1:
             raise ValueError(
