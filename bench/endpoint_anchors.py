@@ -14,7 +14,8 @@ below 1 m/s, its box yaw). ``--symmetry mirror`` adds each endpoint's left-right
 :func:`~pipkit.losses.anchors.endpoint_displacements`) clusters
 them; the script prints a table (anchor, share of the agents nearest it, mean speed), the
 entropy of the shares (what ``mode_cls`` reaches with no features), the mean distance from each
-endpoint of the train and the val split to its nearest anchor, and the
+endpoint of the train and the val split to its nearest anchor and how many of each split's
+endpoints beyond 10 m lie ahead, left, behind and right, and the
 ``loss.motion.anchors_m=...`` override, nearest the origin first. Nothing is trained or written.
 """
 
@@ -28,6 +29,16 @@ from pipkit.config import compose
 from pipkit.losses.anchors import SYMMETRIES, endpoint_displacements, kmeans_anchors, symmetric_copies
 from pipkit.models.motion.frame import FRAMES
 from pipkit.tasks import build_datamodule
+
+
+def direction_counts(points_m: np.ndarray, min_m: float = 10.0) -> str:
+    """How many endpoints lie farther than ``min_m`` from the centre, by direction (within 45 degrees
+    of ahead, left, behind, right)."""
+    far = points_m[np.linalg.norm(points_m, axis=1) > min_m]
+    angle = np.degrees(np.arctan2(far[:, 1], far[:, 0]))
+    counts = {"ahead": np.abs(angle) < 45, "left": (angle >= 45) & (angle < 135),
+              "behind": np.abs(angle) >= 135, "right": (angle <= -45) & (angle > -135)}
+    return f"of the {len(far)} beyond {min_m:g} m: " + ", ".join(f"{k} {int(v.sum())}" for k, v in counts.items())
 
 
 def main() -> None:
@@ -63,7 +74,8 @@ def main() -> None:
     for split in ("train", "val"):
         pts = points if split == args.split else endpoints(split)
         gap = np.linalg.norm(pts[:, None] - anchors[None], axis=-1).min(1).mean() if len(pts) else float("nan")
-        print(f"{split}: mean distance of the {len(pts)} endpoints to their nearest anchor {gap:.1f} m")
+        print(f"{split}: mean distance of the {len(pts)} endpoints to their nearest anchor {gap:.1f} m; "
+              f"{direction_counts(pts)}")
     pairs = ",".join(f"[{x:.1f},{y:.1f}]" for x, y in anchors)
     frame = " loss.motion.anchor_frame=agent model.traj_decoder.agent_frame=true" if args.frame == "agent" else ""
     print(f"\nloss.motion.assignment=anchor 'loss.motion.anchors_m=[{pairs}]'{frame}")
