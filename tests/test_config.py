@@ -134,3 +134,16 @@ def test_the_cost_volume_frame_interval_follows_the_history_stride(stride: int, 
     does not silently halve the velocity the cost volume reads."""
     cfg = compose("train", ["experiment=demo", f"data.history_stride={stride}"])
     assert cfg.model.det_head.frame_interval_s == pytest.approx(interval_s)
+
+
+def test_the_demo_decoder_reads_the_loss_anchors() -> None:
+    """regression_cv's anchors_m is the motion loss's (the demo's 6 rot4 anchors, one per mode), follows an
+    override of loss.motion.anchors_m, and is null where the loss has none; the plain regression decoder
+    takes none."""
+    demo = compose("train", ["experiment=demo"])
+    assert list(demo.model.traj_decoder.anchors_m) == list(demo.loss.motion.anchors_m)
+    assert len(demo.model.traj_decoder.anchors_m) == demo.model.num_modes
+    moved = compose("train", ["experiment=demo", "model.num_modes=2", "loss.motion.anchors_m=[[0,0],[9,0]]"])
+    assert [list(a) for a in moved.model.traj_decoder.anchors_m] == [[0, 0], [9, 0]]
+    assert compose("train", ["model/traj_decoder=regression_cv"]).model.traj_decoder.anchors_m is None
+    assert compose("train", ["experiment=demo", "model/traj_decoder=regression"]).model.traj_decoder.anchors_m is None
