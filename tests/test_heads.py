@@ -9,7 +9,7 @@ from pipkit.bases import DetHead, MapHead
 from pipkit.losses.det_map import DetLoss, MapLoss
 from pipkit.models.heads import DETRDetHead, MapDecoderLayer, MapTRHead
 from pipkit.models.heads.common import BEVDeformableAttention, metres_to_normalized, normalized_to_metres
-from pipkit.models.heads.det import orient_along_velocity
+from pipkit.models.heads.det import heading_from_velocity, orient_along_velocity
 
 BEV_RANGE = (-32.0, 32.0, -16.0, 16.0)  # deliberately not square: x and y must not be swapped
 MAP_RANGE = (-30.0, 30.0, -15.0, 15.0)
@@ -192,6 +192,32 @@ def test_orient_along_velocity_turns_only_boxes_that_move_against_their_heading(
     along = (a[..., 6:8].flip(-1) * a[..., 8:10]).sum(-1)
     assert (along < 0).any() and (along > 0).any()  # the random head has boxes of both kinds
     assert torch.allclose(b[..., 6:8], torch.where((along < 0)[..., None], -a[..., 6:8], a[..., 6:8]))
+
+
+def test_heading_from_velocity_takes_the_velocity_yaw_of_fast_boxes_in_eval_only() -> None:
+    """Threshold 2 m/s: a box driving (0, 3) m/s takes yaw pi/2, (sin, cos) = (1, 0); one driving (-3, -4)
+    takes (-0.8, -0.6); one at (1, 0) m/s (too slow) and a standing one keep their (sin, cos); the other
+    columns never change. In the head it applies in eval mode only: training scores the head's own
+    heading. A threshold <= 0 is refused."""
+    def box(sin_cos, velocity):
+        return [1.0, 2.0, 0.5, 2.0, 4.0, 1.5, *sin_cos, *velocity]
+
+    boxes = torch.tensor([box((0.0, 1.0), (0.0, 3.0)), box((0.6, 0.8), (-3.0, -4.0)),
+                          box((0.6, 0.8), (1.0, 0.0)), box((0.0, 1.0), (0.0, 0.0))])
+    out = heading_from_velocity(boxes, 2.0)
+    expected = torch.tensor([[1.0, 0.0], [-0.8, -0.6], [0.6, 0.8], [0.0, 1.0]])
+    assert torch.allclose(out[:, 6:8], expected)
+    assert torch.equal(out[:, :6], boxes[:, :6]) and torch.equal(out[:, 8:], boxes[:, 8:])
+    torch.manual_seed(0)
+    raw, along = small_det(), small_det(heading_from_velocity_mps=1e-3)
+    along.load_state_dict(raw.state_dict())
+    bev = torch.randn(1, C, 16, 8)
+    assert torch.equal(raw.train()(bev)["det_boxes"], along.train()(bev)["det_boxes"])
+    a, b = raw.eval()(bev)["det_boxes"], along.eval()(bev)["det_boxes"]
+    unit = a[..., 8:10].flip(-1) / a[..., 8:10].norm(dim=-1, keepdim=True)
+    assert torch.allclose(b[..., 6:8], unit, atol=1e-5) and not torch.allclose(a[..., 6:8], unit, atol=1e-2)
+    with pytest.raises(ValueError, match="heading_from_velocity_mps"):
+        small_det(heading_from_velocity_mps=0.0)
 
 
 @pytest.mark.parametrize("bad", [{"embed_dims": 30}, {"num_layers": 0}, {"velocity_scale_mps": 0.0},

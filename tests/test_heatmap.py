@@ -335,3 +335,51 @@ def test_cost_volume_velocity_reads_the_shift_of_an_object_in_m_per_s() -> None:
         assert velocity[0, :, 20, 4].abs().max() < 0.1  # a background cell far from the object
     with pytest.raises(ValueError, match="radius >= 1"):
         heatmap_head(dense_velocity=True, velocity_history=True, velocity_cost_volume=True)
+
+
+def test_velocity_from_track_pairs_each_box_with_the_previous_detection_its_velocity_points_to() -> None:
+    """Frames 1 s apart, gate 4 m, least score 0.3, least tracked speed 3 m/s. Box 0 at (10, 0) reads (4, 0)
+    m/s, so it was near (6, 0): the detection at (3.5, 0) (2.5 m away) is its track and it takes (6.5, 0);
+    the one at (6.2, 0) is nearer but scored 0.01, below the least score. Box 1 stands at (0, 10) with a
+    detection at (0, 10.5): 0.5 m/s is under 3 m/s, so it keeps (0, 0). Box 2 at (-10, 0) has its nearest
+    detection 6 m away, outside the gate, and keeps its velocity. Only the velocity columns change, the
+    tracked velocity carries no gradient, and no previous detection leaves the boxes as they are."""
+    from pipkit.models.heads.det import velocity_from_track
+
+    def box(x, y, vx, vy):
+        return [x, y, 0.5, 2.0, 4.0, 1.5, 0.0, 1.0, vx, vy]
+
+    boxes = torch.tensor([[box(10.0, 0.0, 4.0, 0.0), box(0.0, 10.0, 0.0, 0.0), box(-10.0, 0.0, 0.0, 0.0)]],
+                         requires_grad=True)
+    previous = torch.tensor([[[3.5, 0.0], [6.2, 0.0], [0.0, 10.5], [-10.0, 6.0]]])
+    scores = torch.tensor([[0.9, 0.01, 0.9, 0.9]])
+    out = velocity_from_track(boxes, previous, scores, interval_s=1.0, gate_m=4.0, min_score=0.3, min_speed_mps=3.0)
+    assert torch.allclose(out[0, :, 8:10], torch.tensor([[6.5, 0.0], [0.0, 0.0], [0.0, 0.0]]))
+    assert torch.equal(out[..., :8], boxes[..., :8])
+    out[..., 8:10].sum().backward()
+    assert boxes.grad[0, 0, 8:10].abs().sum() == 0 and boxes.grad[0, 1:, 8:10].abs().sum() == 4
+    assert torch.equal(velocity_from_track(boxes, torch.zeros(1, 0, 2), torch.zeros(1, 0), 1.0, 4.0, 0.3, 3.0), boxes)
+
+
+def test_track_velocity_changes_only_the_last_layers_velocity_and_needs_the_history() -> None:
+    """track_velocity=true (every previous detection and every tracked speed accepted, an unlimited gate): the
+    head gives the same logits and the same boxes as without it, except the last layer's velocity, which
+    some boxes change. Without velocity_history, or with a non-positive gate or a score outside [0, 1],
+    it is refused, naming the option."""
+    torch.manual_seed(0)
+    base = dict(dense_velocity=True, velocity_history=True, velocity_from_map=True)
+    plain = heatmap_head(**base).eval()
+    tracked = heatmap_head(**base, track_velocity=True, track_gate_m=1e3, track_min_score=0.0,
+                           track_min_speed_mps=1e-3).eval()
+    tracked.load_state_dict(plain.state_dict())
+    bev, history = torch.randn(1, C, 32, 16), torch.randn(1, C, 32, 16)
+    with torch.no_grad():
+        a, b = plain(bev, history), tracked(bev, history)
+    assert torch.equal(a["det_logits"], b["det_logits"]) and torch.equal(a["det_boxes"][:-1], b["det_boxes"][:-1])
+    assert torch.equal(a["det_boxes"][-1, ..., :8], b["det_boxes"][-1, ..., :8])
+    assert (a["det_boxes"][-1, ..., 8:10] - b["det_boxes"][-1, ..., 8:10]).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="track_velocity needs velocity_history"):
+        heatmap_head(dense_velocity=True, track_velocity=True)
+    for bad in ({"track_gate_m": 0.0}, {"track_min_score": 1.5}, {"track_min_speed_mps": -1.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            heatmap_head(**base, track_velocity=True, **bad)

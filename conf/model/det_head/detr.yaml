@@ -18,3 +18,8 @@ velocity_correlation_radius: 0  # r > 0 (with velocity_history): the velocity he
 velocity_cost_volume: false     # true (radius >= 1): the velocity map is the softmax-expected shift of that cost volume, in m/s
 frame_interval_s: ${history_interval_s:${data.history_stride}}  # s between the previous and current frame: 0.5 s key frames x data.history_stride
 heading_along_velocity_mps: null  # m/s: a box moving at least this fast against its heading turns by pi (pair with loss.det.heading_symmetric)
+heading_from_velocity_mps: null   # m/s: in eval mode a box moving at least this fast takes its heading from its velocity
+track_velocity: false             # true (with velocity_history): last-layer boxes take their velocity from the previous frame's detections
+track_gate_m: 4.0                 # m: a box pairs with the previous detection nearest where its velocity puts it, within this
+track_min_score: 0.3              # least score of a previous-frame detection to pair with
+track_min_speed_mps: 3.0          # m/s: a tracked velocity slower than this leaves the box's own velocity

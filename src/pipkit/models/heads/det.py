@@ -124,6 +124,55 @@ def orient_along_velocity(boxes: torch.Tensor, min_speed_mps: float) -> torch.Te
     return torch.cat([boxes[..., :6], sin_cos * sign[..., None], velocity], dim=-1)
 
 
+def heading_from_velocity(boxes: torch.Tensor, min_speed_mps: float) -> torch.Tensor:
+    """``boxes (..., 10)`` (x, y, z, w, l, h, sin, cos, vx, vy) whose (sin, cos) becomes the unit vector of
+    the velocity, ``(vy, vx) / |v|``, where the box moves at ``>= min_speed_mps``; the rest unchanged. A
+    road user that moves faster than it can slide sideways drives along its heading."""
+    sin_cos, velocity = boxes[..., 6:8], boxes[..., 8:10]
+    speed = velocity.norm(dim=-1, keepdim=True)
+    along = velocity.flip(-1) / speed.clamp_min(1e-6)  # (vy, vx) / |v| = (sin, cos) of the velocity's yaw
+    moving = speed >= min_speed_mps
+    return torch.cat([boxes[..., :6], torch.where(moving, along.to(sin_cos.dtype), sin_cos), velocity], dim=-1)
+
+
+def velocity_from_track(
+    boxes: torch.Tensor,
+    previous_xy: torch.Tensor,
+    previous_scores: torch.Tensor,
+    interval_s: float,
+    gate_m: float,
+    min_score: float,
+    min_speed_mps: float,
+) -> torch.Tensor:
+    """Each box's velocity from the displacement to its detection in the previous frame.
+
+    A box at ``xy`` with velocity ``v`` was near ``xy - v * interval_s`` a frame earlier; its
+    track is the previous-frame detection scored ``>= min_score`` nearest that point, if it lies
+    within ``gate_m``. Where the tracked velocity ``(xy - previous) / interval_s`` is at least
+    ``min_speed_mps`` it replaces ``v`` (below that, detection noise of ~1 m outweighs the
+    displacement, and the box keeps ``v``). No gradient flows through the tracked velocity.
+
+    Args:
+        boxes: ``(B, Q, 10)`` (x, y, z, w, l, h, sin, cos, vx, vy), ego frame (m, m/s).
+        previous_xy: ``(B, P, 2)`` previous-frame detection centres in the current ego frame (m).
+        previous_scores: ``(B, P)`` their scores in [0, 1].
+
+    Returns:
+        ``(B, Q, 10)``, only the velocity columns changed.
+    """
+    xy, velocity = boxes[..., :2].detach().float(), boxes[..., 8:10]
+    if previous_xy.shape[1] == 0:
+        return boxes
+    expected = xy - velocity.detach().float() * interval_s  # (B, Q, 2)
+    dist = torch.cdist(expected, previous_xy.detach().float())  # (B, Q, P)
+    dist = dist.masked_fill(~(previous_scores >= min_score)[:, None, :], float("inf"))
+    nearest, index = dist.min(dim=-1)  # (B, Q)
+    matched = previous_xy.detach().float().gather(1, index[..., None].expand(-1, -1, 2))
+    tracked = (xy - matched) / interval_s
+    use = (nearest <= gate_m) & (tracked.norm(dim=-1) >= min_speed_mps)
+    return torch.cat([boxes[..., :8], torch.where(use[..., None], tracked.to(velocity.dtype), velocity)], dim=-1)
+
+
 @register("det_head", "detr")
 class DETRDetHead(DetHead):
     """DETR detection head with iterative reference-point refinement; see the module docstring.
@@ -170,6 +219,18 @@ class DETRDetHead(DetHead):
             predicted heading is turned by pi (:func:`orient_along_velocity`): for a heading
             learnt up to its sign (``loss.det.heading_symmetric``), the velocity tells front
             from back. ``None``: off.
+        track_velocity: the last layer's boxes take their velocity from a track
+            (:func:`velocity_from_track`): the head also detects in the previous frame's aligned BEV
+            (no gradient) and each box is paired with the detection nearest where its velocity
+            puts it a frame earlier. Unbiased where the dense velocity shrinks towards 0, and as
+            exact as the two centres. Needs ``velocity_history``.
+        track_gate_m, track_min_score, track_min_speed_mps: the pairing's radius, the least
+            score of a previous detection, and the least tracked speed that replaces the
+            velocity (:func:`velocity_from_track`).
+        heading_from_velocity_mps: when set, in eval mode (inference, validation) a box that
+            moves at least this fast takes its heading from its velocity
+            (:func:`heading_from_velocity`); training still scores the head's own heading.
+            ``None``: off.
     """
 
     def __init__(
@@ -193,6 +254,11 @@ class DETRDetHead(DetHead):
         velocity_correlation_radius: int = 0,
         velocity_cost_volume: bool = False,
         frame_interval_s: float = 0.5,
+        heading_from_velocity_mps: float | None = None,
+        track_velocity: bool = False,
+        track_gate_m: float = 4.0,
+        track_min_score: float = 0.3,
+        track_min_speed_mps: float = 3.0,
     ) -> None:
         super().__init__()
         if query_init not in QUERY_INITS:
@@ -233,6 +299,22 @@ class DETRDetHead(DetHead):
         if heading_along_velocity_mps is not None and not heading_along_velocity_mps >= 0:
             raise ValueError(f"heading_along_velocity_mps must be >= 0 or null, got {heading_along_velocity_mps}")
         self.heading_along_velocity_mps = heading_along_velocity_mps
+        if heading_from_velocity_mps is not None and not heading_from_velocity_mps > 0:
+            raise ValueError(f"heading_from_velocity_mps must be > 0 or null, got {heading_from_velocity_mps}")
+        self.heading_from_velocity_mps = heading_from_velocity_mps
+        if track_velocity and not velocity_history:
+            raise ValueError("track_velocity needs velocity_history=true (the previous frame's BEV)")
+        bad = {k: v for k, v in (("track_gate_m", track_gate_m), ("track_min_speed_mps", track_min_speed_mps))
+               if not v > 0}
+        if not 0.0 <= track_min_score <= 1.0:
+            bad["track_min_score"] = track_min_score
+        if bad:
+            raise ValueError("expected track_gate_m > 0, track_min_speed_mps > 0, 0 <= track_min_score <= 1, got "
+                             + ", ".join(f"{k}={v}" for k, v in bad.items()))
+        self.track_velocity = bool(track_velocity)
+        self.track = {"gate_m": float(track_gate_m), "min_score": float(track_min_score),
+                      "min_speed_mps": float(track_min_speed_mps)}
+        self.frame_interval_s = float(frame_interval_s)
         if velocity_correlation_radius < 0 or (velocity_correlation_radius and not velocity_history):
             raise ValueError(
                 "velocity_correlation_radius must be >= 0 and needs velocity_history=true, got "
@@ -299,8 +381,23 @@ class DETRDetHead(DetHead):
                 vel_in = torch.cat([vel_in, corr.to(vel_in.dtype)], dim=1)
             extra["det_velocity_map"] = self.velocity_map_head(vel_in) * self.velocity_scale_mps
         velocity_map = extra["det_velocity_map"] if self.velocity_from_map else None
+        all_logits, all_boxes, query, query_scores, heatmap = self._decode(bev, velocity_map)
+        if query_scores is not None:
+            extra["det_heatmap"], extra["det_query_scores"] = heatmap, query_scores
+        if self.track_velocity:
+            all_boxes[-1] = self._tracked(all_boxes[-1], history_bev)
+        return {
+            "det_logits": torch.stack(all_logits),
+            "det_boxes": torch.stack(all_boxes),
+            "agent_queries": query,
+            **extra,
+        }
+
+    def _decode(self, bev: torch.Tensor, velocity_map: torch.Tensor | None) -> tuple:
+        """(per-layer logits, per-layer boxes, last queries, peak scores or None, heatmap or None)."""
+        heatmap = query_scores = None
         if self.query_init == "heatmap":
-            pos_embed, query, reference, extra["det_heatmap"], extra["det_query_scores"] = self._heatmap_queries(bev)
+            pos_embed, query, reference, heatmap, query_scores = self._heatmap_queries(bev)
         else:
             pos_embed, query, reference = self._learned_queries(bev.shape[0])
         all_logits, all_boxes = [], []
@@ -312,15 +409,26 @@ class DETRDetHead(DetHead):
                 boxes = torch.cat([boxes[..., :8], boxes[..., 8:10] + sample_bev(velocity_map, centre_uv)], dim=-1)
             if self.heading_along_velocity_mps is not None:
                 boxes = orient_along_velocity(boxes, self.heading_along_velocity_mps)
+            if self.heading_from_velocity_mps is not None and not self.training:
+                boxes = heading_from_velocity(boxes, self.heading_from_velocity_mps)
             all_logits.append(cls_branch(query))
             all_boxes.append(boxes)
             reference = centre_uv.detach()
-        return {
-            "det_logits": torch.stack(all_logits),
-            "det_boxes": torch.stack(all_boxes),
-            "agent_queries": query,
-            **extra,
-        }
+        return all_logits, all_boxes, query, query_scores, heatmap
+
+    def _tracked(self, boxes: torch.Tensor, history_bev: torch.Tensor) -> torch.Tensor:
+        """``boxes (B, Q, 10)`` with the velocity of their track in ``history_bev``'s detections."""
+        with torch.no_grad():
+            logits, previous, _, peak, _ = self._decode(history_bev, None)
+            scores = logits[-1].float().sigmoid().amax(dim=-1)
+            if peak is not None:  # heatmap queries: as the post-processing scores them
+                scores = (scores * peak.float()).sqrt()
+        boxes = velocity_from_track(boxes, previous[-1][..., :2], scores, self.frame_interval_s, **self.track)
+        if self.heading_along_velocity_mps is not None:
+            boxes = orient_along_velocity(boxes, self.heading_along_velocity_mps)
+        if self.heading_from_velocity_mps is not None and not self.training:
+            boxes = heading_from_velocity(boxes, self.heading_from_velocity_mps)
+        return boxes
 
     def _learned_queries(self, batch: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(pos_embed, content, reference_uv), each with a leading batch dim."""
