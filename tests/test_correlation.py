@@ -96,3 +96,32 @@ def test_det_vel_shift_is_the_cross_entropy_at_the_gt_centre() -> None:
     assert loss.velocity_shift_loss(right, gt).item() < 1e-6
     assert loss.velocity_shift_loss(wrong, gt).item() == pytest.approx(30.0, abs=1e-3)
     assert loss.velocity_shift_loss(logits, [torch.zeros(0, 9)]).item() == 0.0
+
+
+def test_det_vel_shift_window_scores_the_cells_around_each_gt_centre() -> None:
+    """velocity_shift_window=1, the GT of the test above: a logit of 30 on its shift at the centre cell only
+    leaves the 8 neighbours at ln 25, so the GT's mean is 8/9 ln 25; on all 9 cells it is ~0. A GT in the
+    grid's corner cell averages over its 4 cells inside the grid (still ln 25 at zero logits, nothing read
+    outside). A negative or fractional window is refused, naming the option."""
+    from pipkit.losses.det_map import DetLoss
+
+    loss = DetLoss(bev_range_m=(-32.0, 32.0, -16.0, 16.0), velocity_shift={"radius": 2, "frame_interval_s": 0.5},
+                   velocity_shift_window=1)
+    x, y = -32.0 + 20.5 * 2.0, -16.0 + 10.5 * 2.0
+    gt = [torch.tensor([[x, y, 0.0, 2.0, 4.0, 1.5, 0.0, -4.0, 0.0]])]
+    k = correlation_shifts(2).tolist().index([1, 0])
+    centre_only = torch.zeros(1, 25, 32, 16)
+    centre_only[0, k, 20, 10] = 30.0
+    ln25 = torch.log(torch.tensor(25.0)).item()
+    assert loss.velocity_shift_loss(centre_only, gt).item() == pytest.approx(8 / 9 * ln25, abs=1e-4)
+    window = torch.zeros(1, 25, 32, 16)
+    window[0, k, 19:22, 9:12] = 30.0
+    assert loss.velocity_shift_loss(window, gt).item() < 1e-6
+    corner = [torch.tensor([[-32.0 + 0.5 * 2.0, -16.0 + 0.5 * 2.0, 0.0, 2.0, 4.0, 1.5, 0.0, -4.0, 0.0]])]
+    assert loss.velocity_shift_loss(torch.zeros(1, 25, 32, 16), corner).item() == pytest.approx(ln25, abs=1e-5)
+    corner_right = torch.zeros(1, 25, 32, 16)
+    corner_right[0, k, 0:2, 0:2] = 30.0
+    assert loss.velocity_shift_loss(corner_right, corner).item() < 1e-6
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="loss.det.velocity_shift_window"):
+            DetLoss(bev_range_m=(-32.0, 32.0, -16.0, 16.0), velocity_shift_window=bad)

@@ -142,6 +142,9 @@ class DetLoss(nn.Module):
         velocity_map_loss: ``"l1"`` (CenterPoint) or ``"mse"`` (half the squared error) for ``det_vel_map``.
         velocity_shift: ``{radius, frame_interval_s}`` of a cost-volume velocity head, for
             ``det_vel_shift`` (set by :class:`~pipkit.losses.multitask.MultiTaskLoss` from the head).
+        velocity_shift_window: w >= 0: ``det_vel_shift`` scores every cell within w cells of
+            each GT centre (a (2w + 1)^2 window, cut at the grid's edge) against that GT's shift
+            target, averaged per GT; 0 scores the centre cell only.
         heading_symmetric: score (sin, cos) against the nearer of yaw and yaw + pi.
         gt_in_bev_range: drop GT boxes centred outside ``bev_range_m`` before matching.
     """
@@ -162,6 +165,7 @@ class DetLoss(nn.Module):
         velocity_map_target: str = "centre",
         velocity_map_loss: str = "l1",
         velocity_shift: Mapping[str, float] | None = None,
+        velocity_shift_window: int = 0,
         heading_symmetric: bool = False,
         gt_in_bev_range: bool = True,
     ) -> None:
@@ -169,6 +173,10 @@ class DetLoss(nn.Module):
         self.velocity_map_target = _one_of("velocity_map_target", velocity_map_target, VELOCITY_MAP_TARGETS)
         self.velocity_map_loss_kind = _one_of("velocity_map_loss", velocity_map_loss, VELOCITY_MAP_LOSSES)
         self.velocity_shift = dict(velocity_shift) if velocity_shift else None
+        if isinstance(velocity_shift_window, bool) or not isinstance(velocity_shift_window, int) \
+                or velocity_shift_window < 0:
+            raise ValueError(f"loss.det.velocity_shift_window must be an integer >= 0, got {velocity_shift_window!r}")
+        self.velocity_shift_window = velocity_shift_window
         self.heading_symmetric = bool(heading_symmetric)
         self.gt_in_bev_range = bool(gt_in_bev_range)
         if len(code_weights) != 10:
@@ -227,11 +235,19 @@ class DetLoss(nn.Module):
             raise ValueError("DetLoss needs bev_range_m and velocity_shift to train shift logits")
         grid_hw = shift_logits.shape[-2:]
         sample, cell, boxes = self._gt_centres(gt_boxes, grid_hw, shift_logits.device)
-        logits = shift_logits[sample, :, cell[:, 0], cell[:, 1]].float()  # (N, K)
         target = shift_targets(boxes[:, 7:9], int(self.velocity_shift["radius"]), grid_hw, self.bev_range_m,
-                               float(self.velocity_shift["frame_interval_s"]))
-        count = global_count(logits.shape[0], shift_logits.device)
-        return -(target * logits.log_softmax(dim=-1)).sum() / count + 0.0 * shift_logits.sum()
+                               float(self.velocity_shift["frame_interval_s"]))  # (N, K)
+        w = self.velocity_shift_window
+        span = torch.arange(-w, w + 1, device=cell.device)
+        offsets = torch.stack(torch.meshgrid(span, span, indexing="ij"), dim=-1).reshape(-1, 2)  # (M, 2)
+        cells = cell[:, None, :] + offsets[None]  # (N, M, 2)
+        inside = ((cells >= 0) & (cells < torch.tensor(list(grid_hw), device=cell.device))).all(dim=-1)  # (N, M)
+        cells = torch.minimum(cells.clamp_min(0), torch.tensor([grid_hw[0] - 1, grid_hw[1] - 1], device=cell.device))
+        logits = shift_logits.permute(0, 2, 3, 1)[sample[:, None], cells[..., 0], cells[..., 1]].float()  # (N, M, K)
+        cross_entropy = -(target[:, None, :] * logits.log_softmax(dim=-1)).sum(dim=-1)  # (N, M)
+        per_gt = (cross_entropy * inside).sum(dim=1) / inside.sum(dim=1).clamp_min(1)
+        count = global_count(per_gt.shape[0], shift_logits.device)
+        return per_gt.sum() / count + 0.0 * shift_logits.sum()
 
     def _velocity_error(self, diff: torch.Tensor) -> torch.Tensor:
         """Elementwise error of a velocity difference (m/s): ``|d|`` or ``d**2 / 2``."""
