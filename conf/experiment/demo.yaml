@@ -8,8 +8,10 @@ defaults:
   # that start from it: the variant that first moved the predicted speed off 0 here (README)
   - override /model/bev_encoder: bevformer_fusion
   # ... read as the expected shift of the two BEVs' cost volume, trained by det_vel_shift: on the
-  # AVX2 machine fast agents 0.07 -> 3.2 m/s, cosine 0.72 -> 0.93 (README)
-  - override /model/det_head: detr_cost_volume
+  # AVX2 machine fast agents 0.07 -> 3.2 m/s, cosine 0.72 -> 0.93 (README); detr_tracked then gives
+  # the last layer's boxes the velocity of their track in the previous frame's detections: fast agents
+  # 3.6 -> 4.1-4.5 m/s for 6.7 (runs Y1, X2 and the 19:25 make demo in the README)
+  - override /model/det_head: detr_tracked
   # (which, given the anchors below, also reads each mode's anchor relative to the constant-velocity
   # endpoint: fast agents' minFDE 15.1 -> 8.9 m median, all agents' best-scored mode 10.6 -> 7.2 m,
   # run S in the README)
@@ -48,6 +50,9 @@ model:
     dropout: 0.0
     query_init: heatmap   # queries start on heatmap peaks: boxes learn within the CPU budget
     heading_along_velocity_mps: 1.0  # a box moving against its (axis-only) heading turns by pi
+    # in eval mode a box moving >= 2 m/s points along its velocity: on the 17:03 checkpoint the heading
+    # error (modulo pi, median) 0.49 -> 0.17 rad for all agents, 0.88 -> 0.17 for the fast ones (README)
+    heading_from_velocity_mps: 2.0
   map_head:
     num_instances: 20
     num_points: 10
