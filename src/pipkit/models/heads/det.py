@@ -388,13 +388,14 @@ class DETRDetHead(DetHead):
             all_boxes[-1] = self._tracked(all_boxes[-1], history_bev)
         return {
             "det_logits": torch.stack(all_logits),
-            "det_boxes": torch.stack(all_boxes),
+            "det_boxes": torch.stack([self._orient(boxes) for boxes in all_boxes]),
             "agent_queries": query,
             **extra,
         }
 
     def _decode(self, bev: torch.Tensor, velocity_map: torch.Tensor | None) -> tuple:
-        """(per-layer logits, per-layer boxes, last queries, peak scores or None, heatmap or None)."""
+        """(per-layer logits, per-layer boxes before :meth:`_orient`, last queries, peak scores or None,
+        heatmap or None)."""
         heatmap = query_scores = None
         if self.query_init == "heatmap":
             pos_embed, query, reference, heatmap, query_scores = self._heatmap_queries(bev)
@@ -407,10 +408,6 @@ class DETRDetHead(DetHead):
             boxes, centre_uv = decode_boxes(reg_branch(query), reference, self.bev_range_m, self.velocity_scale_mps)
             if velocity_map is not None:
                 boxes = torch.cat([boxes[..., :8], boxes[..., 8:10] + sample_bev(velocity_map, centre_uv)], dim=-1)
-            if self.heading_along_velocity_mps is not None:
-                boxes = orient_along_velocity(boxes, self.heading_along_velocity_mps)
-            if self.heading_from_velocity_mps is not None and not self.training:
-                boxes = heading_from_velocity(boxes, self.heading_from_velocity_mps)
             all_logits.append(cls_branch(query))
             all_boxes.append(boxes)
             reference = centre_uv.detach()
@@ -423,7 +420,11 @@ class DETRDetHead(DetHead):
             scores = logits[-1].float().sigmoid().amax(dim=-1)
             if peak is not None:  # heatmap queries: as the post-processing scores them
                 scores = (scores * peak.float()).sqrt()
-        boxes = velocity_from_track(boxes, previous[-1][..., :2], scores, self.frame_interval_s, **self.track)
+        return velocity_from_track(boxes, previous[-1][..., :2], scores, self.frame_interval_s, **self.track)
+
+    def _orient(self, boxes: torch.Tensor) -> torch.Tensor:
+        """The heading rules on ``boxes (B, Q, 10)`` once their velocity is final: a box moving against
+        its heading turns by pi, and (eval mode) a moving box points along its velocity."""
         if self.heading_along_velocity_mps is not None:
             boxes = orient_along_velocity(boxes, self.heading_along_velocity_mps)
         if self.heading_from_velocity_mps is not None and not self.training:
