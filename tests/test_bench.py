@@ -28,7 +28,7 @@ def test_bench_prints_the_table_and_writes_json(tmp_path: Path) -> None:
     summed = sum(report["stages"][name]["median_ms"] for name in STAGES)
     assert 0.5 * total <= summed <= 1.5 * total, (summed, total)
     assert report["samples_per_s"] > 0 and report["params"] > 0 and report["device"] == "cpu"
-    assert report["input_shape"] == [1, 2, 6, 3, 64, 112]  # B x T_h x N_v x 3 x H x W (demo: T_h=2)
+    assert report["input_shape"] == [1, 3, 6, 3, 64, 112]  # B x T_h x N_v x 3 x H x W (demo: T_h=3)
     assert {"device_name", "torch", "threads", "repeats", "warmup", "overrides"} <= set(report)
 
 

@@ -333,7 +333,7 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
 def test_training_names_an_image_that_broke_after_prepare(tmp_path: Path, tiny_synth_root: Path) -> None:
     """An image corrupted after prepare stops training with one line naming the file (from a worker)."""
     root = linked_copy(tiny_synth_root, tmp_path / "root")
-    data = ["data=nuscenes", f"data.root={root}", "data.num_history_frames=2"]  # as experiment=demo
+    data = ["data=nuscenes", f"data.root={root}", "data.num_history_frames=2"]  # a history frame, as experiment=demo has
     assert pipkit("prepare", *data, cwd=tmp_path).returncode == 0
     for path in (root / "samples").rglob("*.jpg"):  # every image: whichever the sampler draws first
         own_file(root, path.relative_to(root)).write_bytes(b"not a jpeg")

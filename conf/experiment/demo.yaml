@@ -22,7 +22,11 @@ defaults:
 
 data:
   image_size: [96, 176]
-  num_history_frames: 2
+  # a third frame, 2 s back, so the previous BEV that the track detects in has a history of its own:
+  # fast agents' best-scored mode 17.4-22.4 m -> 16.8-20.3 m from the GT, their best of 6 8.4-9.0 m ->
+  # 8.1-8.9 m (runs Z1, Z2 and the 20:29 make demo against Y1, X2 and the 19:25 one in the README);
+  # make demo 9 min 42 s wall
+  num_history_frames: 3
   # the previous frame 1 s back (2 key frames): a 6.7 m/s car moves 3.4 cells of 2 m between the two
   # BEVs instead of 1.7, so the cost volume reads its direction better (fast agents' best-scored mode
   # 25-29 m -> 22 m from the GT, run K in the README); det_head.frame_interval_s follows the stride
