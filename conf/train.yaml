@@ -16,6 +16,8 @@ task_name: train
 seed: 42
 variant: null            # a row label for `pipkit report` (set by conf/ablation/ options)
 ckpt_path: null          # resume: a .ckpt path, or `last` (this run dir's, else the newest under paths.log_dir/train)
+init_from: null          # a .ckpt whose model weights start this run (new optimizer, schedule, step 0): a stage after perception-only training
+init_modules: null       # the model parts init_from copies, e.g. [backbone,bev_encoder,det_head,map_head]; null: all that it has
 predict_after_fit: false # after training, predict the val split and draw BEV pictures of it
 num_pictures: 4
 

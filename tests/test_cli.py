@@ -263,6 +263,56 @@ def test_train_resumes_from_last_checkpoint(tmp_path: Path, tiny_synth_root: Pat
     assert len(ckpts) == 2 and _global_step(ckpts[-1]) == 4 and _global_step(first) == 2
 
 
+def _model_params(ckpt: Path, part: str) -> dict:
+    """The trainable tensors of one model part (no norm statistics, which a train step updates at any lr)."""
+    import torch
+
+    weights = torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
+    return {k: v for k, v in weights.items() if k.startswith(f"model.{part}.") and v.is_floating_point()
+            and "running_" not in k}
+
+
+@pytest.mark.xdist_group("trained_run")
+def test_train_init_from_starts_a_new_run_from_named_parts(tmp_path: Path, tiny_synth_root: Path, trained_run) -> None:
+    """`init_from=CKPT init_modules=[backbone,det_head]`: a new run (step count from 0) whose backbone and
+    det head start from the checkpoint, while the other parts get this run's own initialization."""
+    import torch
+
+    source = trained_run[1]
+    shutil.copytree(trained_run[0] / "cache", tmp_path / "cache")
+    data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "predict_after_fit=false"]
+    # another seed, so a fresh part cannot match the source by chance; a tiny lr, so one step keeps the copy
+    out = pipkit("train", *data, f"init_from={source}", "init_modules=[backbone,det_head]", "seed=7",
+                 "optim.lr=1e-9", "trainer.max_steps=1", cwd=tmp_path, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    line = next(ln for ln in out.stdout.splitlines() if ln.startswith(f"init_from={source}: loaded backbone ("))
+    assert "det_head (" in line and "initialized afresh: bev_encoder" in line and "map_head" in line.split("afresh")[1]
+    (ckpt,) = (tmp_path / "outputs" / "train").glob("*/checkpoints/last.ckpt")
+    assert _global_step(ckpt) == 1
+    for part in ("backbone", "det_head"):
+        before, after = _model_params(source, part), _model_params(ckpt, part)
+        assert before.keys() == after.keys() and all(torch.allclose(before[k], after[k], atol=1e-6) for k in before)
+    before, after = _model_params(source, "map_head"), _model_params(ckpt, "map_head")
+    assert max((before[k] - after[k]).abs().max().item() for k in before) > 1e-2
+
+
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["init_from=nowhere.ckpt"], "init_from=nowhere.ckpt: no such checkpoint file"),
+        (["init_from=nowhere.ckpt", "ckpt_path=last"], "init_from and ckpt_path exclude each other"),
+        (["init_modules=[backbone]"], "init_modules needs init_from=CKPT"),
+    ],
+    ids=["missing-file", "with-resume", "modules-alone"],
+)
+def test_init_from_mistakes_are_one_line_before_any_work(tmp_path: Path, tiny_synth_root: Path, extra: list[str],
+                                                         needle: str) -> None:
+    """A wrong init_from is named in one line before the index is built or a checkpoint written."""
+    out = pipkit("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, *extra, cwd=tmp_path)
+    assert_one_line_error(out, needle)
+    assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
+
+
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it
 def test_train_fast_dev_run_predicts_and_draws(tmp_path: Path, tiny_synth_root: Path) -> None:
     """debug=fdr runs one batch through fit and predict and writes a prediction picture."""

@@ -265,6 +265,8 @@ def _viz_scene(cfg: DictConfig) -> None:
 def load_checkpoint_model(ckpt: str):
     """(PIP in eval mode on CPU, postprocess config, hyper-parameters) of a PIPModule checkpoint,
     without Lightning's Trainer."""
+    import pickle
+
     import torch
 
     from pipkit.models.pip import PIP
@@ -273,7 +275,7 @@ def load_checkpoint_model(ckpt: str):
         state = torch.load(ckpt, map_location="cpu", weights_only=False)
         hparams = state["hyper_parameters"]
         weights = state["state_dict"]
-    except (KeyError, TypeError, RuntimeError, OSError) as exc:
+    except (KeyError, TypeError, RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as exc:
         raise PipkitError(f"ckpt_path={ckpt}: not a pipkit checkpoint ({type(exc).__name__}: {exc})") from None
     model = PIP(**dict(hparams["model"]))
     own = {k[len("model."):]: v for k, v in weights.items() if k.startswith("model.")}
@@ -329,6 +331,18 @@ class _progress:
 
 
 # ---------------------------------------------------------------------------- training
+def _load_module(module_cls, ckpt: str, **overrides: Any):
+    """``module_cls.load_from_checkpoint`` on CPU; a file that is not a pipkit checkpoint is one line."""
+    import pickle
+
+    try:
+        return module_cls.load_from_checkpoint(ckpt, map_location="cpu", **overrides)
+    except (KeyError, TypeError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as exc:
+        why = "not a torch checkpoint file" if isinstance(exc, (pickle.UnpicklingError, EOFError)) else (
+            f"{type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}")
+        raise PipkitError(f"ckpt_path={ckpt}: not a pipkit checkpoint ({why})") from None
+
+
 def build_module(cfg: DictConfig):
     """The PIPModule of ``cfg.model`` / ``cfg.loss`` / ``cfg.optim``."""
     from pipkit.training.module import PIPModule
@@ -392,13 +406,17 @@ def _fit(cfg: DictConfig) -> None:
     from pipkit.training.launch import close_loggers
     from pipkit.training.loggers import log_run_info, remember_run_id
 
+    init_modules = _init_from_options(cfg)  # before any data is read
     L.seed_everything(int(cfg.seed), workers=True)
     dm = build_datamodule(cfg)
     module = build_module(cfg)
     ckpt = resolve_ckpt(cfg.ckpt_path, cfg)
+    started = _warm_start(module, str(cfg.init_from), init_modules) if cfg.get("init_from") else None
     with open_dict(cfg):
         cfg.ckpt_path = ckpt  # the loggers see the resolved path (W&B resumes that run)
     trainer = build_trainer(cfg)
+    if started is not None and trainer.global_rank == 0:
+        print(started.summary(str(cfg.init_from)))
     failed = True
     start = time.perf_counter()
     try:
@@ -419,6 +437,33 @@ def _fit(cfg: DictConfig) -> None:
         _train_summary(trainer, metrics, wall_s, out_dir, pictures)
     finally:
         close_loggers(trainer.loggers, exit_code=1 if failed else 0)
+
+
+def _init_from_options(cfg: DictConfig) -> list[str] | None:
+    """Check ``init_from`` / ``init_modules`` before any work; the model parts to copy (None: all)."""
+    source, modules = cfg.get("init_from"), cfg.get("init_modules")
+    if not source:
+        if modules is not None:
+            raise ConfigError("init_modules needs init_from=CKPT (the run whose weights those parts start from)")
+        return None
+    if cfg.get("ckpt_path"):
+        raise ConfigError("init_from and ckpt_path exclude each other: ckpt_path resumes a run (its optimizer "
+                          "and step count too), init_from starts a new one from a run's model weights")
+    if not Path(str(source)).expanduser().is_file():
+        raise PipkitError(f"init_from={source}: no such checkpoint file")
+    if isinstance(modules, str):
+        return [modules]
+    if modules is not None and not (OmegaConf.is_list(modules) and all(isinstance(m, str) for m in modules)):
+        raise ConfigError(f"init_modules must be a list of model parts, e.g. [backbone,bev_encoder], got {modules}")
+    return None if modules is None else list(modules)
+
+
+def _warm_start(module, source: str, modules: list[str] | None):
+    """``init_from=CKPT``: the model starts from that run's weights (a new optimizer, schedule and
+    step count); see :mod:`pipkit.training.warm_start`."""
+    from pipkit.training.warm_start import warm_start
+
+    return warm_start(module.model, source, modules)
 
 
 def _original_cwd() -> str | None:
@@ -493,7 +538,7 @@ def predict(cfg: DictConfig) -> None:
 
     dm = build_datamodule(cfg)
     dm.setup("predict")
-    module = PIPModule.load_from_checkpoint(ckpt, map_location="cpu")
+    module = _load_module(PIPModule, ckpt)
     check_history_stride(module.model, cfg, ckpt)
     trainer = build_trainer(cfg, logger=False, callbacks=[])
     loader = dm.dataloader(cfg.split, shuffle=False)
@@ -522,7 +567,7 @@ def evaluate(cfg: DictConfig) -> None:
 
     dm = build_datamodule(cfg)
     dm.setup("test")
-    module = PIPModule.load_from_checkpoint(ckpt, map_location="cpu", metrics=_container(cfg.metrics))
+    module = _load_module(PIPModule, ckpt, metrics=_container(cfg.metrics))
     check_history_stride(module.model, cfg, ckpt)
     collector = DevkitResultsCollector()
     trainer = build_trainer(cfg, callbacks=[collector])
