@@ -41,6 +41,7 @@ import torch
 
 from pipkit.config import compose
 from pipkit.data.classes import DYNAMIC_LABELS
+from pipkit.errors import PipkitError
 from pipkit.losses.matching import match_detections
 from pipkit.losses.motion import FRAME_YAW_KEY, anchor_winner
 from pipkit.models.bev.grid import inside_bev_range
@@ -237,4 +238,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except PipkitError as exc:  # a wrong checkpoint or option: one line, no traceback
+        raise SystemExit(f"diagnose_agents: {exc}") from None

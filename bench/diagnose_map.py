@@ -19,6 +19,7 @@ import math
 import torch
 from diagnose_agents import checkpoint_and_data
 
+from pipkit.errors import PipkitError
 from pipkit.metrics.evaluator import batch_targets
 from pipkit.metrics.map_ap import MapAP
 from pipkit.models.postprocess import postprocess
@@ -77,4 +78,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except PipkitError as exc:  # a wrong checkpoint or option: one line, no traceback
+        raise SystemExit(f"diagnose_map: {exc}") from None

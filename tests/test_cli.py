@@ -377,6 +377,11 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
     assert "protocol `vad`" in table and "| minFDE |" in table and "devkit NDS" in table
     assert "constant-velocity baseline" in ev.stdout
     assert_one_line_error(pipkit("eval", *data, cwd=tmp_path), "ckpt_path")
+    bad = tmp_path / "notes.ckpt"  # a file that is not a checkpoint: named, not torch's unpickling traceback
+    bad.write_text("not a checkpoint")
+    for command in ("eval", "predict"):
+        assert_one_line_error(pipkit(command, *data, f"ckpt_path={bad}", cwd=tmp_path),
+                              f"ckpt_path={bad}: not a pipkit checkpoint")
 
 
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it

@@ -265,20 +265,14 @@ def _viz_scene(cfg: DictConfig) -> None:
 def load_checkpoint_model(ckpt: str):
     """(PIP in eval mode on CPU, postprocess config, hyper-parameters) of a PIPModule checkpoint,
     without Lightning's Trainer."""
-    import pickle
-
-    import torch
-
     from pipkit.models.pip import PIP
+    from pipkit.training.warm_start import read_checkpoint
 
-    try:
-        state = torch.load(ckpt, map_location="cpu", weights_only=False)
-        hparams = state["hyper_parameters"]
-        weights = state["state_dict"]
-    except (KeyError, TypeError, RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as exc:
-        raise PipkitError(f"ckpt_path={ckpt}: not a pipkit checkpoint ({type(exc).__name__}: {exc})") from None
+    state, own = read_checkpoint(ckpt, "ckpt_path")
+    hparams = state.get("hyper_parameters")
+    if not isinstance(hparams, dict) or "model" not in hparams:
+        raise PipkitError(f"ckpt_path={ckpt}: not a pipkit checkpoint (no model hyper-parameters)")
     model = PIP(**dict(hparams["model"]))
-    own = {k[len("model."):]: v for k, v in weights.items() if k.startswith("model.")}
     missing, unexpected = model.load_state_dict(own, strict=False)
     if missing:
         raise PipkitError(f"ckpt_path={ckpt}: the checkpoint lacks {len(missing)} model weights, e.g. {missing[0]}")
@@ -411,7 +405,11 @@ def _fit(cfg: DictConfig) -> None:
     dm = build_datamodule(cfg)
     module = build_module(cfg)
     ckpt = resolve_ckpt(cfg.ckpt_path, cfg)
-    started = _warm_start(module, str(cfg.init_from), init_modules) if cfg.get("init_from") else None
+    started = None
+    if cfg.get("init_from"):
+        from pipkit.training.warm_start import warm_start
+
+        started = warm_start(module.model, str(cfg.init_from), init_modules)
     with open_dict(cfg):
         cfg.ckpt_path = ckpt  # the loggers see the resolved path (W&B resumes that run)
     trainer = build_trainer(cfg)
@@ -456,14 +454,6 @@ def _init_from_options(cfg: DictConfig) -> list[str] | None:
     if modules is not None and not (OmegaConf.is_list(modules) and all(isinstance(m, str) for m in modules)):
         raise ConfigError(f"init_modules must be a list of model parts, e.g. [backbone,bev_encoder], got {modules}")
     return None if modules is None else list(modules)
-
-
-def _warm_start(module, source: str, modules: list[str] | None):
-    """``init_from=CKPT``: the model starts from that run's weights (a new optimizer, schedule and
-    step count); see :mod:`pipkit.training.warm_start`."""
-    from pipkit.training.warm_start import warm_start
-
-    return warm_start(module.model, source, modules)
 
 
 def _original_cwd() -> str | None:

@@ -39,21 +39,22 @@ class WarmStart:
         return f"init_from={ckpt}: loaded {parts}; initialized afresh: {fresh}{extra}"
 
 
-def checkpoint_model_weights(ckpt: str) -> dict[str, torch.Tensor]:
-    """The ``model.*`` tensors of a PIPModule checkpoint (a Lightning ``.ckpt``), names without
-    the ``model.`` prefix."""
+def read_checkpoint(ckpt: str, option: str) -> tuple[dict, dict[str, torch.Tensor]]:
+    """``(the whole saved dict, its model.* tensors without the prefix)`` of a PIPModule checkpoint
+    (a Lightning ``.ckpt``); a file that is none is one line naming ``option`` (``ckpt_path``,
+    ``init_from``)."""
     path = Path(ckpt).expanduser()
     if not path.is_file():
-        raise PipkitError(f"init_from={ckpt}: no such checkpoint file")
+        raise PipkitError(f"{option}={ckpt}: no such checkpoint file")
     try:
         state = torch.load(path, map_location="cpu", weights_only=False)
         weights = state["state_dict"]
     except (KeyError, TypeError, RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as exc:
-        raise PipkitError(f"init_from={ckpt}: not a pipkit checkpoint ({type(exc).__name__}: {exc})") from None
+        raise PipkitError(f"{option}={ckpt}: not a pipkit checkpoint ({type(exc).__name__}: {exc})") from None
     own = {k[len("model."):]: v for k, v in weights.items() if k.startswith("model.")}
     if not own:
-        raise PipkitError(f"init_from={ckpt}: not a pipkit checkpoint (no model.* weights)")
-    return own
+        raise PipkitError(f"{option}={ckpt}: not a pipkit checkpoint (no model.* weights)")
+    return state, own
 
 
 def warm_start(model: nn.Module, ckpt: str, modules: Sequence[str] | None = None) -> WarmStart:
@@ -64,8 +65,8 @@ def warm_start(model: nn.Module, ckpt: str, modules: Sequence[str] | None = None
     when a named part is not in the model or not in the checkpoint, or a tensor is missing or has
     another shape. Nothing is copied unless everything checks out.
     """
-    weights = checkpoint_model_weights(ckpt)
-    parts = [name for name, child in model.named_children() if any(True for _ in child.state_dict())]
+    _, weights = read_checkpoint(ckpt, "init_from")
+    parts = [name for name, child in model.named_children() if child.state_dict()]
     in_ckpt = {name.split(".", 1)[0] for name in weights}
     if modules is None:
         chosen = [name for name in parts if name in in_ckpt]
@@ -93,9 +94,9 @@ def warm_start(model: nn.Module, ckpt: str, modules: Sequence[str] | None = None
     for name, part in update.items():  # every check passed: now copy
         getattr(model, name).load_state_dict(part, strict=True)
     loaded = {name: len(part) for name, part in update.items()}
-    ignored = sum(1 for full in weights if full.split(".", 1)[0] in update
-                  and full.split(".", 1)[1] not in update[full.split(".", 1)[0]])
-    return WarmStart(loaded=loaded, fresh=tuple(name for name in parts if name not in loaded), ignored=ignored)
+    offered = sum(1 for full in weights if full.split(".", 1)[0] in update)
+    return WarmStart(loaded=loaded, fresh=tuple(name for name in parts if name not in loaded),
+                     ignored=offered - sum(loaded.values()))
 
 
-__all__ = ["WarmStart", "checkpoint_model_weights", "warm_start"]
+__all__ = ["WarmStart", "read_checkpoint", "warm_start"]
