@@ -327,14 +327,12 @@ class _progress:
 # ---------------------------------------------------------------------------- training
 def _load_module(module_cls, ckpt: str, **overrides: Any):
     """``module_cls.load_from_checkpoint`` on CPU; a file that is not a pipkit checkpoint is one line."""
-    import pickle
+    from pipkit.training.warm_start import CHECKPOINT_ERRORS, checkpoint_error
 
     try:
         return module_cls.load_from_checkpoint(ckpt, map_location="cpu", **overrides)
-    except (KeyError, TypeError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as exc:
-        why = "not a torch checkpoint file" if isinstance(exc, (pickle.UnpicklingError, EOFError)) else (
-            f"{type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}")
-        raise PipkitError(f"ckpt_path={ckpt}: not a pipkit checkpoint ({why})") from None
+    except CHECKPOINT_ERRORS as exc:
+        raise PipkitError(f"ckpt_path={ckpt}: not a pipkit checkpoint ({checkpoint_error(exc)})") from None
 
 
 def build_module(cfg: DictConfig):
