@@ -65,6 +65,18 @@ def test_by_default_every_part_the_checkpoint_has(tmp_path: Path) -> None:
     assert same(target.det_head, source.det_head) and torch.all(target.traj_decoder.bias == 3.0)
 
 
+def test_checkpoint_tensors_the_model_lacks_are_counted(tmp_path: Path) -> None:
+    """A det head saved with one more tensor (another config of it) loads what fits and says so."""
+    source = filled(1.0)
+    weights = {f"model.{k}": v for k, v in source.state_dict().items()}
+    weights["model.det_head.extra_branch.weight"] = torch.ones(2, 2)
+    torch.save({"state_dict": weights}, tmp_path / "more.ckpt")
+    target = filled(0.0)
+    report = warm_start(target, str(tmp_path / "more.ckpt"), ["det_head"])
+    assert report.loaded == {"det_head": 2} and report.ignored == 1 and same(target.det_head, source.det_head)
+    assert report.summary("x").endswith("; 1 checkpoint tensors of those parts unused")
+
+
 @pytest.mark.parametrize(
     ("modules", "needle"),
     [

@@ -266,7 +266,7 @@ def load_checkpoint_model(ckpt: str):
     """(PIP in eval mode on CPU, postprocess config, hyper-parameters) of a PIPModule checkpoint,
     without Lightning's Trainer."""
     from pipkit.models.pip import PIP
-    from pipkit.training.warm_start import read_checkpoint
+    from pipkit.training.checkpoints import read_checkpoint
 
     state, own = read_checkpoint(ckpt, "ckpt_path")
     hparams = state.get("hyper_parameters")
@@ -327,7 +327,7 @@ class _progress:
 # ---------------------------------------------------------------------------- training
 def _load_module(module_cls, ckpt: str, **overrides: Any):
     """``module_cls.load_from_checkpoint`` on CPU; a file that is not a pipkit checkpoint is one line."""
-    from pipkit.training.warm_start import CHECKPOINT_ERRORS, checkpoint_error
+    from pipkit.training.checkpoints import CHECKPOINT_ERRORS, checkpoint_error
 
     try:
         return module_cls.load_from_checkpoint(ckpt, map_location="cpu", **overrides)

@@ -11,15 +11,14 @@ never silently runs on half-loaded weights.
 
 from __future__ import annotations
 
-import pickle
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
 from torch import nn
 
 from pipkit.errors import PipkitError
+from pipkit.training.checkpoints import read_checkpoint
 
 
 @dataclass(frozen=True)
@@ -37,35 +36,6 @@ class WarmStart:
         fresh = ", ".join(self.fresh) or "none"
         extra = f"; {self.ignored} checkpoint tensors of those parts unused" if self.ignored else ""
         return f"init_from={ckpt}: loaded {parts}; initialized afresh: {fresh}{extra}"
-
-
-CHECKPOINT_ERRORS = (KeyError, TypeError, RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError)
-
-
-def checkpoint_error(exc: BaseException) -> str:
-    """Why a file is not a pipkit checkpoint, in a few words, from the error that loading it raised."""
-    if isinstance(exc, (pickle.UnpicklingError, EOFError)):
-        return "not a torch checkpoint file"
-    text = str(exc).strip()
-    return f"{type(exc).__name__}: {text.splitlines()[0]}" if text else type(exc).__name__
-
-
-def read_checkpoint(ckpt: str, option: str) -> tuple[dict, dict[str, torch.Tensor]]:
-    """``(the whole saved dict, its model.* tensors without the prefix)`` of a PIPModule checkpoint
-    (a Lightning ``.ckpt``); a file that is none is one line naming ``option`` (``ckpt_path``,
-    ``init_from``)."""
-    path = Path(ckpt).expanduser()
-    if not path.is_file():
-        raise PipkitError(f"{option}={ckpt}: no such checkpoint file")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-        weights = state["state_dict"]
-    except CHECKPOINT_ERRORS as exc:
-        raise PipkitError(f"{option}={ckpt}: not a pipkit checkpoint ({checkpoint_error(exc)})") from None
-    own = {k[len("model."):]: v for k, v in weights.items() if k.startswith("model.")}
-    if not own:
-        raise PipkitError(f"{option}={ckpt}: not a pipkit checkpoint (no model.* weights)")
-    return state, own
 
 
 def warm_start(model: nn.Module, ckpt: str, modules: Sequence[str] | None = None) -> WarmStart:
@@ -110,4 +80,4 @@ def warm_start(model: nn.Module, ckpt: str, modules: Sequence[str] | None = None
                      ignored=offered - sum(loaded.values()))
 
 
-__all__ = ["CHECKPOINT_ERRORS", "WarmStart", "checkpoint_error", "read_checkpoint", "warm_start"]
+__all__ = ["WarmStart", "warm_start"]
