@@ -337,6 +337,64 @@ def test_cost_volume_velocity_reads_the_shift_of_an_object_in_m_per_s() -> None:
         heatmap_head(dense_velocity=True, velocity_history=True, velocity_cost_volume=True)
 
 
+@pytest.mark.parametrize("correction", ["full", "gate"])
+def test_gated_cost_volume_correction_cannot_move_the_cosines_peak(correction: str) -> None:
+    """With random weights in the correction's last conv, "gate" keeps, at every cell, the shift where the
+    cosines peak among the non-zero shifts (it only boosts the zero shift and rescales the cosines), while
+    "full" moves it at some cells; "gate" outputs 2 maps, "full" one per shift. An unknown correction is an
+    error naming the option."""
+    from pipkit.models.heads.velocity import CostVolumeVelocity
+    from pipkit.models.ops.correlation import correlation_shifts, local_correlation
+
+    torch.manual_seed(0)
+    head = CostVolumeVelocity(C, 2, 0.5, BEV_RANGE, correction=correction)
+    assert head.correction[-1].out_channels == (25 if correction == "full" else 2)
+    with torch.no_grad():
+        head.correction[-1].weight.normal_(0.0, 1.0)
+        head.correction[-1].bias.normal_(0.0, 1.0)
+        bev, history = torch.randn(1, C, 32, 16), torch.randn(1, C, 32, 16)
+        _, logits = head(bev, history)
+        corr = local_correlation(bev, history, 2)
+    moving = ~(correlation_shifts(2) == 0).all(dim=1)  # (25,) all shifts but the zero one
+    same_peak = logits[:, moving].argmax(dim=1) == corr[:, moving].argmax(dim=1)  # (1, H, W)
+    if correction == "gate":
+        assert same_peak.all()
+    else:
+        assert not same_peak.all()
+    with pytest.raises(ValueError, match="velocity_correction must be one of full, gate"):
+        CostVolumeVelocity(C, 2, 0.5, BEV_RANGE, correction="shift")
+
+
+def test_peak_readout_reads_a_hedge_as_the_moving_shift_not_the_mean() -> None:
+    """Radius 2 on 2 m cells, frames 1 s apart (one cell = 2 m/s). Cell 0: the shift (1, 0) alone is likely:
+    it reads (-2, 0) m/s. Cell 1: the zero shift holds 0.4 and (1, 0) 0.6 (a hedge): "peak" reads (-2, 0),
+    where the expectation reads 0.6 of it. Cell 2: standing holds 0.6: it reads 0. Cell 3: (1, 0) and
+    (1, 1) equally likely: their mean, (-2, -1). A shift two cells from the peak plays no part. An unknown
+    read-out is an error naming the option; the det head passes both options to its cost volume."""
+    from pipkit.models.heads.velocity import CostVolumeVelocity, peak_velocity, shift_velocities_mps
+    from pipkit.models.ops.correlation import correlation_shifts
+
+    shifts = correlation_shifts(2).tolist()
+    velocities = shift_velocities_mps(2, (32, 16), BEV_RANGE, 1.0)
+    logits = torch.full((1, len(shifts), 1, 4), -30.0)
+    zero, down, diag, far = (shifts.index(s) for s in ([0, 0], [1, 0], [1, 1], [-1, -2]))
+    logits[0, down, 0, 0] = 5.0
+    logits[0, zero, 0, 1], logits[0, down, 0, 1] = math.log(0.4), math.log(0.6)
+    logits[0, zero, 0, 2], logits[0, down, 0, 2] = math.log(0.6), math.log(0.4)
+    logits[0, down, 0, 3] = logits[0, diag, 0, 3] = 5.0
+    logits[0, far, 0, 3] = 4.0
+    velocity = peak_velocity(logits, 2, velocities)[0, :, 0].T  # (4, 2)
+    expected = torch.tensor([[-2.0, 0.0], [-2.0, 0.0], [0.0, 0.0], [-2.0, -1.0]])
+    assert torch.allclose(velocity, expected, atol=1e-3)
+    expectation = torch.einsum("bkhw,kd->bdhw", logits.softmax(dim=1), velocities)[0, :, 0, 1]
+    assert torch.allclose(expectation, torch.tensor([-1.2, 0.0]), atol=1e-3)
+    with pytest.raises(ValueError, match="velocity_readout must be one of expectation, peak"):
+        CostVolumeVelocity(C, 2, 1.0, BEV_RANGE, readout="argmax")
+    head = heatmap_head(dense_velocity=True, velocity_history=True, velocity_correlation_radius=2,
+                        velocity_cost_volume=True, velocity_correction="gate", velocity_readout="peak")
+    assert head.velocity_map_head.correction_kind == "gate" and head.velocity_map_head.readout == "peak"
+
+
 def test_velocity_from_track_pairs_each_box_with_the_previous_detection_its_velocity_points_to() -> None:
     """Frames 1 s apart, gate 4 m, least score 0.3, least tracked speed 3 m/s. Box 0 at (10, 0) reads (4, 0)
     m/s, so it was near (6, 0): the detection at (3.5, 0) (2.5 m away) is its track and it takes (6.5, 0);

@@ -16,6 +16,8 @@ velocity_history: false   # true: the dense velocity head also sees the aligned 
 velocity_from_map: false  # true: box velocity = the dense velocity map at the box centre + the query's output
 velocity_correlation_radius: 0  # r > 0 (with velocity_history): the velocity head also reads a (2r+1)^2-channel cost volume of the two BEVs
 velocity_cost_volume: false     # true (radius >= 1): the velocity map is the softmax-expected shift of that cost volume, in m/s
+velocity_correction: full       # the cost volume's learnt correction: full (a logit per shift) | gate (a zero-shift boost and a sharpness per cell: it cannot move the cosines' peak)
+velocity_readout: expectation  # the cost volume's velocity: expectation (over the window) | peak (0 if standing is likelier, else the expectation near the likeliest moving shift)
 frame_interval_s: ${history_interval_s:${data.history_stride}}  # s between the previous and current frame: 0.5 s key frames x data.history_stride
 heading_along_velocity_mps: null  # m/s: a box moving at least this fast against its heading turns by pi (pair with loss.det.heading_symmetric)
 heading_from_velocity_mps: null   # m/s: in eval mode a box moving at least this fast takes its heading from its velocity

@@ -213,6 +213,12 @@ class DETRDetHead(DetHead):
             volume in m/s (:class:`~pipkit.models.heads.velocity.CostVolumeVelocity`) instead of
             a conv regression; needs ``velocity_correlation_radius`` >= 1. ``velocity_scale_mps``
             does not apply to it.
+        velocity_correction: what that cost volume's learnt correction may change: ``"full"``
+            (one logit per shift) or ``"gate"`` (a zero-shift boost and a sharpness per cell; it
+            cannot move the cosines' peak), see :class:`~pipkit.models.heads.velocity.CostVolumeVelocity`.
+        velocity_readout: how the map's velocity is read from the shift logits: ``"expectation"``
+            (the whole window) or ``"peak"`` (0 where standing is likelier than not, else the
+            expectation near the most likely moving shift), see ``CostVolumeVelocity``.
         frame_interval_s: seconds between the previous and the current frame, for
             ``velocity_cost_volume`` (nuScenes key frames: 0.5 times ``data.history_stride``).
         heading_along_velocity_mps: when set, a box that moves at least this fast against its
@@ -253,6 +259,8 @@ class DETRDetHead(DetHead):
         heading_along_velocity_mps: float | None = None,
         velocity_correlation_radius: int = 0,
         velocity_cost_volume: bool = False,
+        velocity_correction: str = "full",
+        velocity_readout: str = "expectation",
         frame_interval_s: float = 0.5,
         heading_from_velocity_mps: float | None = None,
         track_velocity: bool = False,
@@ -325,7 +333,8 @@ class DETRDetHead(DetHead):
         num_shifts = len(correlation_shifts(self.velocity_correlation_radius)) if velocity_correlation_radius else 0
         if velocity_cost_volume:
             self.velocity_map_head = CostVolumeVelocity(
-                embed_dims, self.velocity_correlation_radius, frame_interval_s, self.bev_range_m
+                embed_dims, self.velocity_correlation_radius, frame_interval_s, self.bev_range_m,
+                correction=velocity_correction, readout=velocity_readout,
             )
         elif velocity_history:
             self.velocity_map_head = dilated_conv_head(2 * embed_dims + num_shifts, embed_dims, 3, 2)
