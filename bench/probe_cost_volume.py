@@ -11,6 +11,12 @@ at a few temperatures, into a velocity (shift x cell / (0.5 s x the checkpoint's
 :func:`pipkit.models.heads.velocity.shift_velocities_mps`). It prints, for agents faster than
 5 m/s and for standing ones (< 0.5 m/s), the mean speed read, the cosine to the GT velocity and
 the median error. The model must compare two frames (``velocity_history``).
+
+Where the det head reads velocity from a cost volume of its own (``velocity_cost_volume``), two
+more rows read its shift logits at the same cells: their argmax and their softmax expectation
+(the velocity map the head outputs), so the raw cosines' argmax against the head's argmax shows
+what the learnt correction does to the peak (a demo run of 2026-12-17 23:44 UTC, fast agents'
+GT centres, mean speeds: GT 7.06 m/s, the cosines' argmax 6.11, the head's argmax 4.44; README).
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ from diagnose_agents import checkpoint_and_data
 from pipkit.data.classes import DYNAMIC_LABELS
 from pipkit.losses.heatmap import centre_cells
 from pipkit.models.bev.grid import inside_bev_range
-from pipkit.models.heads.velocity import shift_velocities_mps
+from pipkit.models.heads.velocity import CostVolumeVelocity, shift_velocities_mps
 from pipkit.models.ops import local_correlation
 
 READERS = ("argmax", 0.02, 0.05, 0.1)
@@ -40,7 +46,10 @@ def main() -> None:
         raise SystemExit(f"{args.ckpt}: the model does not compare two frames (det_head.velocity_history=false)")
     bev_range = model.det_head.bev_range_m
     dynamic = torch.tensor(sorted(DYNAMIC_LABELS))
-    read: dict[object, list[torch.Tensor]] = {r: [] for r in READERS}
+    own = model.det_head.velocity_map_head if isinstance(
+        getattr(model.det_head, "velocity_map_head", None), CostVolumeVelocity) else None
+    readers: list[object] = [*READERS, *(("head argmax", "head expectation") if own is not None else ())]
+    read: dict[object, list[torch.Tensor]] = {r: [] for r in readers}
     gts: list[torch.Tensor] = []
     seen = 0
     with torch.no_grad():
@@ -48,6 +57,9 @@ def main() -> None:
             bev, history = model.encode_with_history(batch)
             corr = local_correlation(bev.float(), history.float(), args.radius)
             table = shift_velocities_mps(args.radius, bev.shape[-2:], bev_range, 0.5 * model.history_stride)
+            if own is not None:
+                own_map, own_logits = own(bev, history)
+                own_table = own.shift_velocities_mps(bev.shape[-2:])
             for b, boxes in enumerate(batch.gt_boxes):
                 keep = inside_bev_range(boxes[:, :2], bev_range) & torch.isin(batch.gt_labels[b], dynamic)
                 cell, inside = centre_cells(boxes[:, :2], bev.shape[-2:], bev_range)
@@ -58,6 +70,10 @@ def main() -> None:
                 gts.append(boxes[keep, 7:9])
                 for r in READERS:
                     read[r].append(table[c.argmax(-1)] if r == "argmax" else (c / r).softmax(-1) @ table)
+                if own is not None:
+                    rows, cols = cell[keep, 0], cell[keep, 1]
+                    read["head argmax"].append(own_table[own_logits[b, :, rows, cols].argmax(0)])
+                    read["head expectation"].append(own_map[b, :, rows, cols].T.float())
             seen += len(batch.gt_boxes)
             if seen >= args.samples:
                 break
@@ -67,10 +83,10 @@ def main() -> None:
     print("| agents | reader | speed read, mean (m/s) | GT speed, mean | cosine to GT, median | error, median (m/s) |")
     print("|---|---|---|---|---|---|")
     for name, rows in (("faster than 5 m/s", speed > 5.0), ("standing (< 0.5 m/s)", speed < 0.5)):
-        for r in READERS:
+        for r in readers:
             v = torch.cat(read[r])[rows]
             cos = torch.nn.functional.cosine_similarity(v, gt[rows], dim=-1)
-            reader = r if r == "argmax" else f"softmax, T = {r}"
+            reader = r if isinstance(r, str) else f"softmax, T = {r}"
             cos_text = f"{cos.median():.2f}" if name.startswith("faster") else "-"
             print(f"| {name} ({int(rows.sum())}) | {reader} | {v.norm(dim=-1).mean():.2f} | "
                   f"{speed[rows].mean():.2f} | {cos_text} | {(v - gt[rows]).norm(dim=-1).median():.2f} |")
