@@ -109,7 +109,9 @@ class CostVolumeVelocity(nn.Module):
             logits = corr * self.log_inv_temperature.exp() + fix
         else:
             zero_shift = (correlation_shifts(self.radius) == 0).all(dim=1).to(corr)  # (K,) one-hot
-            logits = corr * (self.log_inv_temperature + fix[:, 1:2]).exp() + fix[:, :1] * zero_shift.view(1, -1, 1, 1)
+            # the per-cell log-factor is bounded so an untrained or diverging conv cannot overflow exp()
+            sharpness = (self.log_inv_temperature + fix[:, 1:2].clamp(-10.0, 10.0)).exp()
+            logits = corr * sharpness + fix[:, :1] * zero_shift.view(1, -1, 1, 1)
         shift_mps = self.shift_velocities_mps(bev.shape[-2:]).to(corr.device)
         if self.readout == "peak":
             return peak_velocity(logits.float(), self.radius, shift_mps).to(bev.dtype), logits
