@@ -160,6 +160,24 @@ def test_bad_motion_loss_options_fail_when_the_module_is_built(overrides: list[s
     assert message in str(err.value)
 
 
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (["loss.det.velocity_shift_moving_weight=0"], "loss.det.velocity_shift_moving_weight must be a number > 0"),
+        (["loss.det.velocity_shift_window=-1"], "loss.det.velocity_shift_window must be an integer >= 0"),
+        (["+loss.det.moving_weight=2"], "loss.det: "),
+        (["+loss.map.point_weight=2"], "loss.map: "),
+    ],
+    ids=["moving-weight", "shift-window", "unknown-det-key", "unknown-map-key"],
+)
+def test_bad_det_and_map_loss_options_are_config_errors_naming_the_group(overrides: list[str], message: str) -> None:
+    """A bad loss.det / loss.map value or key is a ConfigError (one line at the CLI) naming its group,
+    raised when the module is built, before any data is read."""
+    with pytest.raises(ConfigError) as err:
+        build_module(compose("train", [*TINY, *overrides]))
+    assert message in str(err.value)
+
+
 @pytest.mark.parametrize("frame", ["ego", "agent"])
 def test_anchor_assignment_trains_through_the_module(frame: str) -> None:
     """With assignment=anchor (anchors in the ego or the agent frame) the module's loss has finite motion

@@ -19,7 +19,8 @@ Returned keys: ``loss/<term>`` (unweighted), ``loss_weighted/<term>`` and ``loss
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from typing import Any
 
 import torch
@@ -100,11 +101,13 @@ class MultiTaskLoss(nn.Module):
         need_det = self.active["det"] or self.active["motion"]
         det_args = {"bev_range_m": getattr(model.det_head, "bev_range_m", None),
                     "velocity_shift": _velocity_shift(model.det_head), **dict(det or {})}
-        self.det_loss = DetLoss(**focal, **det_args) if need_det else None
+        with _named_options("loss.det"):
+            self.det_loss = DetLoss(**focal, **det_args) if need_det else None
         map_args = {"with_dir": self.weights["map_dir"] > 0, **dict(map or {})}
         if hasattr(model.map_head, "aux_repeat"):  # a head with one-to-many auxiliary queries
             map_args.setdefault("aux_repeat", model.map_head.aux_repeat)
-        self.map_loss = MapLoss(model.map_range_m, **focal, **map_args) if self.active["map"] else None
+        with _named_options("loss.map"):
+            self.map_loss = MapLoss(model.map_range_m, **focal, **map_args) if self.active["map"] else None
         self.mode_assignment, anchors = check_motion_options(dict(motion or {}), int(getattr(model, "num_modes", 0)))
         self.anchor_frame = _anchor_frame(dict(motion or {}), getattr(model, "traj_decoder", None))
         self.register_buffer("anchors_m", anchors, persistent=False)
@@ -155,6 +158,16 @@ def _velocity_shift(det_head: nn.Module | None) -> dict[str, float] | None:
         return None
     head = det_head.velocity_map_head
     return {"radius": head.radius, "frame_interval_s": head.frame_interval_s}
+
+
+@contextmanager
+def _named_options(group: str) -> Iterator[None]:
+    """A bad option of a task loss (its ValueError / TypeError) becomes a ConfigError naming ``group``."""
+    try:
+        yield
+    except (TypeError, ValueError) as exc:
+        text = str(exc)
+        raise ConfigError(text if text.startswith(group) else f"{group}: {text}") from None
 
 
 def _anchor_frame(motion: dict[str, Any], decoder: nn.Module | None) -> str:
