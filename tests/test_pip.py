@@ -149,30 +149,18 @@ def test_zero_weight_switches_a_task_off_and_missing_head_is_an_error() -> None:
          "loss.motion.anchor_frame=ego but the trajectory decoder predicts in the agent frame"),
         (["loss.motion.assignment=fde", "loss.motion.anchor_frame=agent"],
          "loss.motion.anchor_frame=agent needs loss.motion.assignment=anchor"),
-    ],
-    ids=["bad-assignment", "no-anchors", "too-few-anchors", "inf-anchor", "unknown-key", "bad-frame",
-         "agent-anchors-ego-decoder", "ego-anchors-agent-decoder", "agent-frame-without-anchors"],
-)
-def test_bad_motion_loss_options_fail_when_the_module_is_built(overrides: list[str], message: str) -> None:
-    """Each bad loss.motion value is a ConfigError naming the option, raised before any data is read."""
-    with pytest.raises(ConfigError) as err:
-        build_module(compose("train", [*TINY, *overrides]))
-    assert message in str(err.value)
-
-
-@pytest.mark.parametrize(
-    ("overrides", "message"),
-    [
         (["loss.det.velocity_shift_moving_weight=0"], "loss.det.velocity_shift_moving_weight must be a number > 0"),
         (["loss.det.velocity_shift_window=-1"], "loss.det.velocity_shift_window must be an integer >= 0"),
         (["+loss.det.moving_weight=2"], "loss.det: "),
         (["+loss.map.point_weight=2"], "loss.map: "),
     ],
-    ids=["moving-weight", "shift-window", "unknown-det-key", "unknown-map-key"],
+    ids=["bad-assignment", "no-anchors", "too-few-anchors", "inf-anchor", "unknown-key", "bad-frame",
+         "agent-anchors-ego-decoder", "ego-anchors-agent-decoder", "agent-frame-without-anchors",
+         "det-moving-weight", "det-shift-window", "unknown-det-key", "unknown-map-key"],
 )
-def test_bad_det_and_map_loss_options_are_config_errors_naming_the_group(overrides: list[str], message: str) -> None:
-    """A bad loss.det / loss.map value or key is a ConfigError (one line at the CLI) naming its group,
-    raised when the module is built, before any data is read."""
+def test_bad_loss_options_fail_when_the_module_is_built(overrides: list[str], message: str) -> None:
+    """Each bad loss.motion / loss.det / loss.map value or key is a ConfigError naming the option or its group
+    (one line at the CLI), raised before any data is read."""
     with pytest.raises(ConfigError) as err:
         build_module(compose("train", [*TINY, *overrides]))
     assert message in str(err.value)
