@@ -108,7 +108,7 @@ class CostVolumeVelocity(nn.Module):
         if self.correction_kind == "full":
             logits = corr * self.log_inv_temperature.exp() + fix
         else:
-            zero_shift = (correlation_shifts(self.radius) == 0).all(dim=1).to(corr)  # (K,) one-hot
+            zero_shift = zero_shift_mask(self.radius).to(corr)  # (K,) one-hot
             # the per-cell log-factor is bounded so an untrained or diverging conv cannot overflow exp()
             sharpness = (self.log_inv_temperature + fix[:, 1:2].clamp(-10.0, 10.0)).exp()
             logits = corr * sharpness + fix[:, :1] * zero_shift.view(1, -1, 1, 1)
@@ -120,13 +120,18 @@ class CostVolumeVelocity(nn.Module):
         return velocity.to(bev.dtype), logits
 
 
+def zero_shift_mask(radius: int) -> torch.Tensor:
+    """``(K,)`` bool, true at the zero shift of :func:`~pipkit.models.ops.correlation_shifts` (standing)."""
+    return (correlation_shifts(radius) == 0).all(dim=1)
+
+
 def peak_velocity(logits: torch.Tensor, radius: int, shift_mps: torch.Tensor) -> torch.Tensor:
     """The ``"peak"`` read-out of :class:`CostVolumeVelocity`: shift logits ``(B, K, H, W)`` and the
     shifts' velocities ``shift_mps (K, 2)`` -> velocity ``(B, 2, H, W)``: 0 where the zero shift's
     softmax probability is >= 0.5, else the softmax-expected velocity over the moving shifts within
     one cell (per axis) of the most likely moving shift."""
     shifts = correlation_shifts(radius).to(logits.device)  # (K, 2)
-    zero = (shifts == 0).all(dim=1)  # (K,)
+    zero = zero_shift_mask(radius).to(logits.device)  # (K,)
     p_zero = logits.softmax(dim=1)[:, zero].sum(dim=1, keepdim=True)  # (B, 1, H, W)
     peak = logits.masked_fill(zero.view(1, -1, 1, 1), float("-inf")).argmax(dim=1)  # (B, H, W)
     near = (shifts[:, None] - shifts[None]).abs().amax(dim=-1).le(1) & ~zero[None]  # (K peak, K) window
@@ -176,4 +181,5 @@ def shift_targets(
     return target
 
 
-__all__ = ["CORRECTIONS", "READOUTS", "CostVolumeVelocity", "peak_velocity", "dilated_conv_head", "shift_targets", "shift_velocities_mps"]
+__all__ = ["CORRECTIONS", "READOUTS", "CostVolumeVelocity", "peak_velocity", "dilated_conv_head", "shift_targets", "shift_velocities_mps",
+           "zero_shift_mask"]
