@@ -20,6 +20,7 @@ init_from: null          # a .ckpt whose model weights start this run (new optim
 init_modules: null       # the model parts init_from copies, e.g. [backbone,bev_encoder,det_head,map_head]; null: all that it has
 predict_after_fit: false # after training, predict the val split and draw BEV pictures of it
 num_pictures: 4
+picture_samples: spread  # spread: samples with a full history, evenly over the val split | first: its first samples (src/pipkit/viz/selection.py)
 
 optim:
   lr: 2.0e-4

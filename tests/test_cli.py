@@ -313,6 +313,23 @@ def test_init_from_mistakes_are_one_line_before_any_work(tmp_path: Path, tiny_sy
     assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
 
 
+@pytest.mark.parametrize(
+    ("extra", "needle"),
+    [
+        (["picture_samples=best"], "picture_samples must be one of first, spread, got best"),
+        (["num_pictures=-1"], "num_pictures must be an integer >= 0, got -1"),
+    ],
+    ids=["unknown-rule", "negative-count"],
+)
+def test_picture_options_are_checked_before_training(tmp_path: Path, tiny_synth_root: Path, extra: list[str],
+                                                     needle: str) -> None:
+    """A wrong picture option fails in one line before training, not after it."""
+    out = pipkit("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "predict_after_fit=true",
+                 *extra, cwd=tmp_path)
+    assert_one_line_error(out, needle)
+    assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
+
+
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it
 def test_train_fast_dev_run_predicts_and_draws(tmp_path: Path, tiny_synth_root: Path) -> None:
     """debug=fdr runs one batch through fit and predict and writes a prediction picture."""
@@ -320,7 +337,7 @@ def test_train_fast_dev_run_predicts_and_draws(tmp_path: Path, tiny_synth_root: 
                  "num_pictures=1", cwd=tmp_path, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "loss/total_epoch" in out.stdout  # the summary table survives predict()
-    (png,) = (tmp_path / "outputs" / "train").glob("*/pictures/val_000_*.png")
+    (png,) = (tmp_path / "outputs" / "train").glob("*/pictures/val_*.png")  # the first full-history val sample
     assert cv2.imread(str(png)).shape[:2] == (560, 560)
     assert next((tmp_path / "outputs" / "train").glob("*/predictions.pkl")).stat().st_size > 0
 

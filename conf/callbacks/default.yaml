@@ -11,6 +11,8 @@ learning_rate_monitor:
   logging_interval: step
 validation_pictures:
   _target_: pipkit.training.callbacks.ValidationPictures
-  num_samples: 4          # the first val samples, every validation epoch (W&B images + table, PNGs)
+  num_samples: 4          # pictures of val samples, every validation epoch (W&B images + table, PNGs)
+  complete_history: true  # only samples whose history frames are all real (a scene's first key frames pad theirs)
+  stride: 1               # every stride-th of those in the val batches, from the first
   out_dir: ${paths.output_dir}
   protocol: ${metrics.protocol}

@@ -98,3 +98,9 @@ trainer:
   limit_val_batches: 20
 
 predict_after_fit: true
+
+callbacks:
+  validation_pictures:
+    # val's first 40 samples (limit_val_batches x batch_size) are one scene's; its first 4 pad their
+    # history, and every 9th of the other 36 spreads the pictures over the scene (frames 4, 13, 22, 31)
+    stride: 9

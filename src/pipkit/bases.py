@@ -139,3 +139,9 @@ class DatasetBase(Dataset):
     ``data`` config node. A missing or unreadable file raises
     :class:`pipkit.errors.DataFileError` naming it.
     """
+
+    def complete_history(self) -> list[bool]:
+        """``[N]`` per sample, whether all its history frames are real, not padding (``meta["history_valid"]``;
+        a sample without that key counts as complete). This default reads every sample; a dataset with an
+        index overrides it."""
+        return [all(self[i].meta.get("history_valid", [True])) for i in range(len(self))]

@@ -399,6 +399,7 @@ def _fit(cfg: DictConfig) -> None:
     from pipkit.training.loggers import log_run_info, remember_run_id
 
     init_modules = _init_from_options(cfg)  # before any data is read
+    _check_picture_options(cfg)
     L.seed_everything(int(cfg.seed), workers=True)
     dm = build_datamodule(cfg)
     module = build_module(cfg)
@@ -429,7 +430,7 @@ def _fit(cfg: DictConfig) -> None:
         _write_summary(cfg, trainer, metrics, wall_s, out_dir)
         pictures: list[Path] = []
         if cfg.predict_after_fit:
-            pictures = predict_and_draw(trainer, module, dm, out_dir, int(cfg.num_pictures))
+            pictures = predict_and_draw(trainer, module, dm, out_dir, int(cfg.num_pictures), str(cfg.picture_samples))
         _train_summary(trainer, metrics, wall_s, out_dir, pictures)
     finally:
         close_loggers(trainer.loggers, exit_code=1 if failed else 0)
@@ -454,6 +455,18 @@ def _init_from_options(cfg: DictConfig) -> list[str] | None:
     return None if modules is None else list(modules)
 
 
+def _check_picture_options(cfg: DictConfig) -> None:
+    """``num_pictures`` and ``picture_samples`` checked before training, not after it."""
+    from pipkit.viz.selection import PICTURE_SAMPLES
+
+    if not cfg.predict_after_fit:
+        return
+    if cfg.picture_samples not in PICTURE_SAMPLES:
+        raise ConfigError(f"picture_samples must be one of {', '.join(PICTURE_SAMPLES)}, got {cfg.picture_samples}")
+    if not (isinstance(cfg.num_pictures, int) and cfg.num_pictures >= 0):
+        raise ConfigError(f"num_pictures must be an integer >= 0, got {cfg.num_pictures}")
+
+
 def _original_cwd() -> str | None:
     from hydra.core.hydra_config import HydraConfig
 
@@ -472,27 +485,34 @@ def _write_summary(cfg: DictConfig, trainer, metrics: dict[str, float], wall_s: 
     tmp.replace(out_dir / "summary.json")
 
 
-def predict_and_draw(trainer, module, dm, out_dir: Path, num_pictures: int) -> list[Path]:
-    """Predict the first ``num_pictures`` val samples, save the predictions and draw them."""
-    import math
+def predict_and_draw(trainer, module, dm, out_dir: Path, num_pictures: int, rule: str = "spread") -> list[Path]:
+    """Predict ``num_pictures`` val samples picked by ``rule`` (:mod:`pipkit.viz.selection`), save the
+    predictions and draw them; each picture's name holds its index in the split and its sample token."""
     import pickle
 
+    from torch.utils.data import DataLoader, Subset
+
+    from pipkit.data.types import collate_samples
     from pipkit.viz.gt import write_png
     from pipkit.viz.pred import prediction_panel
+    from pipkit.viz.selection import picture_samples
 
     dm.setup("predict")
-    loader = dm.val_dataloader()
-    # Only the batches that the pictures need: `pipkit predict` writes a whole split.
-    trainer.limit_predict_batches = max(1, math.ceil(num_pictures / dm.batch_size))
+    dm.val_dataloader()  # builds the val dataset
+    dataset = dm.datasets[dm.val_split]
+    indices = picture_samples(rule, dataset.complete_history(), num_pictures)
+    if not indices:
+        return []
+    loader = DataLoader(Subset(dataset, indices), batch_size=dm.batch_size, shuffle=False, collate_fn=collate_samples)
+    trainer.limit_predict_batches = 1.0  # all of the subset: `pipkit predict` writes a whole split
     batches = trainer.predict(module, dataloaders=loader)
     preds = [p for batch in batches for p in batch]
     with open(out_dir / "predictions.pkl", "wb") as fh:
         pickle.dump([p.to_numpy() for p in preds], fh)
-    dataset = dm.datasets[dm.val_split]
     paths = []
-    for i in range(min(num_pictures, len(preds))):
-        panel = prediction_panel(dataset[i], preds[i])
-        paths.append(write_png(out_dir / "pictures" / f"val_{i:03d}_{preds[i].meta['sample_token']}.png", panel))
+    for i, pred in zip(indices, preds, strict=True):
+        panel = prediction_panel(dataset[i], pred)
+        paths.append(write_png(out_dir / "pictures" / f"val_{i:03d}_{pred.meta['sample_token']}.png", panel))
     return paths
 
 

@@ -96,6 +96,10 @@ class NuScenesDataset(DatasetBase):
     def __len__(self) -> int:
         return len(self.records)
 
+    def complete_history(self) -> list[bool]:
+        """``[N]`` whether each sample's history frames are all real, from the index (no file is read)."""
+        return [bool(all(rec["history_valid"])) for rec in self.records]
+
     def _rng(self, item: int) -> np.random.Generator:
         info = get_worker_info()
         base = info.seed if info is not None else self.seed

@@ -36,44 +36,67 @@ class DevkitResultsCollector(L.Callback):
 
 class ValidationPictures(L.Callback):
     """Every validation epoch: BEV pictures of predictions against GT for a fixed set of val samples
-    (the first ``num_samples`` of the unshuffled val loader) and a table of their per-sample metrics.
+    and a table of their per-sample metrics.
+
+    The samples are those of the unshuffled val loader whose history frames are all real
+    (``complete_history``; a scene's first key frames repeat a frame as history and leave a
+    history-reading model without motion input: :mod:`pipkit.viz.selection`), every
+    ``stride``-th of them from the first, up to ``num_samples``; where the epoch holds fewer, the
+    first samples with padded history fill up.
 
     W&B gets the pictures as ``val/bev`` images and the table as ``val/samples``; TensorBoard gets the
     images; every run also writes them under ``<run dir>/val_pictures/step_<global step>/``. Needs the
     predictions :meth:`pipkit.training.module.PIPModule.validation_step` returns (metrics enabled).
 
     Args:
-        num_samples: pictures per epoch (from the first val batches).
+        num_samples: pictures per epoch.
         out_dir: where the PNGs go (the run directory).
         protocol: motion-metric protocol of the table's columns.
         score_threshold: predictions drawn and counted at or above it.
+        complete_history: skip samples with padded history while others are there to draw.
+        stride: draw every ``stride``-th eligible sample (>= 1), so the pictures spread over the val batches.
     """
 
     def __init__(self, num_samples: int = 4, out_dir: str | None = None, protocol: str = "pip",
-                 score_threshold: float = 0.3) -> None:
+                 score_threshold: float = 0.3, complete_history: bool = True, stride: int = 1) -> None:
         if num_samples < 0:
             raise ValueError(f"num_samples must be >= 0, got {num_samples}")
+        if not (isinstance(stride, int) and stride >= 1):
+            raise ValueError(f"stride must be an integer >= 1, got {stride}")
         self.num_samples, self.protocol, self.score_threshold = int(num_samples), protocol, float(score_threshold)
+        self.complete_history, self.stride = bool(complete_history), stride
         self.out_dir = Path(out_dir) if out_dir else None
-        self._panels: list[tuple[str, np.ndarray]] = []
-        self._rows: list[list[Any]] = []
+        self._chosen: list[tuple[str, np.ndarray, list[Any]]] = []
+        self._fallback: list[tuple[str, np.ndarray, list[Any]]] = []
+        self._eligible_seen = 0
 
     def on_validation_epoch_start(self, trainer, pl_module) -> None:
-        self._panels, self._rows = [], []
+        self._chosen, self._fallback, self._eligible_seen = [], [], 0
 
     def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx: int,
                                 dataloader_idx: int = 0) -> None:
-        if trainer.sanity_checking or not outputs or len(self._panels) >= self.num_samples:
+        if trainer.sanity_checking or not outputs or len(self._chosen) >= self.num_samples:
             return
         from pipkit.data.types import batch_item
+
+        for i, pred in enumerate(outputs):
+            eligible = not self.complete_history or all(batch.meta[i].get("history_valid", [True]))
+            if eligible:
+                take, into = self._eligible_seen % self.stride == 0, self._chosen
+                self._eligible_seen += 1
+            else:
+                take, into = True, self._fallback
+            if take and len(into) < self.num_samples:
+                into.append(self._picture(batch_item(batch.to("cpu"), i), _to_cpu(pred), i))
+            if len(self._chosen) >= self.num_samples:
+                return
+
+    def _picture(self, sample, pred, i: int) -> tuple[str, np.ndarray, list[Any]]:
+        """(sample token, BEV panel, table row) of one sample."""
         from pipkit.viz.pred import prediction_panel
 
-        for i, pred in enumerate(outputs[: self.num_samples - len(self._panels)]):
-            sample = batch_item(batch.to("cpu"), i)
-            pred = _to_cpu(pred)
-            self._panels.append((str(pred.meta.get("sample_token", i)),
-                                 prediction_panel(sample, pred, score_threshold=self.score_threshold)))
-            self._rows.append(self._row(sample, pred))
+        return (str(pred.meta.get("sample_token", i)),
+                prediction_panel(sample, pred, score_threshold=self.score_threshold), self._row(sample, pred))
 
     def _row(self, sample, pred) -> list[Any]:
         from pipkit.metrics.functional.motion import motion_metrics
@@ -93,16 +116,18 @@ class ValidationPictures(L.Callback):
                 int(sample.gt_boxes.shape[0]), int(keep.sum())] + [float(motion[k]) for k in TABLE_COLUMNS[4:]]
 
     def on_validation_epoch_end(self, trainer, pl_module) -> None:
-        if trainer.sanity_checking or not self._panels or trainer.global_rank != 0:
+        pictures = (self._chosen + self._fallback)[: self.num_samples]
+        if trainer.sanity_checking or not pictures or trainer.global_rank != 0:
             return
         step = int(trainer.global_step)
+        panels = [(token, panel) for token, panel, _ in pictures]
         if self.out_dir is not None:
             from pipkit.viz.gt import write_png
 
-            for i, (token, panel) in enumerate(self._panels):
+            for i, (token, panel) in enumerate(panels):
                 write_png(self.out_dir / "val_pictures" / f"step_{step:06d}" / f"{i:02d}_{token}.png", panel)
         for logger in trainer.loggers:
-            _log_pictures(logger, self._panels, self._rows, step)
+            _log_pictures(logger, panels, [row for _, _, row in pictures], step)
 
 
 def _to_cpu(pred):
