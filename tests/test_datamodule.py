@@ -188,3 +188,24 @@ def test_synthetic_world_is_generated_once_into_the_cache(tmp_path) -> None:
     assert (root / "pipkit_synth.json").stat().st_mtime_ns == marker_mtime
     assert again.index.path == dm.index.path and again.index.path.stat().st_mtime_ns == index_mtime
     assert again.prepare_stats["samples"] == dm.index.stats["samples"]
+
+
+def test_validation_reads_every_nth_val_sample(tiny_synth_root, cache_dir) -> None:
+    """val_every_n=3: the fit loop's val loader yields val samples 0, 3, 6, ...; the split's own loader
+    (eval, predict) still yields them all."""
+    dm = _module(tiny_synth_root, cache_dir, val_every_n=3)
+    dm.prepare_data()
+    dm.setup("fit")
+    records = dm.datasets["val"].records
+    assert len(records) > 3
+    tokens = [meta["sample_token"] for batch in dm.val_dataloader() for meta in batch.meta]
+    assert tokens == [rec["sample_token"] for rec in records[::3]]
+    assert len(dm.dataloader("val", shuffle=False).dataset) == len(records)
+
+
+@pytest.mark.parametrize("bad", [0, 1.5, True], ids=["zero", "float", "bool"])
+def test_a_bad_val_every_n_is_named(tiny_synth_root, cache_dir, bad) -> None:
+    from pipkit.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=f"data.val_every_n must be an integer >= 1, got {bad}"):
+        _module(tiny_synth_root, cache_dir, val_every_n=bad)

@@ -9,3 +9,4 @@ image_size: [192, 352]          # H, W after resize
 photometric_aug: false
 batch_size: 2
 num_workers: 2
+val_every_n: 1                  # the fit loop validates on every n-th val sample (eval and predict read all)

@@ -33,6 +33,9 @@ data:
   history_stride: 2
   batch_size: 2
   num_workers: 2
+  # the fit loop's validation reads val samples 0, 6, 12, ...: the 20 batches of limit_val_batches
+  # then span all 6 val scenes (40 samples) instead of the first scene's first 40 key frames
+  val_every_n: 6
 
 model:
   embed_dims: 64
@@ -101,6 +104,6 @@ predict_after_fit: true
 
 callbacks:
   validation_pictures:
-    # val's first 40 samples (limit_val_batches x batch_size) are one scene's; its first 4 pad their
-    # history, and every 9th of the other 36 spreads the pictures over the scene (frames 4, 13, 22, 31)
-    stride: 9
+    # 38 of the 40 validated samples have a full history; every 10th of them: val samples 6, 72,
+    # 132 and 192, in 4 of the 6 scenes
+    stride: 10

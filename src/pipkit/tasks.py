@@ -42,6 +42,7 @@ def build_datamodule(cfg: DictConfig, lightning: bool = True):
         num_workers=data["num_workers"],
         photometric_aug=data["photometric_aug"],
         synthetic=data.get("synthetic"),
+        val_every_n=data.get("val_every_n", 1),
     )
 
 
@@ -498,7 +499,6 @@ def predict_and_draw(trainer, module, dm, out_dir: Path, num_pictures: int, rule
     from pipkit.viz.selection import picture_samples
 
     dm.setup("predict")
-    dm.val_dataloader()  # builds the val dataset
     dataset = dm.datasets[dm.val_split]
     indices = picture_samples(rule, dataset.complete_history(), num_pictures)
     if not indices:

@@ -16,7 +16,7 @@ from typing import Any
 
 import cv2
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, Subset
 
 from pipkit import registry
 from pipkit.data.index import Index, IndexConfig, Progress, build_index, index_path, load_index
@@ -50,6 +50,9 @@ class PIPData:
         seed: base seed of the photometric jitter.
         train_split, val_split: split names in the index.
         pin_memory: DataLoader ``pin_memory``.
+        val_every_n: ``val_dataloader`` (the fit loop's validation) reads every n-th val sample
+            from the first, so a bounded validation spans every scene instead of the first
+            ones; :meth:`dataloader` (eval, predict) reads them all.
     """
 
     def __init__(
@@ -72,6 +75,7 @@ class PIPData:
         train_split: str = "train",
         val_split: str = "val",
         pin_memory: bool = False,
+        val_every_n: int = 1,
     ) -> None:
         super().__init__()
         if synthetic is None and not root:
@@ -95,6 +99,9 @@ class PIPData:
         self.seed = int(seed)
         self.train_split, self.val_split = train_split, val_split
         self.pin_memory = bool(pin_memory)
+        if not (isinstance(val_every_n, int) and not isinstance(val_every_n, bool) and val_every_n >= 1):
+            raise ConfigError(f"data.val_every_n must be an integer >= 1, got {val_every_n}")
+        self.val_every_n = val_every_n
         self.prepare_stats: dict[str, Any] | None = None
         self.force_rebuild = False
         """prepare_data rebuilds the index even if a valid cache exists (``pipkit prepare force=true``)."""
@@ -174,15 +181,18 @@ class PIPData:
         )
 
     # ------------------------------------------------------------------ dataloaders
-    def dataloader(self, split: str, shuffle: bool) -> DataLoader:
-        """A DataLoader of Batches over ``split`` (set up first)."""
+    def dataloader(self, split: str, shuffle: bool, every_n: int = 1) -> DataLoader:
+        """A DataLoader of Batches over ``split`` (set up first), or over its samples 0, n, 2n, ..."""
         if split not in self.datasets:
             if self.index is None:
                 raise RuntimeError("call setup() before asking for a dataloader")
             self.datasets[split] = self._dataset(split, False)
+        dataset = self.datasets[split]
+        if every_n > 1:
+            dataset = Subset(dataset, range(0, len(dataset), every_n))
         workers = self.num_workers
         return DataLoader(
-            self.datasets[split],
+            dataset,
             batch_size=self.batch_size,
             shuffle=shuffle,
             num_workers=workers,
@@ -196,4 +206,4 @@ class PIPData:
         return self.dataloader(self.train_split, shuffle=True)
 
     def val_dataloader(self) -> DataLoader:
-        return self.dataloader(self.val_split, shuffle=False)
+        return self.dataloader(self.val_split, shuffle=False, every_n=self.val_every_n)
