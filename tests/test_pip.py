@@ -154,10 +154,12 @@ def test_zero_weight_switches_a_task_off_and_missing_head_is_an_error() -> None:
         (["loss.det.velocity_shift_window=-1"], "loss.det.velocity_shift_window must be an integer >= 0"),
         (["+loss.det.moving_weight=2"], "loss.det: "),
         (["+loss.map.point_weight=2"], "loss.map: "),
+        (["loss.weights.map_seg=1.0"], "loss.weights.map_seg > 0 needs a map head with bev_segmentation=true"),
     ],
     ids=["bad-assignment", "no-anchors", "too-few-anchors", "inf-anchor", "unknown-key", "bad-frame",
          "agent-anchors-ego-decoder", "ego-anchors-agent-decoder", "agent-frame-without-anchors",
-         "det-moving-weight", "det-moving-weight-text", "det-shift-window", "unknown-det-key", "unknown-map-key"],
+         "det-moving-weight", "det-moving-weight-text", "det-shift-window", "unknown-det-key", "unknown-map-key",
+         "map-seg-without-head"],
 )
 def test_bad_loss_options_fail_when_the_module_is_built(overrides: list[str], message: str) -> None:
     """Each bad loss.motion / loss.det / loss.map value or key is a ConfigError naming the option or its group
@@ -165,6 +167,24 @@ def test_bad_loss_options_fail_when_the_module_is_built(overrides: list[str], me
     with pytest.raises(ConfigError) as err:
         build_module(compose("train", [*TINY, *overrides]))
     assert message in str(err.value)
+
+
+@pytest.mark.parametrize("head", ["maptr", "maptr_decoupled"])
+def test_map_segmentation_term_trains_the_segmentation_conv(head: str) -> None:
+    """model.map_head.bev_segmentation=true + loss.weights.map_seg: the output holds (B, 3, H_bev, W_bev)
+    logits, the loss a finite map_seg term, and its gradient reaches both convs of the head."""
+    torch.manual_seed(0)
+    module = build_module(compose("train", [*TINY, f"model/map_head={head}", "model.map_head.num_instances=6",
+                                            "model.map_head.num_points=8", "model.map_head.num_layers=2",
+                                            "model.map_head.bev_segmentation=true", "loss.weights.map_seg=1.0"]))
+    batch = collate_samples([sample(2), sample(3, num_map=0)])
+    out = module.model(batch)
+    assert out.map_bev_seg.shape == (2, 3, 16, 16)
+    losses = module.criterion(out, batch)
+    assert torch.isfinite(losses["loss/map_seg"]) and losses["loss/map_seg"] > 0
+    losses["loss/map_seg"].backward()
+    grads = [p.grad for p in module.model.map_head.seg_head.parameters()]
+    assert all(g is not None and g.abs().sum() > 0 for g in grads)
 
 
 @pytest.mark.parametrize("frame", ["ego", "agent"])

@@ -86,6 +86,8 @@ class MapHead(nn.Module):
     ``map_logits (L, B, N_I, 3)`` and ``map_pts (L, B, N_I, N_P, 2)`` (ego frame, metres),
     and the last layer's ``map_point_feats (B, N_I, N_P, C)``: the same contract for every
     map head, so the interactor, the filters and the map encoder work with any of them.
+    Optional keys: ``map_logits_aux`` / ``map_pts_aux`` (one-to-many queries, training only) and
+    ``map_bev_seg (B, 3, H_bev, W_bev)`` (a head with ``bev_segmentation``; loss term ``map_seg``).
     """
 
 

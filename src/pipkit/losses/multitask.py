@@ -1,7 +1,7 @@
 """PIP's one multi-task loss.
 
     L = λ1 det_cls + λ2 det_reg + λ3 map_cls + λ4 map_reg + λ5 mot_reg + λ_m mode_cls (+ map_dir)
-        (+ λ_h det_heatmap)
+        (+ λ_h det_heatmap) (+ map_seg, the map head's BEV segmentation)
 
 with the paper's defaults λ1..λ5 = 0.8, 0.1, 0.8, 0.4, 0.2 in ``loss.weights``. A trajectory
 decoder may add terms of its own (``TrajDecoder.loss_terms``, e.g. a goal decoder's goal
@@ -29,16 +29,17 @@ from torch import nn
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError
 from pipkit.losses.det_map import DetLoss, MapLoss
+from pipkit.losses.map_raster import map_segmentation_loss
 from pipkit.losses.motion import ANCHOR_FRAMES, ASSIGNMENTS, check_mode_assignment, motion_loss
 from pipkit.models.output import PIPOutput
 
 TASK_TERMS: dict[str, tuple[str, ...]] = {
     "det": ("det_cls", "det_reg", "det_heatmap", "det_vel_map", "det_vel_shift"),
-    "map": ("map_cls", "map_reg", "map_dir"),
+    "map": ("map_cls", "map_reg", "map_dir", "map_seg"),
     "motion": ("mot_reg", "mode_cls"),
 }
 TERMS: tuple[str, ...] = tuple(t for terms in TASK_TERMS.values() for t in terms)
-AUXILIARY_TERMS: frozenset[str] = frozenset({"det_heatmap", "det_vel_map", "det_vel_shift"})
+AUXILIARY_TERMS: frozenset[str] = frozenset({"det_heatmap", "det_vel_map", "det_vel_shift", "map_seg"})
 """Terms that train a part of a task but do not switch the task on: with det_cls = det_reg = 0
 detection is off whatever the det_heatmap weight (the multi-task ablation needs no extra key)."""
 
@@ -108,6 +109,8 @@ class MultiTaskLoss(nn.Module):
             map_args.setdefault("aux_repeat", model.map_head.aux_repeat)
         with _named_options("loss.map"):
             self.map_loss = MapLoss(model.map_range_m, **focal, **map_args) if self.active["map"] else None
+        self.focal = focal
+        self.seg_bev_range_m = _map_segmentation_range(model.map_head, self.weights["map_seg"] > 0 and self.active["map"])
         self.mode_assignment, anchors = check_motion_options(dict(motion or {}), int(getattr(model, "num_modes", 0)))
         self.anchor_frame = _anchor_frame(dict(motion or {}), getattr(model, "traj_decoder", None))
         self.register_buffer("anchors_m", anchors, persistent=False)
@@ -127,6 +130,9 @@ class MultiTaskLoss(nn.Module):
             map_terms, _ = self.map_loss(out.map_logits, out.map_pts, batch.gt_map_pts, batch.gt_map_labels,
                                          out.map_logits_aux, out.map_pts_aux)
             terms.update(map_terms)
+            if self.seg_bev_range_m is not None:
+                terms["map_seg"] = map_segmentation_loss(out.map_bev_seg, batch.gt_map_pts, batch.gt_map_labels,
+                                                         self.seg_bev_range_m, **self.focal)
         if self.active["motion"]:
             terms.update(motion_loss(out.traj, out.mode_logits, assignment, batch, decoder=self._decoder_box[0],
                                      extras=out.extras, mode_assignment=self.mode_assignment,
@@ -149,6 +155,17 @@ class MultiTaskLoss(nn.Module):
             raise ConfigError("every loss weight is 0: nothing to train")
         result["loss/total"] = total
         return result
+
+
+def _map_segmentation_range(map_head: nn.Module | None, weighted: bool) -> tuple[float, ...] | None:
+    """The BEV range ``map_seg`` draws the GT into (the map head's), or None where the term is off; a
+    weighted ``map_seg`` without a head that segments is a ConfigError."""
+    if not weighted:
+        return None
+    if not getattr(map_head, "bev_segmentation", False):
+        raise ConfigError("loss.weights.map_seg > 0 needs a map head with bev_segmentation=true "
+                          "(model.map_head.bev_segmentation=true, maptr or maptr_decoupled)")
+    return tuple(float(v) for v in map_head.bev_range_m)
 
 
 def _velocity_shift(det_head: nn.Module | None) -> dict[str, float] | None:

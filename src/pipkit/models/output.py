@@ -33,6 +33,8 @@ class PIPOutput:
             queries (``maptr_decoupled``, training mode only; MapLoss matches them to the GT
             repeated ``aux_repeat`` times); None otherwise. Never used at inference.
         map_pts_aux: ``(L_map, B, N_aux, N_P, 2)`` their points; None otherwise.
+        map_bev_seg: ``(B, 3, H_bev, W_bev)`` BEV segmentation logits of a map head with
+            ``bev_segmentation`` (the GT polylines drawn into the BEV grid, term ``map_seg``); None otherwise.
         traj: ``(B, N_A, K, T_f, 2)`` per-step offsets (metres) of each mode; cumulated and
             started at the predicted box centre at inference.
         mode_logits: ``(B, N_A, K)``.
@@ -52,6 +54,7 @@ class PIPOutput:
     map_pts: torch.Tensor | None = None
     map_logits_aux: torch.Tensor | None = None
     map_pts_aux: torch.Tensor | None = None
+    map_bev_seg: torch.Tensor | None = None
     traj: torch.Tensor | None = None
     mode_logits: torch.Tensor | None = None
     motion_map_attn: torch.Tensor | None = None

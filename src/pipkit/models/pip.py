@@ -185,6 +185,7 @@ class PIP(nn.Module):
         if maps is not None:
             out.map_logits, out.map_pts = maps["map_logits"], maps["map_pts"]
             out.map_logits_aux, out.map_pts_aux = maps.get("map_logits_aux"), maps.get("map_pts_aux")
+            out.map_bev_seg = maps.get("map_bev_seg")
         if self.has_motion:
             self._predict_motion(out, det, maps, batch)
         return out

@@ -61,6 +61,9 @@ class MapTRHead(MapHead):
         bev_range_m: (x_min, x_max, y_min, y_max) of the BEV grid; passed by the assembler.
         map_range_m: (x_min, x_max, y_min, y_max) the points may cover (data.map_range_m).
         dropout: in attention and FFN.
+        bev_segmentation: also predict ``map_bev_seg (B, num_classes, H_bev, W_bev)`` logits from
+            the BEV with a 3x3 + 1x1 conv (MapTRv2's auxiliary BEV segmentation), trained by the
+            loss term ``map_seg`` (:mod:`pipkit.losses.map_raster`).
     """
 
     layer_cls: type[MapDecoderLayer] = MapDecoderLayer
@@ -79,10 +82,16 @@ class MapTRHead(MapHead):
         bev_range_m: Sequence[float],
         map_range_m: Sequence[float],
         dropout: float = 0.1,
+        bev_segmentation: bool = False,
     ) -> None:
         super().__init__()
         init_map_head(self, embed_dims, num_instances, num_points, num_layers, num_heads, num_cross_points,
                       num_classes, bev_range_m, map_range_m, dropout)
+        self.bev_segmentation = bool(bev_segmentation)
+        self.seg_head = None
+        if self.bev_segmentation:
+            self.seg_head = nn.Sequential(nn.Conv2d(embed_dims, embed_dims, 3, padding=1), nn.ReLU(inplace=True),
+                                          nn.Conv2d(embed_dims, num_classes, 1))
         self.instance_embedding = nn.Embedding(num_instances, 2 * embed_dims)
         self.point_embedding = nn.Embedding(num_points, 2 * embed_dims)
         self.reference_points = nn.Linear(embed_dims, 2)
@@ -107,6 +116,8 @@ class MapTRHead(MapHead):
             nn.init.constant_(branch[-1].bias, bias_for_prior(0.01))
         for branch in self.reg_branches:
             nn.init.zeros_(branch[-1].bias)
+        if self.seg_head is not None:
+            nn.init.constant_(self.seg_head[-1].bias, bias_for_prior(0.01))
 
     def initial_queries(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(query_pos, query (B, N_I * N_P, C), reference (B, N_I * N_P, 2) map-normalized)``."""
@@ -124,8 +135,8 @@ class MapTRHead(MapHead):
 
         Returns:
             dict with ``map_logits (L, B, N_I, num_classes)``, ``map_pts (L, B, N_I, N_P, 2)``
-            (ego x, y in metres inside ``map_range_m``) and ``map_point_feats (B, N_I, N_P, C)``
-            (last layer).
+            (ego x, y in metres inside ``map_range_m``), ``map_point_feats (B, N_I, N_P, C)``
+            (last layer) and, with ``bev_segmentation``, ``map_bev_seg (B, num_classes, H_bev, W_bev)``.
         """
         b = bev.shape[0]
         n_i, n_p, c = self.num_instances, self.num_points, self.embed_dims
@@ -139,11 +150,14 @@ class MapTRHead(MapHead):
             all_pts.append(pts_m)
             all_logits.append(cls_branch(query.view(b, n_i, n_p, c).mean(dim=2)))
             reference = new_ref.detach()
-        return {
+        out = {
             "map_logits": torch.stack(all_logits),
             "map_pts": torch.stack(all_pts),
             "map_point_feats": query.view(b, n_i, n_p, c),
         }
+        if self.seg_head is not None:
+            out["map_bev_seg"] = self.seg_head(bev)
+        return out
 
 
 __all__ = ["MapDecoderLayer", "MapTRHead"]

@@ -132,10 +132,11 @@ class MapTRDecoupledHead(MapTRHead):
         dropout: float = 0.1,
         num_aux_instances: int | None = None,
         aux_repeat: int = 6,
+        bev_segmentation: bool = False,
     ) -> None:
         super().__init__(
             embed_dims, num_instances, num_points, num_layers, num_heads, num_cross_points, num_classes,
-            bev_range_m=bev_range_m, map_range_m=map_range_m, dropout=dropout,
+            bev_range_m=bev_range_m, map_range_m=map_range_m, dropout=dropout, bev_segmentation=bev_segmentation,
         )
         check_positive(aux_repeat=aux_repeat)
         if num_aux_instances is None:
@@ -163,7 +164,8 @@ class MapTRDecoupledHead(MapTRHead):
             dict with ``map_logits (L, B, N_I, num_classes)``, ``map_pts (L, B, N_I, N_P, 2)``
             (metres, inside ``map_range_m``), ``map_point_feats (B, N_I, N_P, C)`` (last layer,
             primary queries) and, in training mode with N_aux > 0, ``map_logits_aux (L, B, N_aux,
-            num_classes)`` and ``map_pts_aux (L, B, N_aux, N_P, 2)``.
+            num_classes)`` and ``map_pts_aux (L, B, N_aux, N_P, 2)``; with ``bev_segmentation``,
+            ``map_bev_seg (B, num_classes, H_bev, W_bev)``.
         """
         b = bev.shape[0]
         n_i, n_p, c = self.num_instances, self.num_points, self.embed_dims
@@ -191,6 +193,8 @@ class MapTRDecoupledHead(MapTRHead):
         }
         if with_aux:
             out["map_logits_aux"], out["map_pts_aux"] = logits[:, :, n_i:], pts[:, :, n_i:]
+        if self.seg_head is not None:
+            out["map_bev_seg"] = self.seg_head(bev)
         return out
 
 
