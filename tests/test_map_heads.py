@@ -46,14 +46,16 @@ def map_gt() -> tuple[list[torch.Tensor], list[torch.Tensor]]:
 def test_head_from_config_follows_the_map_head_contract(name: str) -> None:
     """model/map_head=<name> composes (with the demo's overrides) and builds through the registry; eval
     outputs are per-layer (L, B, N_I, 3) logits, (L, B, N_I, N_P, 2) finite points inside map_range_m and
-    (B, N_I, N_P, C) point features, and nothing else."""
+    (B, N_I, N_P, C) point features, and (the demo's bev_segmentation) (B, 3, H_bev, W_bev) segmentation
+    logits, nothing else."""
     cfg = compose("train", ["experiment=demo", f"model/map_head={name}", "model.embed_dims=32",
                             "model.map_head.num_instances=5", "model.map_head.num_points=4"])
     head = build("map_head", cfg.model.map_head, bev_range_m=BEV_RANGE, map_range_m=list(cfg.data.map_range_m))
     assert isinstance(head, MapHead) and head.num_instances == 5 and head.num_points == 4
     head.eval()
     out = head(torch.randn(2, 32, 16, 8))
-    assert set(out) == {"map_logits", "map_pts", "map_point_feats"}
+    assert set(out) == {"map_logits", "map_pts", "map_point_feats", "map_bev_seg"}
+    assert out["map_bev_seg"].shape == (2, 3, 16, 8)
     assert out["map_logits"].shape == (2, 2, 5, 3)  # demo: 2 layers
     assert out["map_pts"].shape == (2, 2, 5, 4, 2)
     assert out["map_point_feats"].shape == (2, 5, 4, 32)

@@ -154,7 +154,7 @@ def test_zero_weight_switches_a_task_off_and_missing_head_is_an_error() -> None:
         (["loss.det.velocity_shift_window=-1"], "loss.det.velocity_shift_window must be an integer >= 0"),
         (["+loss.det.moving_weight=2"], "loss.det: "),
         (["+loss.map.point_weight=2"], "loss.map: "),
-        (["loss.weights.map_seg=1.0"], "loss.weights.map_seg > 0 needs a map head with bev_segmentation=true"),
+        (["model.map_head.bev_segmentation=false"], "loss.weights.map_seg > 0 needs a map head with bev_segmentation=true"),
     ],
     ids=["bad-assignment", "no-anchors", "too-few-anchors", "inf-anchor", "unknown-key", "bad-frame",
          "agent-anchors-ego-decoder", "ego-anchors-agent-decoder", "agent-frame-without-anchors",
@@ -169,9 +169,9 @@ def test_bad_loss_options_fail_when_the_module_is_built(overrides: list[str], me
     assert message in str(err.value)
 
 
-@pytest.mark.parametrize("head", ["maptr", "maptr_decoupled"])
+@pytest.mark.parametrize("head", ["maptr", "maptr_decoupled", "instance"])
 def test_map_segmentation_term_trains_the_segmentation_conv(head: str) -> None:
-    """model.map_head.bev_segmentation=true + loss.weights.map_seg: the output holds (B, 3, H_bev, W_bev)
+    """model.map_head.bev_segmentation=true + loss.weights.map_seg (the demo's): the output holds (B, 3, H_bev, W_bev)
     logits, the loss a finite map_seg term, and its gradient reaches both convs of the head."""
     torch.manual_seed(0)
     module = build_module(compose("train", [*TINY, f"model/map_head={head}", "model.map_head.num_instances=6",
@@ -305,8 +305,11 @@ def test_velocity_history_hands_the_aligned_previous_bev_to_the_det_head(encoder
     the cost-volume velocity (whose zero-initialized correction passes gradient to its last conv and the
     temperature first; its loss adds det_vel_shift)."""
     torch.manual_seed(0)
+    # without the demo's map segmentation conv, whose parameters would shift the seeded init of the
+    # velocity head that the 1e-5 below was set on
     opts = ["model/det_head=detr", "model.det_head.dense_velocity=true", "model.det_head.velocity_history=true",
-            "model.det_head.velocity_from_map=true", f"model/bev_encoder={encoder}", *extra]
+            "model.det_head.velocity_from_map=true", f"model/bev_encoder={encoder}", *extra,
+            "model.map_head.bev_segmentation=false", "loss.weights.map_seg=0"]
     module = build_module(compose("train", [*TINY, *opts]))
     module.eval()
     batch = collate_samples([sample(4), sample(5)])

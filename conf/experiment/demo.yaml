@@ -65,6 +65,7 @@ model:
     num_points: 10
     num_layers: 2
     dropout: 0.0
+    bev_segmentation: true  # the BEV segmentation that loss.weights.map_seg trains (below)
 
 optim:
   lr: 1.0e-3
@@ -77,6 +78,10 @@ loss:
     # the paper's 0.4 leaves the map's point L1 (normalized coordinates) flat at 0.20 from the
     # second third of the run; 2.0 (MapTR's points : classes = 5 : 2) brings it to 0.17-0.19 (README)
     map_reg: 2.0
+    # MapTRv2's auxiliary BEV segmentation of the GT map, a dense signal for every BEV cell: map mAP
+    # on the whole val split 0.059 / 0.067 (seeds 42 / 1) against 0.027-0.040 in three runs without
+    # it; 1.0 gave 0.037 (runs S5, S5s1, S1 against D1, D2, B1 in the README)
+    map_seg: 5.0
     # the score picks among the anchors' manoeuvres: 1.0 against the default 0.5 gave fast agents'
     # best-scored mode 22.5 -> 19.6 m from the GT (runs S, T in the README; T also got 13 % more steps)
     mode_cls: 1.0

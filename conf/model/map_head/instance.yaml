@@ -9,3 +9,4 @@ num_heads: ${model.num_heads}
 num_cross_points: 4      # deformable sampling points per head
 num_classes: 3
 dropout: 0.1
+bev_segmentation: false  # also a BEV segmentation of the map (logits map_bev_seg, loss term map_seg)

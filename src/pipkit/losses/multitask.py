@@ -164,7 +164,7 @@ def _map_segmentation_range(map_head: nn.Module | None, weighted: bool) -> tuple
         return None
     if not getattr(map_head, "bev_segmentation", False):
         raise ConfigError("loss.weights.map_seg > 0 needs a map head with bev_segmentation=true "
-                          "(model.map_head.bev_segmentation=true, maptr or maptr_decoupled)")
+                          "(model.map_head.bev_segmentation=true)")
     return tuple(float(v) for v in map_head.bev_range_m)
 
 

@@ -210,6 +210,15 @@ def bias_for_prior(prior_prob: float = 0.01) -> float:
     return -math.log((1.0 - prior_prob) / prior_prob)
 
 
+def map_segmentation_conv(embed_dims: int, num_classes: int) -> nn.Sequential:
+    """BEV ``(B, C, H, W)`` -> per-class map logits ``(B, num_classes, H, W)``: a 3x3 conv, ReLU and a 1x1
+    conv whose bias starts at the 0.01 prior (MapTRv2's auxiliary BEV segmentation; loss term ``map_seg``)."""
+    conv = nn.Sequential(nn.Conv2d(embed_dims, embed_dims, 3, padding=1), nn.ReLU(inplace=True),
+                         nn.Conv2d(embed_dims, num_classes, 1))
+    nn.init.constant_(conv[-1].bias, bias_for_prior(0.01))
+    return conv
+
+
 def check_positive(**values: int) -> None:
     """Raise a ValueError naming every argument that is not a positive integer."""
     bad = [f"{k}={v}" for k, v in values.items() if int(v) != v or v <= 0]
@@ -250,6 +259,7 @@ __all__ = [
     "DecoderLayer",
     "bias_for_prior",
     "check_positive",
+    "map_segmentation_conv",
     "inverse_sigmoid",
     "metres_to_normalized",
     "mlp",

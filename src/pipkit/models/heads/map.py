@@ -24,6 +24,7 @@ from pipkit.models.heads.common import (
     bias_for_prior,
     init_map_head,
     inverse_sigmoid,
+    map_segmentation_conv,
     metres_to_normalized,
     mlp,
     normalized_to_metres,
@@ -88,10 +89,7 @@ class MapTRHead(MapHead):
         init_map_head(self, embed_dims, num_instances, num_points, num_layers, num_heads, num_cross_points,
                       num_classes, bev_range_m, map_range_m, dropout)
         self.bev_segmentation = bool(bev_segmentation)
-        self.seg_head = None
-        if self.bev_segmentation:
-            self.seg_head = nn.Sequential(nn.Conv2d(embed_dims, embed_dims, 3, padding=1), nn.ReLU(inplace=True),
-                                          nn.Conv2d(embed_dims, num_classes, 1))
+        self.seg_head = map_segmentation_conv(embed_dims, num_classes) if self.bev_segmentation else None
         self.instance_embedding = nn.Embedding(num_instances, 2 * embed_dims)
         self.point_embedding = nn.Embedding(num_points, 2 * embed_dims)
         self.reference_points = nn.Linear(embed_dims, 2)
@@ -116,8 +114,6 @@ class MapTRHead(MapHead):
             nn.init.constant_(branch[-1].bias, bias_for_prior(0.01))
         for branch in self.reg_branches:
             nn.init.zeros_(branch[-1].bias)
-        if self.seg_head is not None:
-            nn.init.constant_(self.seg_head[-1].bias, bias_for_prior(0.01))
 
     def initial_queries(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(query_pos, query (B, N_I * N_P, C), reference (B, N_I * N_P, 2) map-normalized)``."""

@@ -31,6 +31,7 @@ from pipkit.models.heads.common import (
     bias_for_prior,
     init_map_head,
     inverse_sigmoid,
+    map_segmentation_conv,
     metres_to_normalized,
     mlp,
     normalized_to_metres,
@@ -54,6 +55,8 @@ class InstanceMapHead(MapHead):
         bev_range_m: (x_min, x_max, y_min, y_max) of the BEV grid; passed by the assembler.
         map_range_m: (x_min, x_max, y_min, y_max) the points may cover (data.map_range_m).
         dropout: in attention and FFN.
+        bev_segmentation: also predict ``map_bev_seg (B, num_classes, H_bev, W_bev)`` logits from the BEV
+            (:func:`~pipkit.models.heads.common.map_segmentation_conv`; loss term ``map_seg``).
     """
 
     def __init__(
@@ -69,10 +72,13 @@ class InstanceMapHead(MapHead):
         bev_range_m: Sequence[float],
         map_range_m: Sequence[float],
         dropout: float = 0.1,
+        bev_segmentation: bool = False,
     ) -> None:
         super().__init__()
         init_map_head(self, embed_dims, num_instances, num_points, num_layers, num_heads, num_cross_points,
                       num_classes, bev_range_m, map_range_m, dropout)
+        self.bev_segmentation = bool(bev_segmentation)
+        self.seg_head = map_segmentation_conv(embed_dims, num_classes) if self.bev_segmentation else None
         if embed_dims % 4:
             raise ValueError(f"embed_dims must be divisible by 4 (sine embedding), got {embed_dims}")
         self.instance_embedding = nn.Embedding(num_instances, 2 * embed_dims)
@@ -113,8 +119,8 @@ class InstanceMapHead(MapHead):
 
         Returns:
             dict with ``map_logits (L, B, N_I, num_classes)``, ``map_pts (L, B, N_I, N_P, 2)``
-            (ego x, y in metres inside ``map_range_m``) and ``map_point_feats (B, N_I, N_P, C)``
-            (last layer).
+            (ego x, y in metres inside ``map_range_m``), ``map_point_feats (B, N_I, N_P, C)``
+            (last layer) and, with ``bev_segmentation``, ``map_bev_seg (B, num_classes, H_bev, W_bev)``.
         """
         b = bev.shape[0]
         n_i, n_p, c = self.num_instances, self.num_points, self.embed_dims
@@ -133,7 +139,10 @@ class InstanceMapHead(MapHead):
             reference = pts_uv.mean(dim=2).detach()
         index = self.point_index_embedding.weight[None, None].expand(b, n_i, n_p, c)
         feats = self.point_feats(torch.cat([query[:, :, None, :].expand(b, n_i, n_p, c), index], dim=-1))
-        return {"map_logits": torch.stack(all_logits), "map_pts": torch.stack(all_pts), "map_point_feats": feats}
+        out = {"map_logits": torch.stack(all_logits), "map_pts": torch.stack(all_pts), "map_point_feats": feats}
+        if self.seg_head is not None:
+            out["map_bev_seg"] = self.seg_head(bev)
+        return out
 
 
 __all__ = ["InstanceMapHead"]
