@@ -79,9 +79,10 @@ loss:
     # second third of the run; 2.0 (MapTR's points : classes = 5 : 2) brings it to 0.17-0.19 (README)
     map_reg: 2.0
     # MapTRv2's auxiliary BEV segmentation of the GT map, a dense signal for every BEV cell: map mAP
-    # on the whole val split 0.059 / 0.067 (seeds 42 / 1) against 0.027-0.040 in three runs without
-    # it; 1.0 gave 0.037 (runs S5, S5s1, S1 against D1, D2, B1 in the README)
-    map_seg: 5.0
+    # on the whole val split 0.108 / 0.088 (seeds 42 / 1) against 0.027-0.040 in three runs without
+    # it; 5.0 gave 0.059-0.078 in three runs, 1.0 gave 0.037 (runs S10, S5, S1 against D1, D2, B1 in
+    # the README)
+    map_seg: 10.0
     # the score picks among the anchors' manoeuvres: 1.0 against the default 0.5 gave fast agents'
     # best-scored mode 22.5 -> 19.6 m from the GT (runs S, T in the README; T also got 13 % more steps)
     mode_cls: 1.0
