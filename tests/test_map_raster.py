@@ -48,3 +48,16 @@ def test_the_loss_is_low_for_the_drawn_map_and_high_for_its_opposite() -> None:
     assert right < 1e-4 < 1.0 < wrong
     with pytest.raises(ValueError, match="map_bev_seg holds 1 samples, the batch 2"):
         map_segmentation_loss(target, pts * 2, labels * 2, RANGE)
+
+
+def test_a_batch_draws_each_sample_into_its_own_mask() -> None:
+    """Samples with and without elements: the batched targets equal each sample drawn alone."""
+    from pipkit.losses.map_raster import map_segmentation_targets
+
+    pts = [torch.tensor([[[-10.0, 1.0], [10.0, 1.0]]]), torch.zeros(0, 2, 2),
+           torch.tensor([[[-31.0, -2.0], [-31.0, 3.0]], [[-20.0, -20.0], [20.0, 20.0]]])]
+    labels = [torch.tensor([0]), torch.zeros(0, dtype=torch.long), torch.tensor([2, 1])]
+    batched = map_segmentation_targets(pts, labels, 3, GRID, RANGE)
+    alone = torch.stack([rasterize_polylines(p, lab, 3, GRID, RANGE) for p, lab in zip(pts, labels, strict=True)])
+    assert batched.shape == (3, 3, 32, 32) and torch.equal(batched, alone) and batched[1].sum() == 0
+    assert map_segmentation_targets([torch.zeros(0, 2, 2)], [torch.zeros(0, dtype=torch.long)], 3, GRID, RANGE).sum() == 0

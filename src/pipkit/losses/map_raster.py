@@ -43,8 +43,37 @@ def rasterize_polylines(
     Every segment is sampled at most half a cell apart (its end is the next segment's start), so
     the drawn line has no gap.
     """
+    owner = torch.zeros(pts_m.shape[0], dtype=torch.long, device=pts_m.device)
+    return _draw(pts_m, labels, owner, 1, num_classes, grid_hw, bev_range_m)[0]
+
+
+def map_segmentation_targets(
+    gt_map_pts: Sequence[torch.Tensor],
+    gt_map_labels: Sequence[torch.Tensor],
+    num_classes: int,
+    grid_hw: Sequence[int],
+    bev_range_m: Sequence[float],
+) -> torch.Tensor:
+    """``(B, num_classes, H, W)`` masks of B samples' GT map (:func:`rasterize_polylines` of each), drawn
+    in one pass over all the batch's polylines."""
+    b = len(gt_map_pts)
+    device = gt_map_pts[0].device if b else torch.device("cpu")
+    keep = [i for i, p in enumerate(gt_map_pts) if p.dim() == 3 and p.shape[0] > 0]
+    if not keep:
+        h, w = int(grid_hw[0]), int(grid_hw[1])
+        return torch.zeros(b, num_classes, h, w, device=device)
+    pts = torch.cat([gt_map_pts[i] for i in keep])
+    labels = torch.cat([gt_map_labels[i] for i in keep])
+    owner = torch.cat([torch.full((gt_map_pts[i].shape[0],), i, dtype=torch.long, device=device) for i in keep])
+    return _draw(pts, labels, owner, b, num_classes, grid_hw, bev_range_m)
+
+
+def _draw(pts_m: torch.Tensor, labels: torch.Tensor, owner: torch.Tensor, num_masks: int, num_classes: int,
+          grid_hw: Sequence[int], bev_range_m: Sequence[float]) -> torch.Tensor:
+    """``(num_masks, num_classes, H, W)``: polylines ``pts_m (K, N_P, 2)`` of classes ``labels (K,)`` drawn
+    into mask ``owner (K,)``, every segment sampled at most half a cell apart."""
     h, w = int(grid_hw[0]), int(grid_hw[1])
-    mask = torch.zeros(num_classes, h, w, device=pts_m.device)
+    mask = torch.zeros(num_masks, num_classes, h, w, device=pts_m.device)
     if pts_m.shape[0] == 0 or pts_m.shape[1] == 0:
         return mask
     if pts_m.shape[1] == 1:
@@ -58,22 +87,10 @@ def rasterize_polylines(
         dense = (start[:, :, None] + t[None, None, :, None] * step[:, :, None]).flatten(1, 2)
         dense = torch.cat([dense, pts_m[:, -1:]], dim=1)  # (K, S, 2) with the last point
     cell = torch.floor(ego_xy_to_cell(dense.float(), (h, w), bev_range_m) + 0.5).long()  # (K, S, 2)
-    cls = labels[:, None].expand(-1, cell.shape[1])
+    cls, who = labels[:, None].expand(-1, cell.shape[1]), owner[:, None].expand(-1, cell.shape[1])
     inside = (cell[..., 0] >= 0) & (cell[..., 0] < h) & (cell[..., 1] >= 0) & (cell[..., 1] < w)
-    mask[cls[inside], cell[..., 0][inside], cell[..., 1][inside]] = 1.0
+    mask[who[inside], cls[inside], cell[..., 0][inside], cell[..., 1][inside]] = 1.0
     return mask
-
-
-def map_segmentation_targets(
-    gt_map_pts: Sequence[torch.Tensor],
-    gt_map_labels: Sequence[torch.Tensor],
-    num_classes: int,
-    grid_hw: Sequence[int],
-    bev_range_m: Sequence[float],
-) -> torch.Tensor:
-    """``(B, num_classes, H, W)`` masks of B samples' GT map (:func:`rasterize_polylines`)."""
-    return torch.stack([rasterize_polylines(p, lab, num_classes, grid_hw, bev_range_m)
-                        for p, lab in zip(gt_map_pts, gt_map_labels, strict=True)])
 
 
 def map_segmentation_loss(
