@@ -330,6 +330,14 @@ def test_picture_options_are_checked_before_training(tmp_path: Path, tiny_synth_
     assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
 
 
+def test_a_bad_bev_rotation_is_one_line_before_any_work(tmp_path: Path, tiny_synth_root: Path) -> None:
+    """data.bev_rotation_deg past 180 is named in one line before the index is built."""
+    out = pipkit("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "data.bev_rotation_deg=200",
+                 cwd=tmp_path)
+    assert_one_line_error(out, "data.bev_rotation_deg must be a number of degrees in [0, 180], got 200")
+    assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
+
+
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it
 def test_train_fast_dev_run_predicts_and_draws(tmp_path: Path, tiny_synth_root: Path) -> None:
     """debug=fdr runs one batch through fit and predict and writes a prediction picture."""

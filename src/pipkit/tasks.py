@@ -41,6 +41,7 @@ def build_datamodule(cfg: DictConfig, lightning: bool = True):
         batch_size=data["batch_size"],
         num_workers=data["num_workers"],
         photometric_aug=data["photometric_aug"],
+        bev_rotation_deg=data.get("bev_rotation_deg", 0.0),
         synthetic=data.get("synthetic"),
         val_every_n=data.get("val_every_n", 1),
     )

@@ -16,7 +16,9 @@ import torch
 from torch.utils.data import get_worker_info
 
 from pipkit.bases import DatasetBase
-from pipkit.data.index import Index, load_index
+from pipkit.data.bev_rotation import check_max_rotation_deg, rotate_boxes, rotate_cameras, rotate_xy, yaw_se3
+from pipkit.data.index import Index, MapFiles, load_index
+from pipkit.data.map_vectors import vectorize_map
 from pipkit.data.transforms import (
     PhotometricJitter,
     img_from_ego,
@@ -65,12 +67,17 @@ class NuScenesDataset(DatasetBase):
         seed: base seed of the jitter. Draws are seeded by (worker seed or ``seed``, item
             index, per-process draw count), so a run seeded with ``seed_everything`` repeats.
         jitter: strengths of the jitter (a :class:`PhotometricJitter` or its fields).
+        bev_rotation_deg: turn each item's ego frame by a yaw drawn uniformly from
+            [-this, this] degrees (:mod:`pipkit.data.bev_rotation`; 0: off). The map is then
+            vectorized again from the root's map expansion files, loaded once per process.
+            Seeded like the jitter.
 
     Items are :class:`Sample`; ``meta`` holds ``sample_token``, ``scene_name``,
     ``timestamp_us``, ``instance_tokens`` [M], ``location``, ``frame_tokens`` [T_h],
     ``history_valid`` [T_h] (False where an earlier frame was repeated as padding) and
     ``global_from_ego`` (4x4 nested list, the current ego pose; puts predictions in the global
-    frame for the devkit).
+    frame for the devkit), and ``bev_rotation_rad`` (the yaw the item's frame is turned by; 0.0
+    without ``bev_rotation_deg``).
     """
 
     def __init__(
@@ -81,6 +88,7 @@ class NuScenesDataset(DatasetBase):
         photometric_aug: bool = False,
         seed: int = 0,
         jitter: PhotometricJitter | dict[str, float] | None = None,
+        bev_rotation_deg: float = 0.0,
     ) -> None:
         super().__init__()
         self.index = index if isinstance(index, Index) else load_index(index)
@@ -92,6 +100,11 @@ class NuScenesDataset(DatasetBase):
         self.seed = int(seed)
         self.jitter = jitter if isinstance(jitter, PhotometricJitter) else PhotometricJitter(**(jitter or {}))
         self._draws = 0
+        try:
+            self.bev_rotation_deg = check_max_rotation_deg(bev_rotation_deg)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+        self._maps = MapFiles(self.root)
 
     def __len__(self) -> int:
         return len(self.records)
@@ -131,13 +144,49 @@ class NuScenesDataset(DatasetBase):
                 proj[t, v] = img_from_ego(k, rec["cam_from_ego"][t, v].astype(np.float64))
         return imgs, proj
 
+    def _rotation_rad(self, rng: np.random.Generator | None) -> float:
+        if rng is None or self.bev_rotation_deg <= 0:
+            return 0.0
+        return float(np.radians(rng.uniform(-self.bev_rotation_deg, self.bev_rotation_deg)))
+
+    def _rotated(self, rec: dict[str, Any], arrays: dict[str, np.ndarray], yaw_rad: float) -> dict[str, np.ndarray]:
+        """``arrays`` (the sample's ego-frame arrays) in the ego frame turned by ``yaw_rad``, with
+        the map vectorized again for the turned pose (:mod:`pipkit.data.bev_rotation`)."""
+        proj, past = rotate_cameras(arrays["img_from_ego"], arrays["ego_from_past"], yaw_rad)
+        global_from_rotated = rec["global_from_ego"][-1] @ yaw_se3(yaw_rad).T
+        cfg = self.index.config
+        map_pts, map_labels = vectorize_map(
+            self._maps(rec["location"]), global_from_rotated, cfg["map_range_m"], cfg["map_num_points"]
+        )
+        return {
+            "img_from_ego": proj,
+            "ego_from_past": past,
+            "gt_boxes": rotate_boxes(arrays["gt_boxes"], yaw_rad),
+            "gt_future": rotate_xy(arrays["gt_future"], yaw_rad),
+            "gt_map_pts": map_pts,
+            "gt_map_labels": map_labels,
+            "global_from_ego": global_from_rotated,
+        }
+
     def __getitem__(self, item: int) -> Sample:
         rec = self.records[item]
-        rng = self._rng(item) if self.photometric_aug else None
-        imgs, proj = self._cameras(rec, rng)
+        rng = self._rng(item) if self.photometric_aug or self.bev_rotation_deg > 0 else None
+        yaw_rad = self._rotation_rad(rng)
+        imgs, proj = self._cameras(rec, rng if self.photometric_aug else None)
         global_from_ego = rec["global_from_ego"]  # (T_h, 4, 4), current last
         ego_from_past = invert_se3(global_from_ego[-1]) @ global_from_ego
         ego_from_past[-1] = np.eye(4)
+        arrays = {
+            "img_from_ego": proj,
+            "ego_from_past": ego_from_past.astype(np.float32),
+            "gt_boxes": rec["gt_boxes"].astype(np.float32),
+            "gt_future": rec["gt_future"].astype(np.float32),
+            "gt_map_pts": rec["gt_map_pts"].astype(np.float32),
+            "gt_map_labels": rec["gt_map_labels"].astype(np.int64),
+            "global_from_ego": global_from_ego[-1],
+        }
+        if yaw_rad:
+            arrays = self._rotated(rec, arrays, yaw_rad)
         meta = {
             "sample_token": rec["sample_token"],
             "scene_name": rec["scene_name"],
@@ -146,17 +195,18 @@ class NuScenesDataset(DatasetBase):
             "location": rec["location"],
             "frame_tokens": list(rec["frame_tokens"]),
             "history_valid": [bool(v) for v in rec["history_valid"]],
-            "global_from_ego": global_from_ego[-1].tolist(),  # 4x4, current frame (for devkit results)
+            "global_from_ego": arrays["global_from_ego"].tolist(),  # 4x4, current frame (for devkit results)
+            "bev_rotation_rad": yaw_rad,
         }
         return Sample(
             imgs=torch.from_numpy(imgs),
-            img_from_ego=torch.from_numpy(proj),
-            ego_from_past=torch.from_numpy(ego_from_past.astype(np.float32)),
-            gt_boxes=torch.from_numpy(rec["gt_boxes"].astype(np.float32)),
+            img_from_ego=torch.from_numpy(arrays["img_from_ego"]),
+            ego_from_past=torch.from_numpy(arrays["ego_from_past"]),
+            gt_boxes=torch.from_numpy(arrays["gt_boxes"]),
             gt_labels=torch.from_numpy(rec["gt_labels"].astype(np.int64)),
-            gt_future=torch.from_numpy(rec["gt_future"].astype(np.float32)),
+            gt_future=torch.from_numpy(arrays["gt_future"]),
             gt_future_valid=torch.from_numpy(rec["gt_future_valid"].astype(bool)),
-            gt_map_pts=torch.from_numpy(rec["gt_map_pts"].astype(np.float32)),
-            gt_map_labels=torch.from_numpy(rec["gt_map_labels"].astype(np.int64)),
+            gt_map_pts=torch.from_numpy(arrays["gt_map_pts"].astype(np.float32)),
+            gt_map_labels=torch.from_numpy(arrays["gt_map_labels"].astype(np.int64)),
             meta=meta,
         )

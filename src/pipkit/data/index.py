@@ -275,8 +275,9 @@ def _load_devkit(root: Path, version: str):
         ) from None
 
 
-class _Maps:
-    """NuScenesMap per location, loaded on first use."""
+class MapFiles:
+    """NuScenesMap per location of a dataset root, loaded on first use (a missing or unreadable
+    expansion file is a DataFileError naming it)."""
 
     def __init__(self, root: Path) -> None:
         self.root = root
@@ -503,7 +504,7 @@ def _sample_record(
 class _BuildContext:
     cfg: IndexConfig
     root: Path
-    maps: _Maps
+    maps: MapFiles
     check: _JpegCheck = field(default_factory=_JpegCheck)
     pos_in_scene: dict[str, int] = field(default_factory=dict)
 
@@ -570,7 +571,7 @@ def _collect(
     nusc, cfg: IndexConfig, root: Path, scene_splits: dict[str, Sequence[str]], progress: Progress | None
 ):
     """Records of every key frame of the split scenes; returns (samples, splits, skipped)."""
-    ctx = _BuildContext(cfg=cfg, root=root, maps=_Maps(root))
+    ctx = _BuildContext(cfg=cfg, root=root, maps=MapFiles(root))
     scenes = {s["name"]: s for s in nusc.scene}
     todo = [(split, scenes[n]) for split, names in scene_splits.items() for n in names if n in scenes]
     total = sum(s["nbr_samples"] for _, s in todo)
