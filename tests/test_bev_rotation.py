@@ -1,4 +1,4 @@
-"""BEV rotation augmentation (`data.bev_rotation_deg`): hand-computed box and point turns, the
+"""BEV rotation augmentation (`data.bev_rotation`): hand-computed box and point turns, the
 rotated sample seeing the same world (projections, past poses, map), and its option handling.
 
 Runs on the tiny synthetic world of the session fixture ``tiny_synth_root``.
@@ -13,7 +13,7 @@ import pytest
 import shapely
 from shapely.geometry import Point
 
-from pipkit.data.bev_rotation import rotate_boxes, rotate_cameras, rotate_xy, wrap_angle, yaw_se3
+from pipkit.data.bev_rotation import BevRotation, rotate_boxes, rotate_cameras, rotate_xy, wrap_angle, yaw_se3
 from pipkit.data.dataset import NuScenesDataset
 from pipkit.data.index import IndexConfig, MapFiles, build_index, load_index
 from pipkit.data.map_vectors import map_geometry
@@ -85,10 +85,10 @@ def test_rotated_cameras_and_past_poses_see_the_same_world(index) -> None:
 
 
 def test_rotated_sample_turns_the_gt_and_revectorizes_the_map(index) -> None:
-    """With bev_rotation_deg the item's boxes and futures are the index's turned by meta's
+    """With data.bev_rotation the item's boxes and futures are the index's turned by meta's
     bev_rotation_rad; its map lies inside the map range and on the map's own lines once taken to
     the global frame through meta's (rotated) global_from_ego; with 0 the item is the index's."""
-    ds = NuScenesDataset(index, "train", image_size=(H, W), bev_rotation_deg=45.0, seed=5)
+    ds = NuScenesDataset(index, "train", image_size=(H, W), bev_rotation={"max_deg": 45.0}, seed=5)
     plain = NuScenesDataset(index, "train", image_size=(H, W))
     item = len(ds) // 2
     rec = ds.records[item]
@@ -120,8 +120,8 @@ def test_rotated_sample_turns_the_gt_and_revectorizes_the_map(index) -> None:
 
 def test_rotation_draws_repeat_per_seed_and_vary_per_item(index) -> None:
     """Two datasets of the same seed draw the same yaw per item; the items' yaws differ and stay in range."""
-    a = NuScenesDataset(index, "train", image_size=(H, W), bev_rotation_deg=30.0, seed=11)
-    b = NuScenesDataset(index, "train", image_size=(H, W), bev_rotation_deg=30.0, seed=11)
+    a = NuScenesDataset(index, "train", image_size=(H, W), bev_rotation={"max_deg": 30.0}, seed=11)
+    b = NuScenesDataset(index, "train", image_size=(H, W), bev_rotation={"max_deg": 30.0}, seed=11)
     yaws_a = [a[i].meta["bev_rotation_rad"] for i in range(4)]
     yaws_b = [b[i].meta["bev_rotation_rad"] for i in range(4)]
     assert yaws_a == yaws_b and len(set(yaws_a)) == 4
@@ -129,20 +129,46 @@ def test_rotation_draws_repeat_per_seed_and_vary_per_item(index) -> None:
 
 
 def test_only_the_train_split_is_rotated(tiny_synth_root, tmp_path) -> None:
-    """PIPData passes bev_rotation_deg to the train dataset only: val (the fit loop, eval, predict) is not turned."""
+    """PIPData passes bev_rotation to the train dataset only: val (the fit loop, eval, predict) is not turned."""
     from pipkit.data.datamodule import PIPDataModule
 
-    dm = PIPDataModule(root=str(tiny_synth_root), cache_dir=str(tmp_path), image_size=(H, W), bev_rotation_deg=20.0)
+    dm = PIPDataModule(root=str(tiny_synth_root), cache_dir=str(tmp_path), image_size=(H, W),
+                       bev_rotation={"max_deg": 20.0, "share": 0.5})
     dm.prepare_data()
     dm.setup("fit")
-    assert dm.datasets["train"].bev_rotation_deg == 20.0
-    assert dm.datasets["val"].bev_rotation_deg == 0.0
+    assert dm.datasets["train"].bev_rotation == BevRotation(max_deg=20.0, share=0.5)
+    assert not dm.datasets["val"].bev_rotation.enabled
     assert next(iter(dm.val_dataloader())).meta[0]["bev_rotation_rad"] == 0.0
 
 
-@pytest.mark.parametrize("bad", [-1.0, 181.0, "left", True], ids=["negative", "past-180", "text", "bool"])
-def test_a_bad_rotation_is_named(tiny_synth_root, tmp_path, bad) -> None:
+@pytest.mark.parametrize(
+    ("share", "turned"), [(0.0, 0), (1.0, 40), (0.5, None)], ids=["share-0-none", "share-1-all", "share-half-some"]
+)
+def test_share_of_turned_samples(share: float, turned: int | None) -> None:
+    """share 0 turns no draw, 1 every draw, 0.5 some and not all (40 seeded draws)."""
+    rng = np.random.default_rng(0)
+    rotation = BevRotation(max_deg=30.0, share=share)
+    yaws = [rotation.draw_rad(rng) for _ in range(40)]
+    count = sum(y != 0.0 for y in yaws)
+    assert count == turned if turned is not None else 5 < count < 35
+    assert all(abs(y) <= math.radians(30.0) for y in yaws)
+
+
+@pytest.mark.parametrize(
+    ("bad", "needle"),
+    [
+        ({"max_deg": -1.0}, r"data.bev_rotation.max_deg must be a number in \[0, 180\], got -1.0"),
+        ({"max_deg": 181}, r"data.bev_rotation.max_deg must be a number in \[0, 180\], got 181"),
+        ({"max_deg": "left"}, r"data.bev_rotation.max_deg must be a number in \[0, 180\], got 'left'"),
+        ({"max_deg": 10.0, "share": 1.5}, r"data.bev_rotation.share must be a number in \[0, 1\], got 1.5"),
+        ({"max_deg": True}, r"data.bev_rotation.max_deg must be a number in \[0, 180\], got True"),
+        ({"max_degree": 10.0}, r"data.bev_rotation has unknown keys \['max_degree'\]"),
+        (30.0, r"data.bev_rotation must be a mapping with max_deg and share, got 30.0"),
+    ],
+    ids=["negative", "past-180", "text", "share-past-1", "bool", "unknown-key", "not-a-mapping"],
+)
+def test_a_bad_rotation_is_named(tiny_synth_root, tmp_path, bad, needle: str) -> None:
     from pipkit.data.datamodule import PIPDataModule
 
-    with pytest.raises(ConfigError, match=r"data.bev_rotation_deg must be a number of degrees in \[0, 180\]"):
-        PIPDataModule(root=str(tiny_synth_root), cache_dir=str(tmp_path), bev_rotation_deg=bad)
+    with pytest.raises(ConfigError, match=needle):
+        PIPDataModule(root=str(tiny_synth_root), cache_dir=str(tmp_path), bev_rotation=bad)

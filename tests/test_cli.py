@@ -331,10 +331,10 @@ def test_picture_options_are_checked_before_training(tmp_path: Path, tiny_synth_
 
 
 def test_a_bad_bev_rotation_is_one_line_before_any_work(tmp_path: Path, tiny_synth_root: Path) -> None:
-    """data.bev_rotation_deg past 180 is named in one line before the index is built."""
-    out = pipkit("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "data.bev_rotation_deg=200",
+    """data.bev_rotation.max_deg past 180 is named in one line before the index is built."""
+    out = pipkit("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "data.bev_rotation.max_deg=200",
                  cwd=tmp_path)
-    assert_one_line_error(out, "data.bev_rotation_deg must be a number of degrees in [0, 180], got 200")
+    assert_one_line_error(out, "data.bev_rotation.max_deg must be a number in [0, 180], got 200")
     assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
 
 

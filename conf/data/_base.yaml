@@ -7,7 +7,9 @@ map_range_m: [-30.0, 30.0, -15.0, 15.0]   # x_min, x_max, y_min, y_max in the eg
 map_num_points: 20              # N_P points per GT map element
 image_size: [192, 352]          # H, W after resize
 photometric_aug: false
-bev_rotation_deg: 0.0           # train samples' ego frame turned by a yaw from [-this, this] deg (0: off)
+bev_rotation:                   # train samples' ego frame turned about +z (pipkit.data.bev_rotation)
+  max_deg: 0.0                  #   by a yaw uniform in [-max_deg, max_deg] (0: off)
+  share: 1.0                    #   for this share of the samples (the others unturned)
 batch_size: 2
 num_workers: 2
 val_every_n: 1                  # the fit loop validates on every n-th val sample (eval and predict read all)

@@ -41,7 +41,7 @@ def build_datamodule(cfg: DictConfig, lightning: bool = True):
         batch_size=data["batch_size"],
         num_workers=data["num_workers"],
         photometric_aug=data["photometric_aug"],
-        bev_rotation_deg=data.get("bev_rotation_deg", 0.0),
+        bev_rotation=data.get("bev_rotation"),
         synthetic=data.get("synthetic"),
         val_every_n=data.get("val_every_n", 1),
     )
@@ -402,8 +402,8 @@ def _fit(cfg: DictConfig) -> None:
 
     init_modules = _init_from_options(cfg)  # before any data is read
     _check_picture_options(cfg)
+    dm = build_datamodule(cfg)  # its options are checked before the seed's log line; it draws nothing
     L.seed_everything(int(cfg.seed), workers=True)
-    dm = build_datamodule(cfg)
     module = build_module(cfg)
     ckpt = resolve_ckpt(cfg.ckpt_path, cfg)
     started = None

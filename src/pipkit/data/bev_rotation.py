@@ -28,8 +28,13 @@ so without it the model meets turned roads mostly at test time (README).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+
+from pipkit.errors import ConfigError
 
 
 def yaw_se3(yaw_rad: float) -> np.ndarray:
@@ -72,16 +77,43 @@ def rotate_cameras(img_from_ego: np.ndarray, ego_from_past: np.ndarray, yaw_rad:
     return proj, past
 
 
-def check_max_rotation_deg(value: object, name: str = "data.bev_rotation_deg") -> float:
-    """``value`` as a float in [0, 180] (the yaw is drawn from [-value, value] degrees), else a
-    ValueError naming ``name``."""
-    try:
-        deg = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a number of degrees in [0, 180], got {value!r}") from None
-    if isinstance(value, bool) or not 0.0 <= deg <= 180.0:
-        raise ValueError(f"{name} must be a number of degrees in [0, 180], got {value!r}")
-    return deg
+@dataclass(frozen=True)
+class BevRotation:
+    """The draw of a sample's turn: with probability ``share`` a yaw uniform in
+    [-``max_deg``, ``max_deg``] degrees, else none (``max_deg`` 0: off). A bad field is a
+    ConfigError naming ``data.bev_rotation.<field>``."""
+
+    max_deg: float = 0.0
+    share: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name, value, high in (("max_deg", self.max_deg, 180.0), ("share", self.share, 1.0)):
+            ok = isinstance(value, int | float) and not isinstance(value, bool) and 0.0 <= float(value) <= high
+            if not ok:
+                raise ConfigError(f"data.bev_rotation.{name} must be a number in [0, {high:g}], got {value!r}")
+            object.__setattr__(self, name, float(value))
+
+    @classmethod
+    def from_config(cls, value: BevRotation | Mapping[str, Any] | None) -> BevRotation:
+        """From a mapping of the fields (the ``data.bev_rotation`` node), an instance or None (off)."""
+        if value is None or isinstance(value, BevRotation):
+            return value or cls()
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"data.bev_rotation must be a mapping with max_deg and share, got {value!r}")
+        unknown = sorted(set(value) - {"max_deg", "share"})
+        if unknown:
+            raise ConfigError(f"data.bev_rotation has unknown keys {unknown} (known: max_deg, share)")
+        return cls(**dict(value))
+
+    @property
+    def enabled(self) -> bool:
+        return self.max_deg > 0.0 and self.share > 0.0
+
+    def draw_rad(self, rng: np.random.Generator) -> float:
+        """One sample's yaw (rad): 0.0 when off or not drawn for this sample."""
+        if not self.enabled or rng.uniform() >= self.share:
+            return 0.0
+        return math.radians(float(rng.uniform(-self.max_deg, self.max_deg)))
 
 
-__all__ = ["check_max_rotation_deg", "rotate_boxes", "rotate_cameras", "rotate_xy", "wrap_angle", "yaw_se3"]
+__all__ = ["BevRotation", "rotate_boxes", "rotate_cameras", "rotate_xy", "wrap_angle", "yaw_se3"]

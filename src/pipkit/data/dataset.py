@@ -16,7 +16,7 @@ import torch
 from torch.utils.data import get_worker_info
 
 from pipkit.bases import DatasetBase
-from pipkit.data.bev_rotation import check_max_rotation_deg, rotate_boxes, rotate_cameras, rotate_xy, yaw_se3
+from pipkit.data.bev_rotation import BevRotation, rotate_boxes, rotate_cameras, rotate_xy, yaw_se3
 from pipkit.data.index import Index, MapFiles, load_index
 from pipkit.data.map_vectors import vectorize_map
 from pipkit.data.transforms import (
@@ -67,8 +67,8 @@ class NuScenesDataset(DatasetBase):
         seed: base seed of the jitter. Draws are seeded by (worker seed or ``seed``, item
             index, per-process draw count), so a run seeded with ``seed_everything`` repeats.
         jitter: strengths of the jitter (a :class:`PhotometricJitter` or its fields).
-        bev_rotation_deg: turn each item's ego frame by a yaw drawn uniformly from
-            [-this, this] degrees (:mod:`pipkit.data.bev_rotation`; 0: off). The map is then
+        bev_rotation: turn items' ego frame by a yaw (a :class:`~pipkit.data.bev_rotation.BevRotation`
+            or its fields ``max_deg``, ``share``; None: off). The map of a turned item is
             vectorized again from the root's map expansion files, loaded once per process.
             Seeded like the jitter.
 
@@ -77,7 +77,7 @@ class NuScenesDataset(DatasetBase):
     ``history_valid`` [T_h] (False where an earlier frame was repeated as padding) and
     ``global_from_ego`` (4x4 nested list, the current ego pose; puts predictions in the global
     frame for the devkit), and ``bev_rotation_rad`` (the yaw the item's frame is turned by; 0.0
-    without ``bev_rotation_deg``).
+    for an item not turned).
     """
 
     def __init__(
@@ -88,7 +88,7 @@ class NuScenesDataset(DatasetBase):
         photometric_aug: bool = False,
         seed: int = 0,
         jitter: PhotometricJitter | dict[str, float] | None = None,
-        bev_rotation_deg: float = 0.0,
+        bev_rotation: BevRotation | dict[str, float] | None = None,
     ) -> None:
         super().__init__()
         self.index = index if isinstance(index, Index) else load_index(index)
@@ -100,10 +100,7 @@ class NuScenesDataset(DatasetBase):
         self.seed = int(seed)
         self.jitter = jitter if isinstance(jitter, PhotometricJitter) else PhotometricJitter(**(jitter or {}))
         self._draws = 0
-        try:
-            self.bev_rotation_deg = check_max_rotation_deg(bev_rotation_deg)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
+        self.bev_rotation = BevRotation.from_config(bev_rotation)
         self._maps = MapFiles(self.root)
 
     def __len__(self) -> int:
@@ -145,9 +142,7 @@ class NuScenesDataset(DatasetBase):
         return imgs, proj
 
     def _rotation_rad(self, rng: np.random.Generator | None) -> float:
-        if rng is None or self.bev_rotation_deg <= 0:
-            return 0.0
-        return float(np.radians(rng.uniform(-self.bev_rotation_deg, self.bev_rotation_deg)))
+        return 0.0 if rng is None else self.bev_rotation.draw_rad(rng)
 
     def _rotated(self, rec: dict[str, Any], arrays: dict[str, np.ndarray], yaw_rad: float) -> dict[str, np.ndarray]:
         """``arrays`` (the sample's ego-frame arrays) in the ego frame turned by ``yaw_rad``, with
@@ -170,7 +165,7 @@ class NuScenesDataset(DatasetBase):
 
     def __getitem__(self, item: int) -> Sample:
         rec = self.records[item]
-        rng = self._rng(item) if self.photometric_aug or self.bev_rotation_deg > 0 else None
+        rng = self._rng(item) if self.photometric_aug or self.bev_rotation.enabled else None
         yaw_rad = self._rotation_rad(rng)
         imgs, proj = self._cameras(rec, rng if self.photometric_aug else None)
         global_from_ego = rec["global_from_ego"]  # (T_h, 4, 4), current last

@@ -19,7 +19,7 @@ import torch
 from torch.utils.data import DataLoader, Subset
 
 from pipkit import registry
-from pipkit.data.bev_rotation import check_max_rotation_deg
+from pipkit.data.bev_rotation import BevRotation
 from pipkit.data.index import Index, IndexConfig, Progress, build_index, index_path, load_index
 from pipkit.data.types import collate_samples
 from pipkit.errors import ConfigError, DataError
@@ -46,8 +46,8 @@ class PIPData:
         image_size: ``(H, W)`` of the network input images.
         batch_size, num_workers: DataLoader settings; workers persist when > 0.
         photometric_aug: colour jitter on the training split only.
-        bev_rotation_deg: turn each training sample's ego frame by a yaw drawn from
-            [-this, this] degrees (:mod:`pipkit.data.bev_rotation`; 0: off); training split only.
+        bev_rotation: turn training samples' ego frame by a yaw (``max_deg``, ``share``:
+            :class:`~pipkit.data.bev_rotation.BevRotation`; None: off); training split only.
         synthetic: a ``SynthConfig`` mapping; the world is generated into
             ``cache_dir/synth-<key>`` on first use and used as the root.
         seed: base seed of the photometric jitter.
@@ -73,7 +73,7 @@ class PIPData:
         batch_size: int = 1,
         num_workers: int = 0,
         photometric_aug: bool = False,
-        bev_rotation_deg: float = 0.0,
+        bev_rotation: Mapping[str, float] | BevRotation | None = None,
         synthetic: Mapping[str, Any] | None = None,
         seed: int = 0,
         train_split: str = "train",
@@ -99,10 +99,7 @@ class PIPData:
         self.batch_size = int(batch_size)
         self.num_workers = int(num_workers)
         self.photometric_aug = bool(photometric_aug)
-        try:
-            self.bev_rotation_deg = check_max_rotation_deg(bev_rotation_deg)
-        except ValueError as exc:
-            raise ConfigError(str(exc)) from None
+        self.bev_rotation = BevRotation.from_config(bev_rotation)
         self.synthetic = dict(synthetic) if synthetic is not None else None
         self.seed = int(seed)
         self.train_split, self.val_split = train_split, val_split
@@ -167,11 +164,11 @@ class PIPData:
             path = index_path(self.index_config(), self.cache_dir)  # the files may be new
         self.index = load_index(path)
         self.datasets = {
-            self.train_split: self._dataset(self.train_split, self.photometric_aug, self.bev_rotation_deg),
-            self.val_split: self._dataset(self.val_split, False, 0.0),
+            self.train_split: self._dataset(self.train_split, self.photometric_aug, self.bev_rotation),
+            self.val_split: self._dataset(self.val_split, False, None),
         }
 
-    def _dataset(self, split: str, photometric_aug: bool, bev_rotation_deg: float):
+    def _dataset(self, split: str, photometric_aug: bool, bev_rotation: BevRotation | None):
         if self.index is not None and split in self.index.splits and not self.index.splits[split]:
             skipped = self.index.stats.get("skipped", {}) if isinstance(self.index.stats, dict) else {}
             raise DataError(
@@ -185,7 +182,7 @@ class PIPData:
             split=split,
             image_size=self.image_size,
             photometric_aug=photometric_aug,
-            bev_rotation_deg=bev_rotation_deg,
+            bev_rotation=bev_rotation,
             seed=self.seed,
         )
 
@@ -195,7 +192,7 @@ class PIPData:
         if split not in self.datasets:
             if self.index is None:
                 raise RuntimeError("call setup() before asking for a dataloader")
-            self.datasets[split] = self._dataset(split, False, 0.0)
+            self.datasets[split] = self._dataset(split, False, None)
         dataset = self.datasets[split]
         if every_n > 1:
             dataset = Subset(dataset, range(0, len(dataset), every_n))

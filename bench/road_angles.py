@@ -1,0 +1,62 @@
+"""How far the roads of each split lie off the ego's axes, from the prepared index's GT dividers.
+
+    python bench/road_angles.py                                # experiment=demo's data
+    python bench/road_angles.py --override data.synthetic.seed=1
+
+For each key frame: the length-weighted mean, over its GT divider segments, of each segment's
+angle to the nearest ego axis (0 deg: along x or y; 45 deg: diagonal); a frame without a divider
+counts as unknown. Prints, per split, the quantiles of that angle and the share of frames past 10
+and 20 deg: what ``data.bev_rotation_deg`` is for where val turns more than train. Nothing is
+trained or written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+
+from pipkit.config import compose
+from pipkit.data.classes import MAP_CLASS_INDEX
+from pipkit.tasks import build_datamodule
+
+
+def off_axis_deg(map_pts: np.ndarray, map_labels: np.ndarray) -> float:
+    """Length-weighted mean angle (deg, in [0, 45]) of the dividers' segments to the nearest ego
+    axis, or NaN without a divider. ``map_pts (K_m, N_P, 2)``, ``map_labels (K_m,)``."""
+    lines = map_pts[map_labels == MAP_CLASS_INDEX["divider"]]
+    if len(lines) == 0:
+        return float("nan")
+    seg = np.diff(lines, axis=1).reshape(-1, 2)
+    length = np.linalg.norm(seg, axis=1)
+    if length.sum() <= 0:
+        return float("nan")
+    angle = np.mod(np.arctan2(seg[:, 1], seg[:, 0]), math.pi / 2)
+    angle = np.minimum(angle, math.pi / 2 - angle)
+    return math.degrees(float((angle * length).sum() / length.sum()))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
+    args = parser.parse_args()
+    cfg = compose("train", ["experiment=demo", "data.num_workers=0", *args.override])
+    dm = build_datamodule(cfg, lightning=False)
+    dm.setup("fit")
+    print("| split | frames | with a divider | median (deg) | 90th pct (deg) | share > 10 deg | share > 20 deg |")
+    print("|---|---|---|---|---|---|---|")
+    for split in sorted(dm.index.splits):
+        records = dm.index.split(split)
+        deg = np.array([off_axis_deg(r["gt_map_pts"], r["gt_map_labels"]) for r in records])
+        known = deg[np.isfinite(deg)]
+        if len(known) == 0:
+            print(f"| {split} | {len(records)} | 0 | – | – | – | – |")
+            continue
+        q50, q90 = np.percentile(known, [50, 90])
+        print(f"| {split} | {len(records)} | {len(known)} | {q50:.1f} | {q90:.1f} | {np.mean(known > 10):.3f} | "
+              f"{np.mean(known > 20):.3f} |")
+
+
+if __name__ == "__main__":
+    main()
