@@ -36,6 +36,14 @@ data:
   # the fit loop's validation reads val samples 0, 6, 12, ...: the 20 batches of limit_val_batches
   # then span all 6 val scenes (40 samples) instead of the first scene's first 40 key frames
   val_every_n: 6
+  # half the training samples seen from an ego frame turned by up to 30 deg (the map vectorized again):
+  # train has few roads off the ego's axes (5 % of its frames past 20 deg, val 18 %, bench/road_angles.py).
+  # Fast agents' best-scored mode 18.5-19.7 -> 14.5-16.6 m from the GT in three runs, map mAP
+  # 0.088-0.108 -> 0.063-0.073; the best of 6 and the slow agents' paths lose a little. share 1.0
+  # gains on every motion column but leaves map mAP at 0.03 (runs R30h, R30, S10 in the README)
+  bev_rotation:
+    max_deg: 30.0
+    share: 0.5
 
 model:
   embed_dims: 64
