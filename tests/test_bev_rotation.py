@@ -13,7 +13,7 @@ import pytest
 import shapely
 from shapely.geometry import Point
 
-from pipkit.data.bev_rotation import BevRotation, rotate_boxes, rotate_cameras, rotate_xy, wrap_angle, yaw_se3
+from pipkit.data.bev_rotation import BevRotation, rotate_boxes, rotate_cameras, rotate_xy, yaw_se3
 from pipkit.data.dataset import NuScenesDataset
 from pipkit.data.index import IndexConfig, MapFiles, build_index, load_index
 from pipkit.data.map_vectors import map_geometry
@@ -41,15 +41,9 @@ def index(tiny_synth_root, tmp_path_factory):
     ids=["quarter-turn", "half-turn", "yaw-wraps"],
 )
 def test_rotate_boxes_hand_cases(box, yaw_deg, expected) -> None:
-    """Centre and velocity turn about the origin, z and size stay, yaw adds the turn wrapped to (-pi, pi]."""
+    """Centre and velocity turn about the origin, z and size stay, yaw adds the turn wrapped to [-pi, pi)."""
     out = rotate_boxes(np.array([box], np.float64), math.radians(yaw_deg))
     np.testing.assert_allclose(out[0], expected, atol=1e-9)
-
-
-def test_wrap_angle_range() -> None:
-    """(-pi, pi]: pi stays pi, -pi becomes pi, 3 pi / 2 becomes -pi / 2."""
-    np.testing.assert_allclose(wrap_angle(np.array([math.pi, -math.pi, 1.5 * math.pi, 0.2])),
-                               [math.pi, math.pi, -0.5 * math.pi, 0.2], atol=1e-12)
 
 
 def _pixel(img_from_ego: np.ndarray, xyz: np.ndarray) -> np.ndarray:

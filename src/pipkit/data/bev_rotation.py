@@ -12,7 +12,7 @@ rotated one):
 - each history frame's projection ``img_from_ego`` becomes ``img_from_ego @ R^-1`` (the past
   frames are turned by the same R, so the BEV encoder's warp stays consistent);
 - ``ego_from_past`` becomes ``R @ ego_from_past @ R^-1``;
-- boxes: centre (x, y) and velocity turned by R, yaw + theta (wrapped to (-pi, pi]), z and
+- boxes: centre (x, y) and velocity turned by R, yaw + theta (wrapped to [-pi, pi)), z and
   size kept; future positions turned by R;
 - the map is vectorized again for the pose ``global_from_ego @ R^-1``
   (:func:`pipkit.data.map_vectors.vectorize_map`): the patch is axis-aligned with the rotated
@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from pipkit.errors import ConfigError
+from pipkit.geometry import wrap_angle
 
 
 def yaw_se3(yaw_rad: float) -> np.ndarray:
@@ -52,14 +53,9 @@ def rotate_xy(xy: np.ndarray, yaw_rad: float) -> np.ndarray:
     return np.stack([c * x - s * y, s * x + c * y], axis=-1).astype(xy.dtype, copy=False)
 
 
-def wrap_angle(angle_rad: np.ndarray) -> np.ndarray:
-    """Angles wrapped to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - angle_rad, 2.0 * np.pi)
-
-
 def rotate_boxes(boxes: np.ndarray, yaw_rad: float) -> np.ndarray:
     """``(M, 9)`` boxes (x, y, z, w, l, h, yaw, vx, vy; :data:`pipkit.data.types.BOX_FIELDS`) in
-    the frame turned by ``yaw_rad``: centre and velocity turned, yaw + ``yaw_rad`` wrapped."""
+    the frame turned by ``yaw_rad``: centre and velocity turned, yaw + ``yaw_rad`` wrapped to [-pi, pi)."""
     out = np.array(boxes, copy=True)
     out[:, 0:2] = rotate_xy(boxes[:, 0:2], yaw_rad)
     out[:, 6] = wrap_angle(boxes[:, 6] + yaw_rad)
@@ -116,4 +112,4 @@ class BevRotation:
         return math.radians(float(rng.uniform(-self.max_deg, self.max_deg)))
 
 
-__all__ = ["BevRotation", "rotate_boxes", "rotate_cameras", "rotate_xy", "wrap_angle", "yaw_se3"]
+__all__ = ["BevRotation", "rotate_boxes", "rotate_cameras", "rotate_xy", "yaw_se3"]
