@@ -1,0 +1,46 @@
+"""Time to read one training item, with and without the BEV rotation (``data.bev_rotation``).
+
+    python bench/bench_dataset.py                 # experiment=demo's data, 40 items, max_deg 30
+    python bench/bench_dataset.py --items 100 --max-deg 45
+
+Reads the same train items in one process (images decoded and resized, GT from the index) with
+``bev_rotation`` off and with every item turned (share 1.0), and prints a table of the median and
+mean milliseconds per item: the difference is the turn, almost all of it the map vectorized again.
+Nothing is trained or written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+from pipkit.config import compose
+from pipkit.data.dataset import NuScenesDataset
+from pipkit.tasks import build_datamodule
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--items", type=int, default=40)
+    parser.add_argument("--max-deg", type=float, default=30.0)
+    parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
+    args = parser.parse_args()
+    cfg = compose("train", ["experiment=demo", "data.num_workers=0", *args.override])
+    dm = build_datamodule(cfg, lightning=False)
+    dm.setup("fit")
+    print("| bev_rotation | items | median (ms) | mean (ms) |\n|---|---|---|---|")
+    for label, rotation in (("off", None), (f"max_deg {args.max_deg:g}, share 1", {"max_deg": args.max_deg})):
+        ds = NuScenesDataset(dm.index, "train", image_size=tuple(cfg.data.image_size), bev_rotation=rotation)
+        ds[0]  # loads the map files once
+        step = max(1, len(ds) // args.items)
+        times = []
+        for i in range(0, step * args.items, step):
+            start = time.perf_counter()
+            ds[i % len(ds)]
+            times.append(1e3 * (time.perf_counter() - start))
+        print(f"| {label} | {len(times)} | {statistics.median(times):.1f} | {statistics.fmean(times):.1f} |")
+
+
+if __name__ == "__main__":
+    main()
