@@ -19,6 +19,7 @@ import numpy as np
 
 from pipkit.config import compose
 from pipkit.data.classes import MAP_CLASS_INDEX
+from pipkit.geometry import yaw_from_rotation
 from pipkit.tasks import build_datamodule
 
 
@@ -37,6 +38,12 @@ def off_axis_deg(map_pts: np.ndarray, map_labels: np.ndarray) -> float:
     return math.degrees(float((angle * length).sum() / length.sum()))
 
 
+def axis_offset_deg(yaw_rad: float) -> float:
+    """The angle (deg, in [0, 45]) from ``yaw_rad`` to the nearest axis of its frame."""
+    folded = math.fmod(yaw_rad, math.pi / 2) % (math.pi / 2)
+    return math.degrees(min(folded, math.pi / 2 - folded))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
@@ -44,18 +51,20 @@ def main() -> None:
     cfg = compose("train", ["experiment=demo", "data.num_workers=0", *args.override])
     dm = build_datamodule(cfg, lightning=False)
     dm.setup("fit")
-    print("| split | frames | with a divider | median (deg) | 90th pct (deg) | share > 10 deg | share > 20 deg |")
-    print("|---|---|---|---|---|---|---|")
+    print("| split | frames | with a divider | median (deg) | 90th pct (deg) | share > 10 deg | share > 20 deg "
+          "| ego heading > 20 deg off the map axes |")
+    print("|---|---|---|---|---|---|---|---|")
     for split in sorted(dm.index.splits):
         records = dm.index.split(split)
         deg = np.array([off_axis_deg(r["gt_map_pts"], r["gt_map_labels"]) for r in records])
         known = deg[np.isfinite(deg)]
+        ego = np.mean([axis_offset_deg(yaw_from_rotation(r["global_from_ego"][-1])) > 20 for r in records])
         if len(known) == 0:
-            print(f"| {split} | {len(records)} | 0 | – | – | – | – |")
+            print(f"| {split} | {len(records)} | 0 | – | – | – | – | {ego:.3f} |")
             continue
         q50, q90 = np.percentile(known, [50, 90])
         print(f"| {split} | {len(records)} | {len(known)} | {q50:.1f} | {q90:.1f} | {np.mean(known > 10):.3f} | "
-              f"{np.mean(known > 20):.3f} |")
+              f"{np.mean(known > 20):.3f} | {ego:.3f} |")
 
 
 if __name__ == "__main__":

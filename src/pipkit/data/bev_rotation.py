@@ -21,8 +21,9 @@ rotated one):
   leave corners outside the patch and cut-offs at the old edges.
 
 Why here: in the default synthetic world 5 % of the train samples have roads more than 20 deg
-off the ego's axes, against 18 % of the val samples (val's map is a layout no train scene saw),
-so without it the model meets turned roads mostly at test time (README).
+off the ego's axes, against 18 % of the val samples (its street grids are axis-aligned, so these
+are the frames where the ego turns, and val's egos turn more), so without it the model meets
+turned roads mostly at test time (README).
 """
 
 from __future__ import annotations
