@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections import Counter
 
 import torch
 from diagnose_agents import checkpoint_and_data
@@ -30,6 +31,7 @@ from pipkit.metrics.map_ap import MapAP
 from pipkit.models.postprocess import postprocess
 
 DIVIDER = 0  # pipkit.data.classes.MAP_CLASSES[0]
+LENIENT_M = (1.0, 2.0, 3.0)
 
 
 def segment_turns_deg(pts: torch.Tensor) -> torch.Tensor:
@@ -54,9 +56,9 @@ def main() -> None:
     args = parser.parse_args()
     model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
     loader = dm.dataloader(args.split, shuffle=True)
-    strict, lenient = MapAP(), MapAP(thresholds_m=(1.0, 2.0, 3.0))
-    by_angle = {"straight": (MapAP(), MapAP(thresholds_m=(1.0, 2.0, 3.0)), [0]),
-                "turned": (MapAP(), MapAP(thresholds_m=(1.0, 2.0, 3.0)), [0])}
+    strict, lenient = MapAP(), MapAP(thresholds_m=LENIENT_M)
+    by_angle = {group: (MapAP(), MapAP(thresholds_m=LENIENT_M)) for group in ("straight", "turned")}
+    counts = Counter()
     turns: list[torch.Tensor] = []
     seen = 0
     with torch.no_grad():
@@ -69,10 +71,10 @@ def main() -> None:
             if args.turned_deg is not None:
                 for m, t in zip(maps, targets, strict=True):
                     deg = off_axis_deg(t["pts"].numpy(), t["labels"].numpy())
-                    group = by_angle["turned" if deg >= args.turned_deg else "straight"]  # NaN: straight
-                    group[0].update([m], [t])
-                    group[1].update([m], [t])
-                    group[2][0] += 1
+                    group = "turned" if deg >= args.turned_deg else "straight"  # NaN: straight
+                    for metric in by_angle[group]:
+                        metric.update([m], [t])
+                    counts[group] += 1
             for p in preds:
                 keep = (p.map_scores >= args.min_score) & (p.map_labels == DIVIDER)
                 turns.append(segment_turns_deg(p.map_pts[keep]))
@@ -86,11 +88,11 @@ def main() -> None:
                               if k.startswith("map_AP_") and "@" not in k)
         print(f"{name}: mAP {values['map_mAP']:.3f} ({per_class})")
     if args.turned_deg is not None:
-        for group, (g_strict, g_lenient, count) in by_angle.items():
-            if count[0] == 0:
+        for group, (g_strict, g_lenient) in by_angle.items():
+            if counts[group] == 0:
                 print(f"{group} roads (< / >= {args.turned_deg:g} deg off the ego axes): no sample")
                 continue
-            print(f"{group} roads (< / >= {args.turned_deg:g} deg off the ego axes), {count[0]} samples: "
+            print(f"{group} roads (< / >= {args.turned_deg:g} deg off the ego axes), {counts[group]} samples: "
                   f"mAP {g_strict.compute()['map_mAP']:.3f}, lenient {g_lenient.compute()['map_mAP']:.3f}")
     t = torch.cat(turns) if turns else torch.zeros(0)
     if len(t):

@@ -141,9 +141,6 @@ class NuScenesDataset(DatasetBase):
                 proj[t, v] = img_from_ego(k, rec["cam_from_ego"][t, v].astype(np.float64))
         return imgs, proj
 
-    def _rotation_rad(self, rng: np.random.Generator | None) -> float:
-        return 0.0 if rng is None else self.bev_rotation.draw_rad(rng)
-
     def _rotated(self, rec: dict[str, Any], arrays: dict[str, np.ndarray], yaw_rad: float) -> dict[str, np.ndarray]:
         """``arrays`` (the sample's ego-frame arrays) in the ego frame turned by ``yaw_rad``, with
         the map vectorized again for the turned pose (:mod:`pipkit.data.bev_rotation`)."""
@@ -166,7 +163,7 @@ class NuScenesDataset(DatasetBase):
     def __getitem__(self, item: int) -> Sample:
         rec = self.records[item]
         rng = self._rng(item) if self.photometric_aug or self.bev_rotation.enabled else None
-        yaw_rad = self._rotation_rad(rng)
+        yaw_rad = 0.0 if rng is None else self.bev_rotation.draw_rad(rng)
         imgs, proj = self._cameras(rec, rng if self.photometric_aug else None)
         global_from_ego = rec["global_from_ego"]  # (T_h, 4, 4), current last
         ego_from_past = invert_se3(global_from_ego[-1]) @ global_from_ego
