@@ -3,6 +3,7 @@
     python bench/diagnose_map.py CKPT                  # val split, 120 samples
     python bench/diagnose_map.py CKPT --samples 40 --split train
     python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20   # straight and turned roads apart
+    python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20 --turn-deg 25  # every sample turned by 25 deg
 
 On the same samples as ``diagnose_agents.py`` (its fixed seed and data set-up) it prints the map AP
 under MapTR's chamfer thresholds (0.5, 1.0, 1.5 m, the in-loop ``val/map_mAP``) and under lenient
@@ -12,7 +13,11 @@ turn between consecutive segments in degrees: a straight GT lane turns by 0, a j
 tens of degrees at most of its points. With ``--turned-deg D`` the AP is also given apart for the
 samples whose GT dividers lie less and at least D degrees off the ego's axes
 (:func:`road_angles.off_axis_deg`): where the ego turns, a map drawn along the ego's own axes
-scores on the straight samples only.
+scores on the straight samples only. ``--turn-deg A`` shows every sample from an ego frame turned by
+A degrees (``data.bev_rotation``'s turn, fixed): the same places with their roads off the axes, which
+tells a map that fails on the angle from one that fails on the places where the ego turns. For a head
+with a BEV segmentation the IoU of its cells (sigmoid >= 0.5) against the rasterized GT is given per
+class, in each group.
 """
 
 from __future__ import annotations
@@ -20,17 +25,23 @@ from __future__ import annotations
 import argparse
 import math
 from collections import Counter
+from collections.abc import Sequence
 
 import torch
 from diagnose_agents import checkpoint_and_data
 from road_angles import off_axis_deg
 
+from pipkit.data.bev_rotation import BevRotation
+from pipkit.data.classes import MAP_CLASSES
+from pipkit.data.types import Batch
 from pipkit.errors import PipkitError
+from pipkit.losses.map_raster import map_segmentation_targets
 from pipkit.metrics.evaluator import batch_targets
 from pipkit.metrics.map_ap import MapAP
+from pipkit.models.output import PIPOutput
 from pipkit.models.postprocess import postprocess
 
-DIVIDER = 0  # pipkit.data.classes.MAP_CLASSES[0]
+DIVIDER = MAP_CLASSES.index("divider")
 LENIENT_M = (1.0, 2.0, 3.0)
 
 
@@ -45,6 +56,37 @@ def segment_turns_deg(pts: torch.Tensor) -> torch.Tensor:
     return turn.abs().flatten() * 180.0 / math.pi
 
 
+class FixedTurn(BevRotation):
+    """Every sample turned by exactly ``max_deg`` degrees (a diagnosis, not a training draw)."""
+
+    def draw_rad(self, rng: object) -> float:
+        return math.radians(self.max_deg)
+
+
+class SegmentationIoU:
+    """Per-class IoU of BEV segmentation logits (sigmoid >= 0.5) against rasterized GT, summed over samples."""
+
+    def __init__(self, num_classes: int) -> None:
+        self.counts = torch.zeros(num_classes, 3)  # true positives, false positives, false negatives
+
+    def update(self, logits: torch.Tensor, target: torch.Tensor) -> None:
+        """``logits, target (C, H, W)``."""
+        pred, gt = logits.sigmoid() >= 0.5, target >= 0.5
+        self.counts += torch.stack([(pred & gt).flatten(1).sum(1), (pred & ~gt).flatten(1).sum(1),
+                                    (~pred & gt).flatten(1).sum(1)], dim=1).float()
+
+    def compute(self) -> torch.Tensor:
+        return self.counts[:, 0] / self.counts.sum(dim=1).clamp(min=1.0)
+
+
+def seg_targets(out: PIPOutput, batch: Batch, bev_range_m: Sequence[float]) -> torch.Tensor | None:
+    """``(B, C, H, W)`` rasterized GT map for a head with a BEV segmentation, else None."""
+    if out.map_bev_seg is None:
+        return None
+    c, h, w = out.map_bev_seg.shape[1:]
+    return map_segmentation_targets(batch.gt_map_pts, batch.gt_map_labels, c, (h, w), bev_range_m)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("ckpt")
@@ -53,9 +95,17 @@ def main() -> None:
     parser.add_argument("--min-score", type=float, default=0.3)
     parser.add_argument("--turned-deg", type=float, default=None,
                         help="also score the samples with roads less and at least this far off the ego axes apart")
+    parser.add_argument("--turn-deg", type=float, default=0.0,
+                        help="show every sample from an ego frame turned by this many degrees (0, the default: as recorded)")
     args = parser.parse_args()
+    if not 0.0 <= args.turn_deg <= 180.0:
+        raise SystemExit(f"diagnose_map: --turn-deg must be in [0, 180], got {args.turn_deg:g}")
     model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
     loader = dm.dataloader(args.split, shuffle=True)
+    if args.turn_deg > 0.0:
+        dm.datasets[args.split].bev_rotation = FixedTurn(max_deg=args.turn_deg)
+    seg_range_m = getattr(model.map_head, "bev_range_m", None)
+    seg_iou = {group: SegmentationIoU(len(MAP_CLASSES)) for group in ("all", "straight", "turned")}
     strict, lenient = MapAP(), MapAP(thresholds_m=LENIENT_M)
     by_angle = {group: (MapAP(), MapAP(thresholds_m=LENIENT_M)) for group in ("straight", "turned")}
     counts = Counter()
@@ -63,25 +113,31 @@ def main() -> None:
     seen = 0
     with torch.no_grad():
         for batch in loader:
-            preds = postprocess(model(batch), batch.meta)
+            out = model(batch)
+            preds = postprocess(out, batch.meta)
             targets = [t["map"] for t in batch_targets(batch)]
             maps = [{"pts": p.map_pts, "scores": p.map_scores, "labels": p.map_labels} for p in preds]
             strict.update(maps, targets)
             lenient.update(maps, targets)
-            if args.turned_deg is not None:
-                for m, t in zip(maps, targets, strict=True):
-                    deg = off_axis_deg(t["pts"].numpy(), t["labels"].numpy())
-                    group = "turned" if deg >= args.turned_deg else "straight"  # NaN: straight
+            seg_gt = seg_targets(out, batch, seg_range_m)
+            for b, (m, t) in enumerate(zip(maps, targets, strict=True)):
+                deg = off_axis_deg(t["pts"].numpy(), t["labels"].numpy())
+                group = "turned" if args.turned_deg is not None and deg >= args.turned_deg else "straight"
+                if args.turned_deg is not None:  # NaN (no divider): straight
                     for metric in by_angle[group]:
                         metric.update([m], [t])
                     counts[group] += 1
+                if seg_gt is not None:
+                    for g in ("all", group) if args.turned_deg is not None else ("all",):
+                        seg_iou[g].update(out.map_bev_seg[b], seg_gt[b])
             for p in preds:
                 keep = (p.map_scores >= args.min_score) & (p.map_labels == DIVIDER)
                 turns.append(segment_turns_deg(p.map_pts[keep]))
             seen += len(preds)
             if seen >= args.samples:
                 break
-    print(f"map of {args.ckpt}, {args.split}, {seen} samples")
+    turned_by = f", every sample turned by {args.turn_deg:g} deg" if args.turn_deg > 0.0 else ""
+    print(f"map of {args.ckpt}, {args.split}, {seen} samples{turned_by}")
     for name, metric in (("MapTR thresholds 0.5 / 1 / 1.5 m", strict), ("lenient thresholds 1 / 2 / 3 m", lenient)):
         values = metric.compute()
         per_class = ", ".join(f"{k.removeprefix('map_AP_')} {v:.3f}" for k, v in values.items()
@@ -94,6 +150,11 @@ def main() -> None:
                 continue
             print(f"{group} roads (< / >= {args.turned_deg:g} deg off the ego axes), {counts[group]} samples: "
                   f"mAP {g_strict.compute()['map_mAP']:.3f}, lenient {g_lenient.compute()['map_mAP']:.3f}")
+    if seg_range_m is not None and seg_iou["all"].counts.sum() > 0:
+        for group, metric in seg_iou.items():
+            if metric.counts.sum() > 0:
+                iou = ", ".join(f"{name} {v:.3f}" for name, v in zip(MAP_CLASSES, metric.compute().tolist(), strict=True))
+                print(f"BEV segmentation IoU (sigmoid >= 0.5), {group} samples: {iou}")
     t = torch.cat(turns) if turns else torch.zeros(0)
     if len(t):
         print(f"dividers scored >= {args.min_score:g}: {len(t)} turns between segments, median {t.median():.1f} deg, "
