@@ -395,14 +395,18 @@ def train(cfg: DictConfig) -> None:
 
 
 def _fit(cfg: DictConfig) -> None:
+    # The options a user mistypes most are checked before any data is read and before Lightning's
+    # import (15 s on a slow 2-core machine): the data options by the same class without Lightning.
+    init_modules = _init_from_options(cfg)
+    _check_picture_options(cfg)
+    build_datamodule(cfg, lightning=False)
+
     import lightning as L
 
     from pipkit.training.launch import close_loggers
     from pipkit.training.loggers import log_run_info, remember_run_id
 
-    init_modules = _init_from_options(cfg)  # before any data is read
-    _check_picture_options(cfg)
-    dm = build_datamodule(cfg)  # its options are checked before the seed's log line; it draws nothing
+    dm = build_datamodule(cfg)  # it draws nothing: the seed's log line comes after it
     L.seed_everything(int(cfg.seed), workers=True)
     module = build_module(cfg)
     ckpt = resolve_ckpt(cfg.ckpt_path, cfg)
