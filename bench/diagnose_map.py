@@ -4,6 +4,7 @@
     python bench/diagnose_map.py CKPT --samples 40 --split train
     python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20   # straight and turned roads apart
     python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20 --turn-deg 25  # every sample turned by 25 deg
+    python bench/diagnose_map.py CKPT --samples 240 --blind   # each image replaced by its mean colour
 
 On the same samples as ``diagnose_agents.py`` (its fixed seed and data set-up) it prints the map AP
 under MapTR's chamfer thresholds (0.5, 1.0, 1.5 m, the in-loop ``val/map_mAP``) and under lenient
@@ -17,12 +18,15 @@ scores on the straight samples only. ``--turn-deg A`` shows every sample from an
 A degrees (``data.bev_rotation``'s turn, fixed): the same places with their roads off the axes, which
 tells a map that fails on the angle from one that fails on the places where the ego turns. For a head
 with a BEV segmentation the IoU of its cells (sigmoid >= 0.5) against the rasterized GT is given per
-class, in each group.
+class, in each group. ``--blind`` replaces every image by its mean colour (the cameras' poses are
+kept): what the map scores without reading the images, the prior of its queries and of the
+ego's place on the road.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 from collections import Counter
 from collections.abc import Sequence
@@ -87,6 +91,11 @@ def seg_targets(out: PIPOutput, batch: Batch, bev_range_m: Sequence[float]) -> t
     return map_segmentation_targets(batch.gt_map_pts, batch.gt_map_labels, c, (h, w), bev_range_m)
 
 
+def blinded(batch: Batch) -> Batch:
+    """``batch`` with each image ``(3, H, W)`` replaced by its per-channel mean."""
+    return dataclasses.replace(batch, imgs=batch.imgs.mean(dim=(-2, -1), keepdim=True).expand_as(batch.imgs))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("ckpt")
@@ -97,6 +106,7 @@ def main() -> None:
                         help="also score the samples with roads less and at least this far off the ego axes apart")
     parser.add_argument("--turn-deg", type=float, default=0.0,
                         help="show every sample from an ego frame turned by this many degrees (0, the default: as recorded)")
+    parser.add_argument("--blind", action="store_true", help="replace every image by its mean colour")
     args = parser.parse_args()
     if not 0.0 <= args.turn_deg <= 180.0:
         raise SystemExit(f"diagnose_map: --turn-deg must be in [0, 180], got {args.turn_deg:g}")
@@ -113,7 +123,7 @@ def main() -> None:
     seen = 0
     with torch.no_grad():
         for batch in loader:
-            out = model(batch)
+            out = model(blinded(batch) if args.blind else batch)
             preds = postprocess(out, batch.meta)
             targets = [t["map"] for t in batch_targets(batch)]
             maps = [{"pts": p.map_pts, "scores": p.map_scores, "labels": p.map_labels} for p in preds]
@@ -137,7 +147,8 @@ def main() -> None:
             if seen >= args.samples:
                 break
     turned_by = f", every sample turned by {args.turn_deg:g} deg" if args.turn_deg > 0.0 else ""
-    print(f"map of {args.ckpt}, {args.split}, {seen} samples{turned_by}")
+    blind = ", every image replaced by its mean colour" if args.blind else ""
+    print(f"map of {args.ckpt}, {args.split}, {seen} samples{turned_by}{blind}")
     for name, metric in (("MapTR thresholds 0.5 / 1 / 1.5 m", strict), ("lenient thresholds 1 / 2 / 3 m", lenient)):
         values = metric.compute()
         per_class = ", ".join(f"{k.removeprefix('map_AP_')} {v:.3f}" for k, v in values.items()

@@ -2,18 +2,22 @@
 
     python bench/road_angles.py                                # experiment=demo's data
     python bench/road_angles.py --override data.synthetic.seed=1
+    python bench/road_angles.py --per-scene                    # also each scene's count of turned frames
 
 For each key frame: the length-weighted mean, over its GT divider segments, of each segment's
 angle to the nearest ego axis (0 deg: along x or y; 45 deg: diagonal); a frame without a divider
 counts as unknown. Prints, per split, the quantiles of that angle and the share of frames past 10
-and 20 deg: what ``data.bev_rotation_deg`` is for where val turns more than train. Nothing is
-trained or written.
+and 20 deg: what ``data.bev_rotation`` is for where val turns more than train. With
+``--per-scene`` it also prints, per split, each scene's number of key frames whose ego heading is
+more than 20 deg off the map's axes: whether a split's share comes from all its scenes or a few.
+Nothing is trained or written.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+from collections import Counter
 
 import numpy as np
 
@@ -47,6 +51,8 @@ def axis_offset_deg(yaw_rad: float) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
+    parser.add_argument("--per-scene", action="store_true",
+                        help="also print each scene's number of key frames with the ego > 20 deg off the map axes")
     args = parser.parse_args()
     cfg = compose("train", ["experiment=demo", "data.num_workers=0", *args.override])
     dm = build_datamodule(cfg, lightning=False)
@@ -65,6 +71,20 @@ def main() -> None:
         q50, q90 = np.percentile(known, [50, 90])
         print(f"| {split} | {len(records)} | {len(known)} | {q50:.1f} | {q90:.1f} | {np.mean(known > 10):.3f} | "
               f"{np.mean(known > 20):.3f} | {ego:.3f} |")
+    if args.per_scene:
+        for split in sorted(dm.index.splits):
+            print(f"{split}: " + ", ".join(f"{scene} {turned}/{frames}" for scene, (turned, frames)
+                                          in scene_turns(dm.index.split(split)).items()))
+
+
+def scene_turns(records: list[dict]) -> dict[str, tuple[int, int]]:
+    """Per scene (in order of first appearance): key frames with the ego heading > 20 deg off the
+    map's axes, and all its key frames."""
+    turned, frames = Counter(), Counter()
+    for r in records:
+        frames[r["scene_name"]] += 1
+        turned[r["scene_name"]] += axis_offset_deg(yaw_from_rotation(r["global_from_ego"][-1])) > 20
+    return {scene: (turned[scene], n) for scene, n in frames.items()}
 
 
 if __name__ == "__main__":
