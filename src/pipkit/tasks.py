@@ -5,6 +5,7 @@ from __future__ import annotations
 import difflib
 import json
 import time
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -370,6 +371,8 @@ def resolve_ckpt(ckpt_path: str | None, cfg: DictConfig) -> str | None:
         path = Path(ckpt_path).expanduser()
         if not path.is_file():
             raise PipkitError(f"ckpt_path={ckpt_path}: no such checkpoint file")
+        if not zipfile.is_zipfile(path):  # told before the heavy imports; a broken archive is caught on load
+            raise PipkitError(f"ckpt_path={ckpt_path}: not a pipkit checkpoint (not the zip archive torch.save writes)")
         return str(path)
     here = Path(cfg.paths.output_dir) / "checkpoints" / "last.ckpt"
     if here.is_file():
