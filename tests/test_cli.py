@@ -1,4 +1,11 @@
-"""The `pipkit` command run as a user runs it: a subprocess of the installed console script."""
+"""The `pipkit` command run as a user runs it: a subprocess of the installed console script.
+
+The mistakes that must fail before any work are run through the same entry point,
+``pipkit.cli.main``, in the test's own process (:func:`pipkit_in_process`): each new interpreter
+spends 10-25 s importing torch and Lightning on a slow 2-core machine, and those cases only need
+the exit code and stderr. The real console script's one-line errors stay covered by the
+subprocess cases below (unknown command, bad roots, a bad rotation, bad checkpoints).
+"""
 
 from __future__ import annotations
 
@@ -24,6 +31,30 @@ def pipkit(*args: str, cwd: Path, env: dict[str, str] | None = None, timeout: in
     environ = dict(os.environ, PIPKIT_CACHE_DIR=str(cwd / "cache"), PIPKIT_LOG_DIR=str(cwd / "outputs"))
     environ.update(env or {})
     return subprocess.run([PIPKIT, *args], cwd=cwd, capture_output=True, text=True, env=environ, timeout=timeout)
+
+
+def pipkit_in_process(*args: str, cwd: Path, monkeypatch: pytest.MonkeyPatch,
+                      capsys: pytest.CaptureFixture[str]) -> subprocess.CompletedProcess:
+    """``pipkit ARGS`` by the console script's ``main`` in this process, with :func:`pipkit`'s
+    environment and working directory: its exit code, stdout and stderr."""
+    from hydra.core.global_hydra import GlobalHydra
+
+    from pipkit import cli
+
+    monkeypatch.chdir(cwd)
+    monkeypatch.setenv("PIPKIT_CACHE_DIR", str(cwd / "cache"))
+    monkeypatch.setenv("PIPKIT_LOG_DIR", str(cwd / "outputs"))
+    monkeypatch.setattr(sys, "argv", [PIPKIT, *args])
+    capsys.readouterr()
+    code: int | str | None = 0
+    try:
+        cli.main(list(args))
+    except SystemExit as exc:
+        code = exc.code
+    finally:
+        GlobalHydra.instance().clear()
+    out = capsys.readouterr()
+    return subprocess.CompletedProcess([PIPKIT, *args], code, out.out, out.err)
 
 
 def assert_one_line_error(proc, *needles: str) -> None:
@@ -74,10 +105,13 @@ def test_bad_config_fails_before_any_work(tmp_path: Path, args: list[str], needl
     ],
     ids=["component-value", "bev-shape", "resolver-value"],
 )
-def test_a_bad_model_value_is_one_line_before_any_work(tmp_path: Path, override: str, needle: str) -> None:
+def test_a_bad_model_value_is_one_line_before_any_work(tmp_path: Path, override: str, needle: str,
+                                                       monkeypatch: pytest.MonkeyPatch,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
     """A value a component's constructor (or a config resolver) refuses is one line naming it, not a
     traceback, and no run directory or table is written."""
-    out = pipkit("bench", *TINY_MODEL, "device=cpu", override, f"out={tmp_path / 'b' / 'bench.json'}", cwd=tmp_path)
+    out = pipkit_in_process("bench", *TINY_MODEL, "device=cpu", override, f"out={tmp_path / 'b' / 'bench.json'}",
+                            cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)
     assert_one_line_error(out, needle)
     assert not (tmp_path / "b").exists()
 
@@ -306,9 +340,11 @@ def test_train_init_from_starts_a_new_run_from_named_parts(tmp_path: Path, tiny_
     ids=["missing-file", "with-resume", "modules-alone"],
 )
 def test_init_from_mistakes_are_one_line_before_any_work(tmp_path: Path, tiny_synth_root: Path, extra: list[str],
-                                                         needle: str) -> None:
+                                                         needle: str, monkeypatch: pytest.MonkeyPatch,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
     """A wrong init_from is named in one line before the index is built or a checkpoint written."""
-    out = pipkit("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, *extra, cwd=tmp_path)
+    out = pipkit_in_process("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, *extra,
+                            cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)
     assert_one_line_error(out, needle)
     assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
 
@@ -322,10 +358,11 @@ def test_init_from_mistakes_are_one_line_before_any_work(tmp_path: Path, tiny_sy
     ids=["unknown-rule", "negative-count"],
 )
 def test_picture_options_are_checked_before_training(tmp_path: Path, tiny_synth_root: Path, extra: list[str],
-                                                     needle: str) -> None:
+                                                     needle: str, monkeypatch: pytest.MonkeyPatch,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
     """A wrong picture option fails in one line before training, not after it."""
-    out = pipkit("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "predict_after_fit=true",
-                 *extra, cwd=tmp_path)
+    out = pipkit_in_process("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL,
+                            "predict_after_fit=true", *extra, cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)
     assert_one_line_error(out, needle)
     assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
 
