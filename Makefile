@@ -15,14 +15,16 @@ install: $(STAMP)
 # torch exactly: these releases install from the machine's local wheels
 TORCH_PINS := "torch==2.14.1" "torchvision==0.29.1"
 
-# uv installs the same versions as pip about 4x faster (torch 36 s against 2 min 34 s, the rest
-# 14 s against ~1 min, on a 2-core Zen 1 machine); it does not read pip's configuration, so it is
-# handed the extra indexes and wheel folders that pip's names. pip does the install where uv
-# cannot be had or fails.
+# uv installs the same versions as pip in half the time (2 min 6 s against 4 min on a fresh 2-core
+# Zen 1 machine; pip spent 2 min 34 s on torch alone). It does not read pip's configuration, so it
+# is handed the extra indexes and wheel folders that pip's names. --compile-bytecode as pip does:
+# where PYTHONDONTWRITEBYTECODE is set (as on the CI machines) a venv without .pyc files compiles
+# every import afresh, and `import lightning` took 70 s instead of 19. pip does the install where
+# uv cannot be had or fails.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	if $(PY) -m pip install -q uv 2>/dev/null && \
-	  $(VENV)/bin/uv pip install -q --python $(PY) --index-strategy unsafe-best-match \
+	  $(VENV)/bin/uv pip install -q --python $(PY) --index-strategy unsafe-best-match --compile-bytecode \
 	    $$(for u in $$($(PY) -m pip config get global.extra-index-url 2>/dev/null); do echo --extra-index-url $$u; done) \
 	    $$(for d in $$($(PY) -m pip config get global.find-links 2>/dev/null); do echo --find-links $$d; done) \
 	    $(TORCH_PINS) -e ".[dev]"; then :; else \
