@@ -402,7 +402,8 @@ def test_train_ddp_sim_runs_two_gloo_processes(tmp_path: Path, tiny_synth_root: 
 
 
 @pytest.mark.xdist_group("trained_run")
-def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, trained_run) -> None:
+def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, trained_run,
+                                      monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     """`pipkit predict ckpt_path=...` writes one record per val sample with the documented fields;
     `pipkit eval ckpt_path=...` writes metrics.json / metrics.md with the model, the baseline and the devkit."""
     import pickle
@@ -419,11 +420,12 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
     assert {"boxes", "scores", "labels", "trajs", "mode_scores", "map_pts", "map_scores", "map_labels",
             "meta"} <= set(rec)
     assert rec["boxes"].shape[1] == 9 and rec["trajs"].shape[1:] == (3, 12, 2)
-    missing = pipkit("predict", *data, f"ckpt_path={tmp_path / 'nope.ckpt'}", cwd=tmp_path)
+    in_process = {"cwd": tmp_path, "monkeypatch": monkeypatch, "capsys": capsys}
+    missing = pipkit_in_process("predict", *data, f"ckpt_path={tmp_path / 'nope.ckpt'}", **in_process)
     assert_one_line_error(missing, "nope.ckpt")
     # the demo's frames are 2 key frames apart: data 1 apart would halve the velocity it reads
-    other = pipkit("predict", *data, f"ckpt_path={ckpt}", "data.history_stride=1", f"out={tmp_path / 'other.pkl'}",
-                   cwd=tmp_path, timeout=600)
+    other = pipkit_in_process("predict", *data, f"ckpt_path={ckpt}", "data.history_stride=1",
+                              f"out={tmp_path / 'other.pkl'}", **in_process)
     assert_one_line_error(other, "was trained with data.history_stride=2", "add data.history_stride=2")
     assert not (tmp_path / "other.pkl").exists()
 
@@ -438,12 +440,12 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
     table = (run / "metrics.md").read_text()
     assert "protocol `vad`" in table and "| minFDE |" in table and "devkit NDS" in table
     assert "constant-velocity baseline" in ev.stdout
-    assert_one_line_error(pipkit("eval", *data, cwd=tmp_path), "ckpt_path")
+    assert_one_line_error(pipkit_in_process("eval", *data, **in_process), "ckpt_path")
     bad = tmp_path / "notes.ckpt"  # a file that is not a checkpoint: named, not torch's unpickling traceback
     bad.write_text("not a checkpoint")
-    for command in ("eval", "predict"):
-        assert_one_line_error(pipkit(command, *data, f"ckpt_path={bad}", cwd=tmp_path),
-                              f"ckpt_path={bad}: not a pipkit checkpoint")
+    not_one = f"ckpt_path={bad}: not a pipkit checkpoint"
+    assert_one_line_error(pipkit("eval", *data, f"ckpt_path={bad}", cwd=tmp_path), not_one)  # the console script
+    assert_one_line_error(pipkit_in_process("predict", *data, f"ckpt_path={bad}", **in_process), not_one)
 
 
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it
