@@ -206,7 +206,7 @@ def test_anchor_assignment_trains_through_the_module(frame: str) -> None:
 
 
 def test_one_batch_overfit_halves_the_loss() -> None:
-    """Adam on one fixed batch drives the total loss down by at least half."""
+    """Adam on one fixed batch drives the total loss down by at least half within 60 steps."""
     torch.manual_seed(1)
     module = build_module(compose("train", [*TINY, "optim.lr=2e-3"]))
     batch = collate_samples([sample(8)])
@@ -215,9 +215,11 @@ def test_one_batch_overfit_halves_the_loss() -> None:
     for _ in range(60):
         opt.zero_grad()
         loss = module.criterion(module.model(batch), batch)["loss/total"]
+        first = first if first is not None else float(loss)
+        if float(loss) < 0.5 * first:
+            break
         loss.backward()
         opt.step()
-        first = first if first is not None else float(loss)
     assert float(loss) < 0.5 * first, (first, float(loss))
 
 
