@@ -128,12 +128,13 @@ def test_synth_writes_a_world_and_reuses_it(tmp_path: Path) -> None:
     assert again.returncode == 0 and "True" in again.stdout  # cached
 
 
-def test_synth_refuses_a_foreign_directory(tmp_path: Path) -> None:
+def test_synth_refuses_a_foreign_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
     """Writing into a non-empty directory that is not a pipkit world fails and touches nothing."""
     foreign = tmp_path / "real_nuscenes"
     (foreign / "v1.0-trainval").mkdir(parents=True)
     (foreign / "v1.0-trainval" / "scene.json").write_text("[]")
-    out = pipkit("synth", f"root={foreign}", *TINY_DATA, cwd=tmp_path)
+    out = pipkit_in_process("synth", f"root={foreign}", *TINY_DATA, cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)
     assert_one_line_error(out, str(foreign))
     assert sorted(p.name for p in foreign.rglob("*")) == ["scene.json", "v1.0-trainval"]
 
