@@ -18,7 +18,7 @@ TORCH_PINS := "torch==2.14.1" "torchvision==0.29.1"
 # uv installs the same versions as pip in half the time (2 min 6 s against 4 min on a fresh 2-core
 # Zen 1 machine; pip spent 2 min 34 s on torch alone). It does not read pip's configuration, so it
 # is handed the extra indexes and wheel folders that pip's names. --compile-bytecode as pip does:
-# where PYTHONDONTWRITEBYTECODE is set (as on the CI machines) a venv without .pyc files compiles
+# where PYTHONDONTWRITEBYTECODE is set (as on this project's machines) a venv without .pyc files compiles
 # every import afresh, and `import lightning` took 70 s instead of 19. pip does the install where
 # uv cannot be had or fails.
 $(STAMP): pyproject.toml
