@@ -83,9 +83,9 @@ class SegmentationIoU:
         return self.counts[:, 0] / self.counts.sum(dim=1).clamp(min=1.0)
 
 
-def seg_targets(out: PIPOutput, batch: Batch, bev_range_m: Sequence[float]) -> torch.Tensor | None:
-    """``(B, C, H, W)`` rasterized GT map for a head with a BEV segmentation, else None."""
-    if out.map_bev_seg is None:
+def seg_targets(out: PIPOutput, batch: Batch, bev_range_m: Sequence[float] | None) -> torch.Tensor | None:
+    """``(B, C, H, W)`` rasterized GT map for a head with a BEV segmentation and a known BEV range, else None."""
+    if out.map_bev_seg is None or bev_range_m is None:
         return None
     c, h, w = out.map_bev_seg.shape[1:]
     return map_segmentation_targets(batch.gt_map_pts, batch.gt_map_labels, c, (h, w), bev_range_m)
