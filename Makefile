@@ -38,7 +38,7 @@ $(STAMP): pyproject.toml
 demo: install
 	$(PIPKIT) synth
 	$(PIPKIT) prepare
-	@for i in 0 1 2; do $(PIPKIT) viz sample split=val index=$$i out=$(DEMO_DIR)/gt_val_$$i.png || exit 1; done
+	$(PIPKIT) viz sample split=val "indices=[0,1,2]" out=$(DEMO_DIR)/gt_val_%d.png
 	@echo "demo: GT pictures in $(DEMO_DIR)/"
 	$(PIPKIT) train experiment=demo
 

@@ -1,5 +1,6 @@
 # pipkit viz <sample|pred|attention|modes|scene> [overrides]
 #   sample     [split=val] [index=0 | token=SAMPLE_TOKEN] [out=FILE.png]   the GT of one sample
+#              [indices=[0,1,2] out=DIR/gt_%d.png]             the GT of several, one file each
 #   pred       ckpt_path=PATH [split=val] [index=N]       6 cameras (pred bright, GT dim) + BEV
 #   attention  ckpt_path=PATH [index=N] [agent=K]         top-4 motion-map cross-attention of an agent
 #   modes      ckpt_path=PATH [split=val] [num_samples=N] endpoints of each mode query, agent frame
@@ -16,6 +17,7 @@ task_name: viz
 what: sample
 split: val
 index: 0
+indices: null            # sample: several indices in one process, e.g. [0,1,2]; out must then hold %d
 token: null
 out: null                # default: viz/<what>_<sample token or scene>.<png|mp4|gif> in the current directory
 ckpt_path: null          # required by pred, attention and modes; optional for scene

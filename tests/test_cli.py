@@ -195,6 +195,29 @@ def test_viz_sample_writes_a_readable_png(tmp_path: Path, tiny_synth_root: Path)
     assert image.std() > 10  # not a blank canvas
 
 
+def test_viz_sample_draws_a_list_of_indices_in_one_process(tmp_path: Path, tiny_synth_root: Path,
+                                                           monkeypatch: pytest.MonkeyPatch,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """`indices=[0,2]` with `%d` in `out` writes one PNG per index (what `make demo` runs); a list
+    with one index out of range writes none of them; a list with an `out` lacking `%d` is refused."""
+    common = ("viz", "sample", "data=nuscenes", f"data.root={tiny_synth_root}")
+    pattern = tmp_path / "pics" / "gt_%d.png"
+    out = pipkit_in_process(*common, "indices=[0,2]", f"out={pattern}", cwd=tmp_path, monkeypatch=monkeypatch,
+                            capsys=capsys)
+    assert out.returncode == 0, out.stderr
+    assert sorted(p.name for p in (tmp_path / "pics").iterdir()) == ["gt_0.png", "gt_2.png"]
+    assert all(cv2.imread(str(tmp_path / "pics" / n)).std() > 10 for n in ("gt_0.png", "gt_2.png"))
+    bad = tmp_path / "bad" / "gt_%d.png"
+    out = pipkit_in_process(*common, "indices=[1,999]", f"out={bad}", cwd=tmp_path, monkeypatch=monkeypatch,
+                            capsys=capsys)
+    assert_one_line_error(out, "index=999", "has 12 samples")
+    assert not (tmp_path / "bad").exists()
+    out = pipkit_in_process(*common, "indices=[0,1]", f"out={tmp_path / 'one.png'}", cwd=tmp_path,
+                            monkeypatch=monkeypatch, capsys=capsys)
+    assert_one_line_error(out, "must hold %d")
+    assert not (tmp_path / "one.png").exists()
+
+
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it
 def test_viz_index_out_of_range(tmp_path: Path, tiny_synth_root: Path) -> None:
     """An index past the split's end names the index and the split size; no file is written."""

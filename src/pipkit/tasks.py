@@ -96,19 +96,33 @@ def viz(cfg: DictConfig) -> None:
 
 
 def _viz_sample(cfg: DictConfig) -> None:
-    """``pipkit viz sample``: the GT picture of one sample as a PNG."""
+    """``pipkit viz sample``: the GT picture of one sample as a PNG, or of several in one process
+    with ``indices=[0,1,2]`` and an ``out`` that holds ``%d`` (one interpreter start, not one each)."""
     from pipkit.viz.gt import render_sample_gt, write_png
 
+    indices = cfg.get("indices")
+    if indices is not None:
+        if cfg.token:
+            raise ConfigError("indices=[...] and token= exclude each other: give a list of indices or one token")
+        if not OmegaConf.is_list(indices) or not indices:
+            raise ConfigError(f"indices={indices}: expected a non-empty list of sample indices, e.g. indices=[0,1,2]")
+        if cfg.out and "%d" not in str(cfg.out):
+            raise ConfigError(f"out={cfg.out}: with indices=[...], out must hold %d for the index, "
+                              "e.g. out=pics/gt_%d.png")
     dm = build_datamodule(cfg, lightning=False)
     dm.setup()
     if cfg.split not in dm.datasets:
         dm.datasets[cfg.split] = dm._dataset(cfg.split, False)
     dataset = dm.datasets[cfg.split]
-    item = _sample_position(dataset, cfg)
-    sample = dataset[item]
-    out = Path(cfg.out) if cfg.out else Path("viz") / f"{cfg.what}_{sample.meta['sample_token']}.png"
-    path = write_png(out, render_sample_gt(sample))
-    print(path)
+    wanted = [None] if indices is None else list(indices)
+    items = [_sample_position(dataset, cfg, index) for index in wanted]  # every index checked before a file
+    for item in items:
+        sample = dataset[item]
+        if cfg.out:
+            out = Path(str(cfg.out).replace("%d", str(item)))
+        else:
+            out = Path("viz") / f"{cfg.what}_{sample.meta['sample_token']}.png"
+        print(write_png(out, render_sample_gt(sample)))
 
 
 def _viz_predictor(cfg: DictConfig, needs_motion: str | None = None):
@@ -283,15 +297,19 @@ def load_checkpoint_model(ckpt: str):
     return model.eval(), post_cfg, hparams
 
 
-def _sample_position(dataset, cfg: DictConfig) -> int:
+def _sample_position(dataset, cfg: DictConfig, index: Any = None) -> int:
+    """The position in ``dataset`` of ``cfg.token``, else of ``index`` (default ``cfg.index``)."""
     if cfg.token:
         tokens = [rec["sample_token"] for rec in dataset.records]
         if cfg.token not in tokens:
             raise PipkitError(f"token={cfg.token}: no such sample in split '{cfg.split}'")
         return tokens.index(cfg.token)
-    if not 0 <= int(cfg.index) < len(dataset):
-        raise ConfigError(f"index={cfg.index} is out of range: split '{cfg.split}' has {len(dataset)} samples")
-    return int(cfg.index)
+    index = cfg.index if index is None else index
+    if isinstance(index, bool) or not isinstance(index, int):
+        raise ConfigError(f"index={index}: expected a sample index (an integer)")
+    if not 0 <= index < len(dataset):
+        raise ConfigError(f"index={index} is out of range: split '{cfg.split}' has {len(dataset)} samples")
+    return index
 
 
 def _short(value: Any) -> str:
