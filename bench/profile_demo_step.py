@@ -40,7 +40,7 @@ def main() -> None:
         for name, p in model.named_parameters():
             if name.startswith(args.freeze):
                 p.requires_grad_(False)
-    optimizer = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4)
+    optimizer = torch.optim.AdamW([p for p in module.parameters() if p.requires_grad], lr=1e-4, fused=module._fused())
     loader = iter(dm.train_dataloader())
     batches = [next(loader) for _ in range(args.batches)]
 

@@ -29,6 +29,7 @@ optim:
   min_lr_ratio: 0.01
   time_budget_s: null     # set: the cosine follows wall time over this budget (demo)
   lr_mult: null           # {parameter-name prefix: lr factor}: optim.lr_mult={model.det_head.velocity_map_head:5}
+  fused: null             # AdamW's fused kernel: null = where the parameters' device has it (CPU, CUDA)
 
 postprocess:
   max_agents: 100

@@ -85,3 +85,28 @@ def test_the_schedule_keeps_each_group_s_factor() -> None:
         sched.step()
     lrs = sorted({round(g["lr"] / 1e-3, 9) for g in opt.param_groups})
     assert len(lrs) == 2 and lrs[1] == pytest.approx(5 * lrs[0]) and lrs[0] < 1.0
+
+
+def test_fused_adamw_is_chosen_on_cpu_and_steps_as_the_loop_does() -> None:
+    """`optim.fused` null picks the fused kernel for CPU parameters, false the loop; five steps of both
+    from the same start, over weight-decay and lr_mult groups, leave the same weights (to fp32 rounding);
+    a value other than null / true / false is refused naming the option."""
+    assert build_module(compose("train", ["experiment=demo"]))._fused() is True
+    assert build_module(compose("train", ["experiment=demo", "optim.fused=false"]))._fused() is False
+    with pytest.raises(ConfigError, match=r"optim\.fused must be null \(auto\), true or false, got 'yes'"):
+        build_module(compose("train", ["experiment=demo", "optim.fused=yes"]))
+    torch.manual_seed(0)
+    loop, fused = Tiny(), Tiny()
+    fused.load_state_dict(loop.state_dict())
+    start = {k: v.clone() for k, v in loop.state_dict().items()}
+    x = torch.randn(6, 3)
+    for model, kind in ((loop, False), (fused, True)):
+        opt = torch.optim.AdamW(optimizer_param_groups(model.named_parameters(), 1e-2, 0.01, {"head": 3}), lr=1e-2,
+                                fused=kind)
+        for _ in range(5):
+            opt.zero_grad()
+            model.head["cls"](model.encoder(x)).square().mean().backward()
+            opt.step()
+    for (name, a), b in zip(loop.state_dict().items(), fused.state_dict().values(), strict=True):
+        assert torch.allclose(a, b, atol=1e-6), name
+    assert not torch.allclose(loop.state_dict()["encoder.0.weight"], start["encoder.0.weight"])  # the steps moved them

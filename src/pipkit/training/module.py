@@ -34,7 +34,10 @@ class PIPModule(L.LightningModule):
             ``trainer.max_time``); ``lr_mult``: ``{parameter-name prefix: factor}``, e.g.
             ``{model.det_head.velocity_map_head: 5}`` trains that module at 5x the lr (BEVFormer's
             ``paramwise_cfg``); the longest matching prefix wins, and a prefix that names no
-            trainable parameter is an error.
+            trainable parameter is an error; ``fused``: PyTorch's fused AdamW kernel (one kernel
+            over all parameters instead of a Python loop over 324 tensors: 81 -> 12 ms a step on the
+            demo model on a 2-core CPU); null (default) uses it where every parameter is on a CPU or
+            CUDA device, false never.
         postprocess: ``max_agents``, ``max_map_elements`` for predictions.
         metrics: ``protocol`` (motion-metric protocol, ``pip``), ``cv_baseline`` (also score the
             constant-velocity baseline), ``min_score`` / ``score_threshold`` (see
@@ -58,7 +61,9 @@ class PIPModule(L.LightningModule):
         self.model = PIP(**dict(model))
         self.criterion = MultiTaskLoss(model=self.model, **dict(loss))
         self.optim_cfg = {"lr": 2e-4, "weight_decay": 0.01, "warmup_steps": 100, "min_lr_ratio": 0.01,
-                          "time_budget_s": None, "lr_mult": {}, **dict(optim or {})}
+                          "time_budget_s": None, "lr_mult": {}, "fused": None, **dict(optim or {})}
+        if self.optim_cfg["fused"] not in (None, True, False):
+            raise ConfigError(f"optim.fused must be null (auto), true or false, got {self.optim_cfg['fused']!r}")
         self._param_groups()  # a bad optim.lr_mult fails here, before any data is read
         self.post_cfg = {"max_agents": 100, "max_map_elements": 50, **dict(postprocess or {})}
         metrics_cfg = {"protocol": "pip", "cv_baseline": True, "enabled": True, "min_score": 0.3,
@@ -82,6 +87,14 @@ class PIPModule(L.LightningModule):
         return optimizer_param_groups(
             self.named_parameters(), float(cfg["lr"]), float(cfg["weight_decay"]), flat_keys(cfg["lr_mult"] or {})
         )
+
+    def _fused(self) -> bool:
+        """Whether AdamW runs fused: ``optim.fused``, or where it is null, whether the kernel exists
+        for every trainable parameter's device (CPU and CUDA)."""
+        choice = self.optim_cfg["fused"]
+        if choice is not None:
+            return bool(choice)
+        return all(p.device.type in ("cpu", "cuda") for p in self.parameters() if p.requires_grad)
 
     # ------------------------------------------------------------------ plumbing
     def transfer_batch_to_device(self, batch: Any, device: torch.device, dataloader_idx: int) -> Any:
@@ -149,7 +162,7 @@ class PIPModule(L.LightningModule):
     # ------------------------------------------------------------------ optimizer
     def configure_optimizers(self):
         cfg = self.optim_cfg
-        optimizer = torch.optim.AdamW(self._param_groups(), lr=cfg["lr"])
+        optimizer = torch.optim.AdamW(self._param_groups(), lr=cfg["lr"], fused=self._fused())
         total = max(1, int(self.trainer.estimated_stepping_batches))
         warmup = min(int(cfg["warmup_steps"]), max(1, total // 10))
         budget = cfg["time_budget_s"]
