@@ -22,18 +22,21 @@ defaults:
 
 data:
   image_size: [96, 176]
-  # a third frame, 2 s back, so the previous BEV that the track detects in has a history of its own:
-  # fast agents' best-scored mode 17.4-22.4 m -> 16.8-20.3 m from the GT, their best of 6 8.4-9.0 m ->
-  # 8.1-8.9 m (runs Z1, Z2 and the 20:29 make demo against Y1, X2 and the 19:25 one in the README);
-  # make demo 9 min 42 s wall
-  num_history_frames: 3
+  # two frames, not three: the third (2 s back, so that the previous BEV the track detects in has a
+  # history of its own) moved fast agents' best-scored mode only 17.4-22.4 m -> 16.8-20.3 m on the AVX2
+  # machine (runs Z1, Z2 in the README) and costs a fifth of a step. With batch 1 (below) on the Zen 1
+  # machine of 2026-12-19: 365 -> 802 steps in the 9 minutes, val det mAP 0.022 -> 0.066, map mAP
+  # 0.009 -> 0.024 (runs R0, R2 in the README)
+  num_history_frames: 2
   # the previous frame 1 s back (2 key frames): a 6.7 m/s car moves 3.4 cells of 2 m between the two
   # BEVs instead of 1.7, so the cost volume reads its direction better (fast agents' best-scored mode
   # 25-29 m -> 22 m from the GT, run K in the README); det_head.frame_interval_s follows the stride
   history_stride: 2
-  batch_size: 2
+  # one sample a step: twice the optimizer steps for 1.2x the cost per sample (0.82 s a step against
+  # 1.36 s for two on the Zen 1 machine); 621 steps against 365, val det mAP 0.022 -> 0.032 (run R1)
+  batch_size: 1
   num_workers: 2
-  # the fit loop's validation reads val samples 0, 6, 12, ...: the 20 batches of limit_val_batches
+  # the fit loop's validation reads val samples 0, 6, 12, ...: the 40 batches of limit_val_batches
   # then span all 6 val scenes (40 samples) instead of the first scene's first 40 key frames
   val_every_n: 6
   # half the training samples seen from an ego frame turned by up to 30 deg (the map vectorized again):
@@ -78,7 +81,7 @@ model:
 optim:
   lr: 1.0e-3
   warmup_steps: 50
-  time_budget_s: 480      # the cosine follows wall time: ~8 min of training on 2 cores
+  time_budget_s: 465      # the cosine follows wall time: ~8 min of training on 2 cores
 
 loss:
   weights:
@@ -110,14 +113,16 @@ loss:
 trainer:
   precision: ${cpu_precision:}  # bf16-mixed where the CPU has native bf16 (AVX-512 / AMX), else 32-true
   max_epochs: 4           # not reached on 2 cores: max_time ends the run
-  max_time: "00:00:09:00"
+  # 8 min 45 s, so that all of `make demo` (world, GT pictures, start-up, the last validation and the
+  # pictures: 1 min 25 s on the Zen 1 machine) stays under 10 minutes
+  max_time: "00:00:08:45"
   log_every_n_steps: 10
-  limit_val_batches: 20
+  limit_val_batches: 40   # 40 samples at batch 1
 
 predict_after_fit: true
 
 callbacks:
   validation_pictures:
-    # 38 of the 40 validated samples have a full history; every 10th of them: val samples 6, 72,
+    # 38 of the 40 validated samples have a full history; every 10th of them: val samples 6, 66,
     # 132 and 192, in 4 of the 6 scenes
     stride: 10
