@@ -35,7 +35,10 @@ data:
   # one sample a step: twice the optimizer steps for 1.2x the cost per sample (0.82 s a step against
   # 1.36 s for two on the Zen 1 machine); 621 steps against 365, val det mAP 0.022 -> 0.032 (run R1)
   batch_size: 1
-  num_workers: 2
+  # one loader process, not two: on 2 cores the second one takes CPU from the step more than it
+  # hides loading (80 steps on the Zen 1 machine: 64.0 s with 2 workers, 57.1 s with 1, 59.4 s with
+  # none; `+trainer.profiler=simple trainer.max_steps=80`, the README's last section)
+  num_workers: 1
   # the fit loop's validation reads val samples 0, 6, 12, ...: the 40 batches of limit_val_batches
   # then span all 6 val scenes (40 samples) instead of the first scene's first 40 key frames
   val_every_n: 6
