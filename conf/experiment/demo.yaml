@@ -26,14 +26,16 @@ data:
   # history of its own) moved fast agents' best-scored mode only 17.4-22.4 m -> 16.8-20.3 m on the AVX2
   # machine (runs Z1, Z2 in the README) and costs a fifth of a step. With batch 1 (below) on the Zen 1
   # machine of 2026-12-19: 365 -> 802 steps in the 9 minutes, val det mAP 0.022 -> 0.066, map mAP
-  # 0.009 -> 0.024 (runs R0, R2 in the README)
+  # 0.009 -> 0.024 (runs R0, R2 in the README; batch 1 and two frames together)
   num_history_frames: 2
   # the previous frame 1 s back (2 key frames): a 6.7 m/s car moves 3.4 cells of 2 m between the two
   # BEVs instead of 1.7, so the cost volume reads its direction better (fast agents' best-scored mode
   # 25-29 m -> 22 m from the GT, run K in the README); det_head.frame_interval_s follows the stride
   history_stride: 2
   # one sample a step: twice the optimizer steps for 1.2x the cost per sample (0.82 s a step against
-  # 1.36 s for two on the Zen 1 machine); 621 steps against 365, val det mAP 0.022 -> 0.032 (run R1)
+  # 1.36 s for two on the Zen 1 machine); 621 steps against 365, val det mAP 0.022 -> 0.032 (run R1).
+  # Against batch 2 with two frames it is within the runs' noise: det / map mAP 0.035-0.074 /
+  # 0.009-0.030 in four runs against 0.046 / 0.016 in one (runs R2-R6 in the README)
   batch_size: 1
   # one loader process, not two: on 2 cores the second one takes CPU from the step more than it
   # hides loading (80 steps on the Zen 1 machine: 64.0 s with 2 workers, 57.1 s with 1, 59.4 s with
