@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from pipkit.bench import STAGES
+from pipkit.config import compose
 from test_cli import TINY_MODEL, assert_one_line_error, pipkit
 
 STAT_KEYS = {"median_ms", "p10_ms", "p90_ms", "min_ms", "max_ms"}
@@ -28,7 +29,8 @@ def test_bench_prints_the_table_and_writes_json(tmp_path: Path) -> None:
     summed = sum(report["stages"][name]["median_ms"] for name in STAGES)
     assert 0.5 * total <= summed <= 1.5 * total, (summed, total)
     assert report["samples_per_s"] > 0 and report["params"] > 0 and report["device"] == "cpu"
-    assert report["input_shape"] == [1, 3, 6, 3, 64, 112]  # B x T_h x N_v x 3 x H x W (demo: T_h=3)
+    frames = compose("train", ["experiment=demo"]).data.num_history_frames  # TINY_MODEL keeps the demo's T_h
+    assert report["input_shape"] == [1, frames, 6, 3, 64, 112]  # B x T_h x N_v x 3 x H x W
     assert {"device_name", "torch", "threads", "repeats", "warmup", "overrides"} <= set(report)
 
 
