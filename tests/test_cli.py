@@ -184,23 +184,19 @@ def test_prepare_bad_roots_are_one_line(tmp_path: Path, tiny_synth_root: Path, a
     assert_one_line_error(out, needle)
 
 
-def test_viz_sample_writes_a_readable_png(tmp_path: Path, tiny_synth_root: Path) -> None:
-    """`pipkit viz sample` writes a PNG with the 2x3 camera grid and the BEV panel."""
-    png = tmp_path / "pics" / "gt.png"
-    out = pipkit("viz", "sample", "data=nuscenes", f"data.root={tiny_synth_root}", "index=2", f"out={png}",
-                 cwd=tmp_path)
+def test_viz_sample_draws_one_index_or_a_list_in_one_process(tmp_path: Path, tiny_synth_root: Path,
+                                                           monkeypatch: pytest.MonkeyPatch,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """`index=2 out=FILE` writes a PNG with the 2x3 camera grid and the BEV panel; `indices=[0,2]` with
+    `%d` in `out` writes one per index (what `make demo` runs); a list with one index out of range
+    writes none of them; a list with an `out` lacking `%d` is refused."""
+    common = ("viz", "sample", "data=nuscenes", f"data.root={tiny_synth_root}")
+    png = tmp_path / "one" / "gt.png"
+    out = pipkit_in_process(*common, "index=2", f"out={png}", cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)
     assert out.returncode == 0, out.stderr
     image = cv2.imread(str(png))
     assert image is not None and image.shape[1] >= 3 * 480 and image.shape[0] >= 2 * 270
     assert image.std() > 10  # not a blank canvas
-
-
-def test_viz_sample_draws_a_list_of_indices_in_one_process(tmp_path: Path, tiny_synth_root: Path,
-                                                           monkeypatch: pytest.MonkeyPatch,
-                                                           capsys: pytest.CaptureFixture[str]) -> None:
-    """`indices=[0,2]` with `%d` in `out` writes one PNG per index (what `make demo` runs); a list
-    with one index out of range writes none of them; a list with an `out` lacking `%d` is refused."""
-    common = ("viz", "sample", "data=nuscenes", f"data.root={tiny_synth_root}")
     pattern = tmp_path / "pics" / "gt_%d.png"
     out = pipkit_in_process(*common, "indices=[0,2]", f"out={pattern}", cwd=tmp_path, monkeypatch=monkeypatch,
                             capsys=capsys)
@@ -429,14 +425,16 @@ def test_train_ddp_sim_runs_two_gloo_processes(tmp_path: Path, tiny_synth_root: 
 def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, trained_run,
                                       monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     """`pipkit predict ckpt_path=...` writes one record per val sample with the documented fields;
-    `pipkit eval ckpt_path=...` writes metrics.json / metrics.md with the model, the baseline and the devkit."""
+    `pipkit eval ckpt_path=...` writes metrics.json / metrics.md with the model, the baseline and the devkit
+    (predict by the console script's main in this process, eval as a user runs it)."""
     import pickle
 
     data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL]
     ckpt = trained_run[1]
     shutil.copytree(trained_run[0] / "cache", tmp_path / "cache")  # the prepared index: not built again
     target = tmp_path / "preds.pkl"
-    out = pipkit("predict", *data, f"ckpt_path={ckpt}", f"out={target}", cwd=tmp_path, timeout=600)
+    in_process = {"cwd": tmp_path, "monkeypatch": monkeypatch, "capsys": capsys}
+    out = pipkit_in_process("predict", *data, f"ckpt_path={ckpt}", f"out={target}", **in_process)  # eval: below
     assert out.returncode == 0, out.stderr[-3000:]
     records = pickle.loads(target.read_bytes())
     assert len(records) == 12
@@ -444,7 +442,6 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
     assert {"boxes", "scores", "labels", "trajs", "mode_scores", "map_pts", "map_scores", "map_labels",
             "meta"} <= set(rec)
     assert rec["boxes"].shape[1] == 9 and rec["trajs"].shape[1:] == (3, 12, 2)
-    in_process = {"cwd": tmp_path, "monkeypatch": monkeypatch, "capsys": capsys}
     missing = pipkit_in_process("predict", *data, f"ckpt_path={tmp_path / 'nope.ckpt'}", **in_process)
     assert_one_line_error(missing, "nope.ckpt")
     # the demo's frames are 2 key frames apart: data 1 apart would halve the velocity it reads
