@@ -35,8 +35,8 @@ class PIPModule(L.LightningModule):
             ``{model.det_head.velocity_map_head: 5}`` trains that module at 5x the lr (BEVFormer's
             ``paramwise_cfg``); the longest matching prefix wins, and a prefix that names no
             trainable parameter is an error; ``fused``: PyTorch's fused AdamW kernel (one kernel
-            over all parameters instead of a Python loop over 324 tensors: 81 -> 12 ms a step on the
-            demo model on a 2-core CPU); null (default) uses it where every parameter is on a CPU or
+            over all parameters instead of a Python loop over 324 tensors: 76 -> 11 ms a step on the
+            demo model on a 2-core CPU, ``bench/profile_demo_step.py``); null (default) uses it where every parameter is on a CPU or
             CUDA device, false never.
         postprocess: ``max_agents``, ``max_map_elements`` for predictions.
         metrics: ``protocol`` (motion-metric protocol, ``pip``), ``cv_baseline`` (also score the
