@@ -109,11 +109,7 @@ def _viz_sample(cfg: DictConfig) -> None:
         if cfg.out and "%d" not in str(cfg.out):
             raise ConfigError(f"out={cfg.out}: with indices=[...], out must hold %d for the index, "
                               "e.g. out=pics/gt_%d.png")
-    dm = build_datamodule(cfg, lightning=False)
-    dm.setup()
-    if cfg.split not in dm.datasets:
-        dm.datasets[cfg.split] = dm._dataset(cfg.split, False)
-    dataset = dm.datasets[cfg.split]
+    dataset = _viz_dataset(cfg)  # an unknown split is named there
     wanted = [None] if indices is None else list(indices)
     items = [_sample_position(dataset, cfg, index) for index in wanted]  # every index checked before a file
     for item in items:
