@@ -11,3 +11,5 @@ num_cross_points: 4      # deformable sampling points per head
 num_classes: 3
 dropout: 0.1
 bev_segmentation: false  # also a BEV segmentation of the map (logits map_bev_seg, loss term map_seg)
+road_frame: false        # decode in the road frame the segmentation gives (needs bev_segmentation; README)
+road_frame_min_coherence: 0.3  # below this segmentation coherence in [0, 1] a sample stays in the ego frame

@@ -9,6 +9,12 @@ point, and an FFN; then a per-layer regression branch refines every point in log
 (``sigmoid(delta + logit(ref))``, detached for the next layer) and a per-layer classification
 branch scores each instance from the mean of its point features. Points are returned in metres
 in the ego frame, always inside ``map_range_m``.
+
+With ``road_frame`` (needs ``bev_segmentation``) the queries are decoded in the road frame of
+:mod:`pipkit.models.heads.road_frame`: the BEV is resampled in the ego frame turned by the angle its
+own segmentation gives the roads, the queries' positional embeddings get a learned term of that
+angle (zero at the start), and the points are turned back into the ego frame (and clamped into
+``map_range_m``). The learned queries then meet the roads along their axes also where the ego turns.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from pipkit.models.heads.common import (
     mlp,
     normalized_to_metres,
 )
+from pipkit.models.heads.road_frame import resample_to_road_frame, road_angle_rad, road_to_ego
 from pipkit.registry import register
 
 
@@ -65,6 +72,11 @@ class MapTRHead(MapHead):
         bev_segmentation: also predict ``map_bev_seg (B, num_classes, H_bev, W_bev)`` logits from
             the BEV with a 3x3 + 1x1 conv (MapTRv2's auxiliary BEV segmentation), trained by the
             loss term ``map_seg`` (:mod:`pipkit.losses.map_raster`).
+        road_frame: decode in the road frame that the segmentation gives (module docstring);
+            needs ``bev_segmentation``.
+        road_frame_min_coherence: a sample whose segmentation has a lower coherence
+            (:func:`~pipkit.models.heads.road_frame.road_angle_rad`, in [0, 1]) is decoded in the
+            ego frame.
     """
 
     layer_cls: type[MapDecoderLayer] = MapDecoderLayer
@@ -84,12 +96,20 @@ class MapTRHead(MapHead):
         map_range_m: Sequence[float],
         dropout: float = 0.1,
         bev_segmentation: bool = False,
+        road_frame: bool = False,
+        road_frame_min_coherence: float = 0.3,
     ) -> None:
         super().__init__()
         init_map_head(self, embed_dims, num_instances, num_points, num_layers, num_heads, num_cross_points,
                       num_classes, bev_range_m, map_range_m, dropout)
         self.bev_segmentation = bool(bev_segmentation)
         self.seg_head = map_segmentation_conv(embed_dims, num_classes) if self.bev_segmentation else None
+        if road_frame and not self.bev_segmentation:
+            raise ValueError("road_frame=true reads the road angle from the BEV segmentation: it needs bev_segmentation=true")
+        if not 0.0 <= float(road_frame_min_coherence) <= 1.0:
+            raise ValueError(f"road_frame_min_coherence must be in [0, 1], got {road_frame_min_coherence}")
+        self.road_frame, self.road_frame_min_coherence = bool(road_frame), float(road_frame_min_coherence)
+        self.road_angle_embed = nn.Linear(2, embed_dims) if self.road_frame else None
         self.instance_embedding = nn.Embedding(num_instances, 2 * embed_dims)
         self.point_embedding = nn.Embedding(num_points, 2 * embed_dims)
         self.reference_points = nn.Linear(embed_dims, 2)
@@ -114,6 +134,9 @@ class MapTRHead(MapHead):
             nn.init.constant_(branch[-1].bias, bias_for_prior(0.01))
         for branch in self.reg_branches:
             nn.init.zeros_(branch[-1].bias)
+        if self.road_angle_embed is not None:  # the road frame's angle term starts at 0
+            nn.init.zeros_(self.road_angle_embed.weight)
+            nn.init.zeros_(self.road_angle_embed.bias)
 
     def initial_queries(self, batch_size: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(query_pos, query (B, N_I * N_P, C), reference (B, N_I * N_P, 2) map-normalized)``."""
@@ -132,11 +155,39 @@ class MapTRHead(MapHead):
         Returns:
             dict with ``map_logits (L, B, N_I, num_classes)``, ``map_pts (L, B, N_I, N_P, 2)``
             (ego x, y in metres inside ``map_range_m``), ``map_point_feats (B, N_I, N_P, C)``
-            (last layer) and, with ``bev_segmentation``, ``map_bev_seg (B, num_classes, H_bev, W_bev)``.
+            (last layer) and, with ``bev_segmentation``, ``map_bev_seg (B, num_classes, H_bev, W_bev)``;
+            a subclass's :meth:`decode` may add more (points under keys ``map_pts*`` are turned
+            back from the road frame as ``map_pts`` is).
         """
+        seg = self.seg_head(bev) if self.seg_head is not None else None
+        if not self.road_frame:
+            out = self.decode(bev, None)
+        else:
+            angle, _ = road_angle_rad(seg, self.bev_range_m, self.road_frame_min_coherence)
+            pos_offset = None
+            if self.road_angle_embed is not None:
+                pos_offset = self.road_angle_embed(torch.stack([angle.cos(), angle.sin()], dim=-1))[:, None, :]
+            out = self.decode(resample_to_road_frame(bev, angle, self.bev_range_m), pos_offset)
+            for key in [k for k in out if k.startswith("map_pts")]:
+                out[key] = self._clamp_to_map_range(road_to_ego(out[key], angle, batch_dim=1))
+        if seg is not None:
+            out["map_bev_seg"] = seg
+        return out
+
+    def _clamp_to_map_range(self, pts_m: torch.Tensor) -> torch.Tensor:
+        """``(..., 2)`` metres clamped into ``map_range_m`` (the ends a turn takes past its edges)."""
+        x_min, x_max, y_min, y_max = self.map_range_m
+        return torch.stack([pts_m[..., 0].clamp(x_min, x_max), pts_m[..., 1].clamp(y_min, y_max)], dim=-1)
+
+    def decode(self, bev: torch.Tensor, pos_offset: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """The decoder on a BEV (in the frame the points come out in): ``map_logits``, ``map_pts``
+        (metres in that frame) and ``map_point_feats`` as :meth:`forward` describes them.
+        ``pos_offset (B, 1, C)``, if given, is added to every query's positional embedding."""
         b = bev.shape[0]
         n_i, n_p, c = self.num_instances, self.num_points, self.embed_dims
         query_pos, query, reference = self.initial_queries(b)
+        if pos_offset is not None:
+            query_pos = query_pos + pos_offset
         all_logits, all_pts = [], []
         for layer, cls_branch, reg_branch in zip(self.layers, self.cls_branches, self.reg_branches, strict=True):
             bev_uv = metres_to_normalized(normalized_to_metres(reference, self.map_range_m), self.bev_range_m)
@@ -146,14 +197,11 @@ class MapTRHead(MapHead):
             all_pts.append(pts_m)
             all_logits.append(cls_branch(query.view(b, n_i, n_p, c).mean(dim=2)))
             reference = new_ref.detach()
-        out = {
+        return {
             "map_logits": torch.stack(all_logits),
             "map_pts": torch.stack(all_pts),
             "map_point_feats": query.view(b, n_i, n_p, c),
         }
-        if self.seg_head is not None:
-            out["map_bev_seg"] = self.seg_head(bev)
-        return out
 
 
 __all__ = ["MapDecoderLayer", "MapTRHead"]

@@ -133,10 +133,13 @@ class MapTRDecoupledHead(MapTRHead):
         num_aux_instances: int | None = None,
         aux_repeat: int = 6,
         bev_segmentation: bool = False,
+        road_frame: bool = False,
+        road_frame_min_coherence: float = 0.3,
     ) -> None:
         super().__init__(
             embed_dims, num_instances, num_points, num_layers, num_heads, num_cross_points, num_classes,
             bev_range_m=bev_range_m, map_range_m=map_range_m, dropout=dropout, bev_segmentation=bev_segmentation,
+            road_frame=road_frame, road_frame_min_coherence=road_frame_min_coherence,
         )
         check_positive(aux_repeat=aux_repeat)
         if num_aux_instances is None:
@@ -154,18 +157,11 @@ class MapTRDecoupledHead(MapTRHead):
         pos, query = embed.flatten(0, 1).split(self.embed_dims, dim=-1)
         return pos, query, self.reference_points(pos).sigmoid()
 
-    def forward(self, bev: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Predict map instances.
-
-        Args:
-            bev: ``(B, C, H_bev, W_bev)``.
-
-        Returns:
-            dict with ``map_logits (L, B, N_I, num_classes)``, ``map_pts (L, B, N_I, N_P, 2)``
-            (metres, inside ``map_range_m``), ``map_point_feats (B, N_I, N_P, C)`` (last layer,
-            primary queries) and, in training mode with N_aux > 0, ``map_logits_aux (L, B, N_aux,
-            num_classes)`` and ``map_pts_aux (L, B, N_aux, N_P, 2)``; with ``bev_segmentation``,
-            ``map_bev_seg (B, num_classes, H_bev, W_bev)``.
+    def decode(self, bev: torch.Tensor, pos_offset: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """The decoder on a BEV (:meth:`MapTRHead.decode`): ``map_logits``, ``map_pts`` and
+        ``map_point_feats`` of the primary queries and, in training mode with N_aux > 0,
+        ``map_logits_aux (L, B, N_aux, num_classes)`` and ``map_pts_aux (L, B, N_aux, N_P, 2)``
+        (:meth:`MapTRHead.forward` adds ``map_bev_seg`` and turns the points out of the road frame).
         """
         b = bev.shape[0]
         n_i, n_p, c = self.num_instances, self.num_points, self.embed_dims
@@ -177,6 +173,8 @@ class MapTRDecoupledHead(MapTRHead):
             parts.append(self._group_queries(self.aux_instance_embedding.weight))
         n = sum(groups)
         query_pos, query, reference = (torch.cat(t).unsqueeze(0).expand(b, -1, -1) for t in zip(*parts, strict=True))
+        if pos_offset is not None:
+            query_pos = query_pos + pos_offset
         all_logits, all_pts = [], []
         for layer, cls_branch, reg_branch in zip(self.layers, self.cls_branches, self.reg_branches, strict=True):
             bev_uv = metres_to_normalized(normalized_to_metres(reference, self.map_range_m), self.bev_range_m)
@@ -193,8 +191,6 @@ class MapTRDecoupledHead(MapTRHead):
         }
         if with_aux:
             out["map_logits_aux"], out["map_pts_aux"] = logits[:, :, n_i:], pts[:, :, n_i:]
-        if self.seg_head is not None:
-            out["map_bev_seg"] = self.seg_head(bev)
         return out
 
 
