@@ -5,6 +5,7 @@
     python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20   # straight and turned roads apart
     python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20 --turn-deg 25  # every sample turned by 25 deg
     python bench/diagnose_map.py CKPT --samples 240 --blind   # each image replaced by its mean colour
+    python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20 --road-frame on   # decode in the road frame
 
 On the same samples as ``diagnose_agents.py`` (its fixed seed and data set-up) it prints the map AP
 under MapTR's chamfer thresholds (0.5, 1.0, 1.5 m, the in-loop ``val/map_mAP``) and under lenient
@@ -21,6 +22,12 @@ with a BEV segmentation the IoU of its cells (sigmoid >= 0.5) against the raster
 class, in each group. ``--blind`` replaces every image by its mean colour (the cameras' poses are
 kept): what the map scores without reading the images, the prior of its queries and of the
 ego's place on the road.
+
+For such a head it also prints how far the road angle that ``model.map_head.road_frame`` would read
+from the segmentation (:func:`pipkit.models.heads.road_frame.road_angle_rad`) lies from the GT
+dividers' own direction (both modulo 90 deg), per group; ``--road-frame on|off`` decodes the map in
+that road frame, or not, whatever the checkpoint was trained with (a head trained without it has
+no learned angle term).
 """
 
 from __future__ import annotations
@@ -42,6 +49,7 @@ from pipkit.errors import PipkitError
 from pipkit.losses.map_raster import map_segmentation_targets
 from pipkit.metrics.evaluator import batch_targets
 from pipkit.metrics.map_ap import MapAP
+from pipkit.models.heads.road_frame import road_angle_rad
 from pipkit.models.output import PIPOutput
 from pipkit.models.postprocess import postprocess
 
@@ -91,6 +99,36 @@ def seg_targets(out: PIPOutput, batch: Batch, bev_range_m: Sequence[float] | Non
     return map_segmentation_targets(batch.gt_map_pts, batch.gt_map_labels, c, (h, w), bev_range_m)
 
 
+def set_road_frame(map_head: torch.nn.Module, on: bool) -> None:
+    """Switch a maptr-family head's road frame (``road_frame``) on or off after loading; a head
+    trained without it has no angle term, so its queries get none."""
+    if not hasattr(map_head, "road_frame") or getattr(map_head, "seg_head", None) is None:
+        raise SystemExit("diagnose_map: --road-frame needs a maptr / maptr_decoupled head with bev_segmentation")
+    map_head.road_frame = on
+    if not hasattr(map_head, "road_angle_embed"):
+        map_head.road_angle_embed = None
+    if not hasattr(map_head, "road_frame_min_coherence"):
+        map_head.road_frame_min_coherence = 0.3
+
+
+def gt_road_angle_deg(pts: torch.Tensor, labels: torch.Tensor) -> float:
+    """Signed length-weighted road direction (deg, modulo 90, in (-45, 45]) of the GT dividers, NaN without one."""
+    lines = pts[labels == DIVIDER]
+    if len(lines) == 0:
+        return float("nan")
+    seg = (lines[:, 1:] - lines[:, :-1]).reshape(-1, 2)
+    weight = seg.norm(dim=1)
+    quad = 4.0 * torch.atan2(seg[:, 1], seg[:, 0])
+    return math.degrees(math.atan2(float((weight * quad.sin()).sum()), float((weight * quad.cos()).sum())) / 4.0)
+
+
+def road_angle_error_deg(seg_logits: torch.Tensor, target: dict, bev_range_m: Sequence[float]) -> float:
+    """|road_angle_rad of one sample's ``(C, H, W)`` segmentation - its GT dividers' direction|, deg modulo 90."""
+    angle, _ = road_angle_rad(seg_logits[None], bev_range_m)
+    diff = math.degrees(float(angle)) - gt_road_angle_deg(target["pts"], target["labels"])
+    return abs((diff + 45.0) % 90.0 - 45.0)
+
+
 def blinded(batch: Batch) -> Batch:
     """``batch`` with each image ``(3, H, W)`` replaced by its per-channel mean."""
     return dataclasses.replace(batch, imgs=batch.imgs.mean(dim=(-2, -1), keepdim=True).expand_as(batch.imgs))
@@ -107,15 +145,20 @@ def main() -> None:
     parser.add_argument("--turn-deg", type=float, default=0.0,
                         help="show every sample from an ego frame turned by this many degrees (0, the default: as recorded)")
     parser.add_argument("--blind", action="store_true", help="replace every image by its mean colour")
+    parser.add_argument("--road-frame", choices=("on", "off"), default=None,
+                        help="decode the map in the road frame of its segmentation, or not (default: as trained)")
     args = parser.parse_args()
     if not 0.0 <= args.turn_deg <= 180.0:
         raise SystemExit(f"diagnose_map: --turn-deg must be in [0, 180], got {args.turn_deg:g}")
     model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
+    if args.road_frame is not None:
+        set_road_frame(model.map_head, args.road_frame == "on")
     loader = dm.dataloader(args.split, shuffle=True)
     if args.turn_deg > 0.0:
         dm.datasets[args.split].bev_rotation = FixedTurn(max_deg=args.turn_deg)
     seg_range_m = getattr(model.map_head, "bev_range_m", None)
     seg_iou = {group: SegmentationIoU(len(MAP_CLASSES)) for group in ("all", "straight", "turned")}
+    angle_err: dict[str, list[float]] = {"straight": [], "turned": []}
     strict, lenient = MapAP(), MapAP(thresholds_m=LENIENT_M)
     by_angle = {group: (MapAP(), MapAP(thresholds_m=LENIENT_M)) for group in ("straight", "turned")}
     counts = Counter()
@@ -140,6 +183,7 @@ def main() -> None:
                 if seg_gt is not None:
                     for g in ("all", group) if args.turned_deg is not None else ("all",):
                         seg_iou[g].update(out.map_bev_seg[b], seg_gt[b])
+                    angle_err[group].append(road_angle_error_deg(out.map_bev_seg[b], t, seg_range_m))
             for p in preds:
                 keep = (p.map_scores >= args.min_score) & (p.map_labels == DIVIDER)
                 turns.append(segment_turns_deg(p.map_pts[keep]))
@@ -166,6 +210,12 @@ def main() -> None:
             if metric.counts.sum() > 0:
                 iou = ", ".join(f"{name} {v:.3f}" for name, v in zip(MAP_CLASSES, metric.compute().tolist(), strict=True))
                 print(f"BEV segmentation IoU (sigmoid >= 0.5), {group} samples: {iou}")
+    for group, errors in angle_err.items():
+        finite = [e for e in errors if math.isfinite(e)]
+        if finite:
+            e = torch.tensor(finite)
+            print(f"road angle read from the segmentation, {group} samples with a GT divider ({len(finite)}): "
+                  f"error median {e.median():.1f} deg, 90th percentile {e.quantile(0.9):.1f} deg")
     t = torch.cat(turns) if turns else torch.zeros(0)
     if len(t):
         print(f"dividers scored >= {args.min_score:g}: {len(t)} turns between segments, median {t.median():.1f} deg, "
