@@ -16,7 +16,7 @@ Where the det head reads velocity from a cost volume of its own (``velocity_cost
 more rows read its shift logits at the same cells: their argmax and their softmax expectation
 (the velocity map the head outputs), so the raw cosines' argmax against the head's argmax shows
 what the learnt correction does to the peak (a demo run of 2026-12-17 23:44 UTC, fast agents'
-GT centres, mean speeds: GT 7.06 m/s, the cosines' argmax 6.11, the head's argmax 4.44; README).
+GT centres, mean speeds: GT 7.06 m/s, the cosines' argmax 6.11, the head's argmax 4.44; docs/experiments.md).
 """
 
 from __future__ import annotations

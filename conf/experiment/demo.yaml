@@ -5,41 +5,41 @@ defaults:
   - override /data: synthetic
   - override /trainer: cpu
   # velocity from comparing the current BEV with the aligned previous one, and trajectories
-  # that start from it: the variant that first moved the predicted speed off 0 here (README)
+  # that start from it: the variant that first moved the predicted speed off 0 here (docs/experiments.md)
   - override /model/bev_encoder: bevformer_fusion
   # ... read as the expected shift of the two BEVs' cost volume, trained by det_vel_shift: on the
-  # AVX2 machine fast agents 0.07 -> 3.2 m/s, cosine 0.72 -> 0.93 (README); detr_tracked then gives
+  # AVX2 machine fast agents 0.07 -> 3.2 m/s, cosine 0.72 -> 0.93 (docs/experiments.md); detr_tracked then gives
   # the last layer's boxes the velocity of their track in the previous frame's detections: fast agents
-  # 3.6 -> 4.1-4.5 m/s for 6.7 (runs Y1, X2 and the 19:25 make demo in the README)
+  # 3.6 -> 4.1-4.5 m/s for 6.7 (runs Y1, X2 and the 19:25 make demo in docs/experiments.md)
   - override /model/det_head: detr_tracked
   # (which, given the anchors below, also reads each mode's anchor relative to the constant-velocity
   # endpoint: fast agents' minFDE 15.1 -> 8.9 m median, all agents' best-scored mode 10.6 -> 7.2 m,
-  # run S in the README)
+  # run S in docs/experiments.md)
   - override /model/traj_decoder: regression_cv
   # a narrow residual trunk: a demo step 1.16 -> 0.57 s, so ~1.4x the steps in the 9 minutes, and
-  # val det mAP 0.109 -> 0.147, map 0.019 -> 0.028 (run M in the README)
+  # val det mAP 0.109 -> 0.147, map 0.019 -> 0.028 (run M in docs/experiments.md)
   - override /model/backbone: resnet_lite
 
 data:
   image_size: [96, 176]
   # two frames, not three: the third (2 s back, so that the previous BEV the track detects in has a
   # history of its own) moved fast agents' best-scored mode only 17.4-22.4 m -> 16.8-20.3 m on the AVX2
-  # machine (runs Z1, Z2 in the README) and costs a fifth of a step. With batch 1 (below) on the Zen 1
+  # machine (runs Z1, Z2 in docs/experiments.md) and costs a fifth of a step. With batch 1 (below) on the Zen 1
   # machine of 2026-12-19: 365 -> 802 steps in the 9 minutes, val det mAP 0.022 -> 0.066, map mAP
-  # 0.009 -> 0.024 (runs R0, R2 in the README; batch 1 and two frames together)
+  # 0.009 -> 0.024 (runs R0, R2 in docs/experiments.md; batch 1 and two frames together)
   num_history_frames: 2
   # the previous frame 1 s back (2 key frames): a 6.7 m/s car moves 3.4 cells of 2 m between the two
   # BEVs instead of 1.7, so the cost volume reads its direction better (fast agents' best-scored mode
-  # 25-29 m -> 22 m from the GT, run K in the README); det_head.frame_interval_s follows the stride
+  # 25-29 m -> 22 m from the GT, run K in docs/experiments.md); det_head.frame_interval_s follows the stride
   history_stride: 2
   # one sample a step: twice the optimizer steps for 1.2x the cost per sample (0.82 s a step against
   # 1.36 s for two on the Zen 1 machine); 621 steps against 365, val det mAP 0.022 -> 0.032 (run R1).
   # Against batch 2 with two frames it is within the runs' noise: det / map mAP 0.035-0.074 /
-  # 0.009-0.030 in four runs against 0.046 / 0.016 in one (runs R2-R6 in the README)
+  # 0.009-0.030 in four runs against 0.046 / 0.016 in one (runs R2-R6 in docs/experiments.md)
   batch_size: 1
   # one loader process, not two: on 2 cores the second one takes CPU from the step more than it
   # hides loading (80 steps on the Zen 1 machine: 64.0 s with 2 workers, 57.1 s with 1, 59.4 s with
-  # none; `+trainer.profiler=simple trainer.max_steps=80`, the README's last section)
+  # none; `+trainer.profiler=simple trainer.max_steps=80`, docs/experiments.md, "Batch 1, two frames")
   num_workers: 1
   # the fit loop's validation reads val samples 0, 6, 12, ...: the 40 batches of limit_val_batches
   # then span all 6 val scenes (40 samples) instead of the first scene's first 40 key frames
@@ -48,7 +48,7 @@ data:
   # train has few roads off the ego's axes (5 % of its frames past 20 deg, val 18 %, bench/road_angles.py).
   # Fast agents' best-scored mode 18.5-19.7 -> 14.5-16.6 m from the GT in three runs, map mAP
   # 0.088-0.108 -> 0.063-0.073; the best of 6 and the slow agents' paths lose a little. share 1.0
-  # gains on every motion column but leaves map mAP at 0.03 (runs R30h, R30, S10 in the README)
+  # gains on every motion column but leaves map mAP at 0.03 (runs R30h, R30, S10 in docs/experiments.md)
   bev_rotation:
     max_deg: 30.0
     share: 0.5
@@ -59,7 +59,7 @@ model:
   num_heads: 4
   backbone:
     # strides 8 and 16: the stride-8 map gives the BEV 4x the image cells to sample (the 6 cameras'
-    # stride-16 maps hold 396); with map_reg 2.0 below, val det mAP 0.081 -> 0.090, map 0.013 -> 0.020 (README)
+    # stride-16 maps hold 396); with map_reg 2.0 below, val det mAP 0.081 -> 0.090, map 0.013 -> 0.020 (docs/experiments.md)
     num_levels: 2
     max_stride: 16
   bev_encoder:
@@ -74,7 +74,7 @@ model:
     query_init: heatmap   # queries start on heatmap peaks: boxes learn within the CPU budget
     heading_along_velocity_mps: 1.0  # a box moving against its (axis-only) heading turns by pi
     # in eval mode a box moving >= 2 m/s points along its velocity: on the 17:03 checkpoint the heading
-    # error (modulo pi, median) 0.49 -> 0.17 rad for all agents, 0.88 -> 0.17 for the fast ones (README)
+    # error (modulo pi, median) 0.49 -> 0.17 rad for all agents, 0.88 -> 0.17 for the fast ones (docs/experiments.md)
     heading_from_velocity_mps: 2.0
   map_head:
     num_instances: 20
@@ -92,18 +92,18 @@ loss:
   weights:
     det_vel_map: 1.0
     # the paper's 0.4 leaves the map's point L1 (normalized coordinates) flat at 0.20 from the
-    # second third of the run; 2.0 (MapTR's points : classes = 5 : 2) brings it to 0.17-0.19 (README)
+    # second third of the run; 2.0 (MapTR's points : classes = 5 : 2) brings it to 0.17-0.19 (docs/experiments.md)
     map_reg: 2.0
     # MapTRv2's auxiliary BEV segmentation of the GT map, a dense signal for every BEV cell: map mAP
     # on the whole val split 0.108 / 0.088 (seeds 42 / 1) against 0.027-0.040 in three runs without
     # it; 5.0 gave 0.059-0.078 in three runs, 1.0 gave 0.037 (runs S10, S5, S1 against D1, D2, B1 in
-    # the README)
+    # docs/experiments.md)
     map_seg: 10.0
     # the score picks among the anchors' manoeuvres: 1.0 against the default 0.5 gave fast agents'
-    # best-scored mode 22.5 -> 19.6 m from the GT (runs S, T in the README; T also got 13 % more steps)
+    # best-scored mode 22.5 -> 19.6 m from the GT (runs S, T in docs/experiments.md; T also got 13 % more steps)
     mode_cls: 1.0
   det:
-    heading_symmetric: true  # (sin, cos) learns the box axis: heading error 0.80 -> 0.48 rad (README)
+    heading_symmetric: true  # (sin, cos) learns the box axis: heading error 0.80 -> 0.48 rad (docs/experiments.md)
   motion:
     # the mode score's target is the anchor nearest the GT endpoint, not the nearest current mode:
     # with the fde winner the score fell to ln 6 in 3 of 5 fixed-step runs, with anchors in none of 4

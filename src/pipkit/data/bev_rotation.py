@@ -23,7 +23,7 @@ rotated one):
 Why here: in the default synthetic world 5 % of the train samples have roads more than 20 deg
 off the ego's axes, against 18 % of the val samples (its street grids are axis-aligned, so these
 are the frames where the ego turns, and val's egos turn more), so without it the model meets
-turned roads mostly at test time (README).
+turned roads mostly at test time (docs/experiments.md, "The roads that turn").
 """
 
 from __future__ import annotations

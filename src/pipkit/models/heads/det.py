@@ -192,7 +192,7 @@ class DETRDetHead(DetHead):
         velocity_scale_mps: the velocity outputs are in units of this many m/s (1.0:
             BEVFormer's raw m/s). Under Adam an output moves about ``lr`` per step whatever the
             loss scale, so a larger unit reaches 5-15 m/s in fewer steps. On the demo it did not
-            make velocity learn on its own (README, "Velocity and trajectories").
+            make velocity learn on its own (docs/experiments.md, "Velocity and trajectories").
         dense_velocity: with ``query_init="heatmap"``, a CenterPoint-style conv head also
             predicts a BEV velocity map ``det_velocity_map (B, 2, H_bev, W_bev)`` (m/s), trained
             at the GT centres (loss term ``det_vel_map``).

@@ -1,7 +1,7 @@
 """The road frame: the ego frame turned so that the BEV's dominant road direction lies along its axes.
 
 A map head that learns lanes along the ego's axes fails where the ego turns and the roads cross
-its BEV at an angle (README, "The roads that turn"). With ``road_frame`` a head decodes its
+its BEV at an angle (docs/experiments.md, "The roads that turn"). With ``road_frame`` a head decodes its
 queries in another frame: the ego frame turned about +z by ``road_angle`` (rad, in
 (-pi/4, pi/4]), the direction its own BEV segmentation says the roads run in, modulo a quarter
 turn (lanes and the roads that cross them are at right angles in a street grid, and a polyline

@@ -9,7 +9,7 @@ at (i + dy, j + dx) a frame earlier moved by (-dy, -dx) cells in ``frame_interva
 
 Before any training this already reads the direction of fast agents from the BEVs (on a demo
 checkpoint whose velocity head had learnt nothing: cosine to the GT velocity 0.91 median for
-agents above 5 m/s, README); what it must learn is to tell standing objects, whose window is
+agents above 5 m/s, docs/experiments.md); what it must learn is to tell standing objects, whose window is
 flat, from moving ones. Trained by the L1 ``det_vel_map`` loss on the expectation, as
 GC-Net / PSMNet train disparity, and by ``det_vel_shift``, a cross-entropy of the shift
 logits at each GT centre against the GT displacement split over its 4 neighbouring shifts
@@ -61,7 +61,7 @@ class CostVolumeVelocity(nn.Module):
             each cell's inverse temperature, so they can tell standing from moving and make the
             cosines sharper or flatter, but cannot move the cosines' peak: where an object moved
             is left to the cost volume. (On a demo run the full correction moved the peak at fast
-            agents' GT centres from the cosines' 6.11 m/s to 4.44, GT 7.06, mean; README.)
+            agents' GT centres from the cosines' 6.11 m/s to 4.44, GT 7.06, mean; docs/experiments.md.)
     """
 
     def __init__(
