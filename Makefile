@@ -44,10 +44,11 @@ demo: install
 
 # The fast tier in TEST_WORKERS pytest-xdist processes (most of its time is single-threaded CLI
 # start-up, so 2 processes on 2 cores take ~40 % less wall time); TEST_WORKERS=0 runs it in one.
+# The 15 slowest tests are listed at the end: where to cut when the tier nears its 10 minutes.
 TEST_WORKERS ?= 2
 
 test: install
-	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=15
 
 test-full: install
 	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup -m "slow or not slow"

@@ -154,7 +154,8 @@ def test_a_head_in_the_road_frame_returns_ego_points_inside_the_map_range(cls) -
         assert torch.isfinite(pts).all()
         assert (pts[..., 0] >= MAP_RANGE[0]).all() and (pts[..., 0] <= MAP_RANGE[1]).all()
         assert (pts[..., 1] >= MAP_RANGE[2]).all() and (pts[..., 1] <= MAP_RANGE[3]).all()
-    road.eval(), plain.eval()
+    road.eval()
+    plain.eval()
     assert not torch.allclose(road(bev)["map_pts"], plain(bev)["map_pts"], atol=1e-3)
     for head in (road, plain):
         with_segmentation(head, 0.0)
