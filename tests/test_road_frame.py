@@ -182,3 +182,22 @@ def test_the_road_angle_term_learns() -> None:
 def test_bad_road_frame_options_are_named(kw, needle: str) -> None:
     with pytest.raises(ValueError, match=needle):
         small_head(**kw)
+
+
+def test_the_road_frame_holds_under_bf16_autocast() -> None:
+    """Under CPU bf16 autocast (the demo's precision where the CPU has bf16) the angle comes back
+    float32 and still within 1 deg, a BEV resampled at angle 0 is the BEV (the grid is built in
+    float32, so the cell centres do not move), and a head on axis-aligned roads decodes as without
+    the road frame."""
+    torch.manual_seed(4)
+    bev = torch.randn(1, 16, 32, 16).bfloat16()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        angle, _ = road_angle_rad(street_grid_logits(25.0).bfloat16(), GRID_RANGE)
+        same = resample_to_road_frame(bev, torch.zeros(1), HEAD_BEV_RANGE)
+        road = with_segmentation(small_head(road_frame=True), 0.0).eval()
+        plain = with_segmentation(small_head(road_frame=False), 0.0).eval()
+        plain.load_state_dict({k: v for k, v in road.state_dict().items() if not k.startswith("road_angle_embed")})
+        a, b = road(bev.float())["map_pts"], plain(bev.float())["map_pts"]
+    assert angle.dtype == torch.float32 and abs(math.degrees(float(angle)) - 25.0) < 1.0
+    assert same.dtype == torch.bfloat16 and torch.equal(same, bev)
+    torch.testing.assert_close(a.float(), b.float(), rtol=0.0, atol=1e-2)

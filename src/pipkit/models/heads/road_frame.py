@@ -52,13 +52,20 @@ def road_angle_rad(
         min_coherence: below this coherence a sample's angle is 0.
 
     Returns:
-        ``(angle (B,) rad in (-pi/4, pi/4], coherence (B,) in [0, 1])``, in ``seg_logits``' dtype.
+        ``(angle (B,) rad in (-pi/4, pi/4], coherence (B,) in [0, 1])``, float32 whatever the
+        logits' dtype (under bf16 autocast too).
     """
     if seg_logits.dim() != 4:
         raise ValueError(f"road_angle_rad needs (B, C, H, W) logits, got {tuple(seg_logits.shape)}")
-    b, _, h, w = seg_logits.shape
+    h, w = seg_logits.shape[-2:]
     cell_x, cell_y = _cell_m(bev_range_m, h, w)
-    prob = seg_logits.detach().float().sigmoid().sum(dim=1, keepdim=True)
+    with torch.autocast(device_type=seg_logits.device.type, enabled=False):
+        return _road_angle(seg_logits.detach().float(), cell_x, cell_y, min_coherence)
+
+
+def _road_angle(seg_logits: torch.Tensor, cell_x: float, cell_y: float, min_coherence: float) -> tuple[torch.Tensor, ...]:
+    """:func:`road_angle_rad` in float32, the cells ``cell_x`` x ``cell_y`` metres."""
+    prob = seg_logits.sigmoid().sum(dim=1, keepdim=True)
     padded = F.pad(prob, (1, 1, 1, 1), mode="replicate")  # no gradient where the grid ends
     kernel = torch.stack([_SCHARR_ROWS / cell_x, _SCHARR_ROWS.T / cell_y]).unsqueeze(1).to(prob)
     grad = F.conv2d(padded, kernel)  # (B, 2, H, W): d/dx, d/dy
@@ -69,26 +76,29 @@ def road_angle_rad(
     coherence = torch.hypot(sum_cos, sum_sin) / weight.sum(1).clamp_min(1e-12)
     angle = torch.atan2(sum_sin, sum_cos) / 4.0
     angle = torch.where(coherence >= min_coherence, angle, torch.zeros_like(angle))
-    return angle.to(seg_logits.dtype), coherence.to(seg_logits.dtype)
+    return angle, coherence
 
 
 def resample_to_road_frame(bev: torch.Tensor, angle_rad: torch.Tensor, bev_range_m: Sequence[float]) -> torch.Tensor:
     """``(B, C, H, W)`` ego-frame BEV -> the same grid in the road frame turned by ``angle_rad (B,)``
     (the cell at road-frame point p holds the BEV at ego point R(angle) p; zeros outside the grid).
-    Differentiable in ``bev``."""
+    Differentiable in ``bev``; the sampling runs in float32 (a bf16 grid would move the cell centres
+    by up to an eighth of a cell) and the result has ``bev``'s dtype."""
     b, _, h, w = bev.shape
     x_min, x_max, y_min, y_max = (float(v) for v in bev_range_m)
     cell_x, cell_y = _cell_m(bev_range_m, h, w)
-    xs = x_min + (torch.arange(h, device=bev.device, dtype=bev.dtype) + 0.5) * cell_x
-    ys = y_min + (torch.arange(w, device=bev.device, dtype=bev.dtype) + 0.5) * cell_y
-    road_xy = torch.stack(torch.meshgrid(xs, ys, indexing="ij"), dim=-1).expand(b, h, w, 2)
-    ego_xy = rotate_xy(road_xy, angle_rad.to(bev.dtype))  # (B, H, W, 2)
-    grid = torch.stack(
-        [2.0 * (ego_xy[..., 1] - y_min) / (y_max - y_min) - 1.0,  # grid x = column = ego y
-         2.0 * (ego_xy[..., 0] - x_min) / (x_max - x_min) - 1.0],  # grid y = row = ego x
-        dim=-1,
-    )
-    return F.grid_sample(bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    with torch.autocast(device_type=bev.device.type, enabled=False):
+        xs = x_min + (torch.arange(h, device=bev.device, dtype=torch.float32) + 0.5) * cell_x
+        ys = y_min + (torch.arange(w, device=bev.device, dtype=torch.float32) + 0.5) * cell_y
+        road_xy = torch.stack(torch.meshgrid(xs, ys, indexing="ij"), dim=-1).expand(b, h, w, 2)
+        ego_xy = rotate_xy(road_xy, angle_rad.float())  # (B, H, W, 2)
+        grid = torch.stack(
+            [2.0 * (ego_xy[..., 1] - y_min) / (y_max - y_min) - 1.0,  # grid x = column = ego y
+             2.0 * (ego_xy[..., 0] - x_min) / (x_max - x_min) - 1.0],  # grid y = row = ego x
+            dim=-1,
+        )
+        out = F.grid_sample(bev.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out.to(bev.dtype)
 
 
 def road_to_ego(pts_m: torch.Tensor, angle_rad: torch.Tensor, batch_dim: int) -> torch.Tensor:
