@@ -49,6 +49,7 @@ from pipkit.errors import PipkitError
 from pipkit.losses.map_raster import map_segmentation_targets
 from pipkit.metrics.evaluator import batch_targets
 from pipkit.metrics.map_ap import MapAP
+from pipkit.models.heads.map import MapTRHead
 from pipkit.models.heads.road_frame import road_angle_rad
 from pipkit.models.output import PIPOutput
 from pipkit.models.postprocess import postprocess
@@ -101,14 +102,10 @@ def seg_targets(out: PIPOutput, batch: Batch, bev_range_m: Sequence[float] | Non
 
 def set_road_frame(map_head: torch.nn.Module, on: bool) -> None:
     """Switch a maptr-family head's road frame (``road_frame``) on or off after loading; a head
-    trained without it has no angle term, so its queries get none."""
-    if not hasattr(map_head, "road_frame") or getattr(map_head, "seg_head", None) is None:
+    trained without it has no angle term (``road_angle_embed`` None), so its queries get none."""
+    if not isinstance(map_head, MapTRHead) or map_head.seg_head is None:
         raise SystemExit("diagnose_map: --road-frame needs a maptr / maptr_decoupled head with bev_segmentation")
     map_head.road_frame = on
-    if not hasattr(map_head, "road_angle_embed"):
-        map_head.road_angle_embed = None
-    if not hasattr(map_head, "road_frame_min_coherence"):
-        map_head.road_frame_min_coherence = 0.3
 
 
 def gt_road_angle_deg(pts: torch.Tensor, labels: torch.Tensor) -> float:
