@@ -14,7 +14,9 @@ With ``road_frame`` (needs ``bev_segmentation``) the queries are decoded in the 
 :mod:`pipkit.models.heads.road_frame`: the BEV is resampled in the ego frame turned by the angle its
 own segmentation gives the roads, the queries' positional embeddings get a learned term of that
 angle (zero at the start), and the points are turned back into the ego frame (and clamped into
-``map_range_m``). The learned queries then meet the roads along their axes also where the ego turns.
+``map_range_m``). Where the segmentation reads a turned road, the learned queries then meet it
+along their axes. On the demo's checkpoints it does not read them yet (its angle is 20-26 deg off
+there), so the option changes nothing there (docs/experiments.md, "A road frame for the map head").
 """
 
 from __future__ import annotations
