@@ -4,7 +4,9 @@ The mistakes that must fail before any work are run through the same entry point
 ``pipkit.cli.main``, in the test's own process (:func:`pipkit_in_process`): each new interpreter
 spends 10-25 s importing torch and Lightning on a slow 2-core machine, and those cases only need
 the exit code and stderr. The real console script's one-line errors stay covered by the
-subprocess cases below (unknown command, bad roots, a bad rotation, bad checkpoints).
+subprocess cases below (an unknown command, a missing root). Of the runs that succeed,
+the first of each command is the console script; a second run of the same command (a resume, a
+warm start, a cached world, a prepare with bad images) goes through ``main`` in this process.
 """
 
 from __future__ import annotations
@@ -116,15 +118,17 @@ def test_a_bad_model_value_is_one_line_before_any_work(tmp_path: Path, override:
     assert not (tmp_path / "b").exists()
 
 
-def test_synth_writes_a_world_and_reuses_it(tmp_path: Path) -> None:
-    """`pipkit synth root=DIR seed=N` writes a nuScenes-format root; a second call reuses it."""
+def test_synth_writes_a_world_and_reuses_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """`pipkit synth root=DIR seed=N` writes a nuScenes-format root; a second call (by the console
+    script's main in this process) reuses it."""
     root = tmp_path / "world"
     args = ["synth", f"root={root}", "seed=7", *TINY_DATA]
     out = pipkit(*args, cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert (root / "v1.0-trainval" / "sample.json").is_file() and (root / "splits.json").is_file()
     assert len(list((root / "samples" / "CAM_FRONT").glob("*.jpg"))) == 36
-    again = pipkit(*args, cwd=tmp_path)
+    again = pipkit_in_process(*args, cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)
     assert again.returncode == 0 and "True" in again.stdout  # cached
 
 
@@ -150,14 +154,17 @@ def test_prepare_prints_the_documented_json(tmp_path: Path, tiny_synth_root: Pat
     assert Path(stats["index"]).is_file()
 
 
-def test_prepare_skips_and_counts_bad_images(tmp_path: Path, tiny_synth_root: Path) -> None:
-    """A missing camera file and a truncated JPEG are skipped and counted, not fatal."""
+def test_prepare_skips_and_counts_bad_images(tmp_path: Path, tiny_synth_root: Path, monkeypatch: pytest.MonkeyPatch,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """A missing camera file and a truncated JPEG are skipped and counted, not fatal (by the console
+    script's main in this process; the case above runs the console script)."""
     root = linked_copy(tiny_synth_root, tmp_path / "root")
     files = sorted((root / "samples" / "CAM_FRONT").glob("*.jpg"))
     files[3].unlink()
     corrupt = own_file(root, files[5].relative_to(root))
     corrupt.write_bytes(corrupt.read_bytes()[:200])
-    out = pipkit("prepare", "data=nuscenes", f"data.root={root}", cwd=tmp_path)
+    out = pipkit_in_process("prepare", "data=nuscenes", f"data.root={root}", cwd=tmp_path, monkeypatch=monkeypatch,
+                            capsys=capsys)
     assert out.returncode == 0, out.stderr
     stats = json.loads(out.stdout.strip().splitlines()[-1])
     assert sum(stats["skipped"].values()) == 2, stats["skipped"]
@@ -297,8 +304,10 @@ def trained_run(tmp_path_factory: pytest.TempPathFactory, tiny_synth_root: Path)
 
 
 @pytest.mark.xdist_group("trained_run")
-def test_train_resumes_from_last_checkpoint(tmp_path: Path, tiny_synth_root: Path, trained_run) -> None:
-    """`pipkit train` writes last.ckpt and CSV logs; `ckpt_path=last` continues the step count."""
+def test_train_resumes_from_last_checkpoint(tmp_path: Path, tiny_synth_root: Path, trained_run,
+                                            monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """`pipkit train` (the fixture's console script) writes last.ckpt and CSV logs; `ckpt_path=last`
+    continues the step count (by the console script's main in this process)."""
     cwd, ckpt = trained_run
     data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "predict_after_fit=false"]
     assert _global_step(ckpt) == 2
@@ -310,7 +319,8 @@ def test_train_resumes_from_last_checkpoint(tmp_path: Path, tiny_synth_root: Pat
     shutil.copytree(cwd / "outputs", tmp_path / "outputs")
     shutil.copytree(cwd / "cache", tmp_path / "cache")
     first = next((tmp_path / "outputs" / "train").glob("*/checkpoints/last.ckpt"))
-    second = pipkit("train", *data, "trainer.max_steps=4", "ckpt_path=last", cwd=tmp_path, timeout=600)
+    second = pipkit_in_process("train", *data, "trainer.max_steps=4", "ckpt_path=last", cwd=tmp_path,
+                               monkeypatch=monkeypatch, capsys=capsys)
     assert second.returncode == 0, second.stderr[-3000:]
     assert f"resuming from {first}" in second.stdout
     ckpts = sorted((tmp_path / "outputs" / "train").glob("*/checkpoints/last.ckpt"))
@@ -327,17 +337,20 @@ def _model_params(ckpt: Path, part: str) -> dict:
 
 
 @pytest.mark.xdist_group("trained_run")
-def test_train_init_from_starts_a_new_run_from_named_parts(tmp_path: Path, tiny_synth_root: Path, trained_run) -> None:
+def test_train_init_from_starts_a_new_run_from_named_parts(tmp_path: Path, tiny_synth_root: Path, trained_run,
+                                                           monkeypatch: pytest.MonkeyPatch,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
     """`init_from=CKPT init_modules=[backbone,det_head]`: a new run (step count from 0) whose backbone and
-    det head start from the checkpoint, while the other parts get this run's own initialization."""
+    det head start from the checkpoint, while the other parts get this run's own initialization
+    (by the console script's main in this process)."""
     import torch
 
     source = trained_run[1]
     shutil.copytree(trained_run[0] / "cache", tmp_path / "cache")
     data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "predict_after_fit=false"]
     # another seed, so a fresh part cannot match the source by chance; a tiny lr, so one step keeps the copy
-    out = pipkit("train", *data, f"init_from={source}", "init_modules=[backbone,det_head]", "seed=7",
-                 "optim.lr=1e-9", "trainer.max_steps=1", cwd=tmp_path, timeout=600)
+    out = pipkit_in_process("train", *data, f"init_from={source}", "init_modules=[backbone,det_head]", "seed=7",
+                            "optim.lr=1e-9", "trainer.max_steps=1", cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)
     assert out.returncode == 0, out.stderr[-3000:]
     line = next(ln for ln in out.stdout.splitlines() if ln.startswith(f"init_from={source}: loaded backbone ("))
     assert "det_head (" in line and "initialized afresh: bev_encoder" in line and "map_head" in line.split("afresh")[1]
@@ -387,10 +400,12 @@ def test_picture_options_are_checked_before_training(tmp_path: Path, tiny_synth_
     assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
 
 
-def test_a_bad_bev_rotation_is_one_line_before_any_work(tmp_path: Path, tiny_synth_root: Path) -> None:
+def test_a_bad_bev_rotation_is_one_line_before_any_work(tmp_path: Path, tiny_synth_root: Path,
+                                                        monkeypatch: pytest.MonkeyPatch,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
     """data.bev_rotation.max_deg past 180 is named in one line before the index is built."""
-    out = pipkit("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "data.bev_rotation.max_deg=200",
-                 cwd=tmp_path)
+    out = pipkit_in_process("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL,
+                            "data.bev_rotation.max_deg=200", cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)
     assert_one_line_error(out, "data.bev_rotation.max_deg must be a number in [0, 180], got 200")
     assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
 
@@ -465,7 +480,7 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
     bad = tmp_path / "notes.ckpt"  # a file that is not a checkpoint: named, not torch's unpickling traceback
     bad.write_text("not a checkpoint")
     not_one = f"ckpt_path={bad}: not a pipkit checkpoint"
-    assert_one_line_error(pipkit("eval", *data, f"ckpt_path={bad}", cwd=tmp_path), not_one)  # the console script
+    assert_one_line_error(pipkit_in_process("eval", *data, f"ckpt_path={bad}", **in_process), not_one)
     assert_one_line_error(pipkit_in_process("predict", *data, f"ckpt_path={bad}", **in_process), not_one)
 
 

@@ -9,7 +9,7 @@ import pytest
 
 from helpers.wandb_files import read_run
 from helpers.worlds import linked_copy, own_file
-from test_cli import TINY_MODEL, pipkit
+from test_cli import TINY_MODEL, pipkit, pipkit_in_process
 
 OFFLINE = {"WANDB_MODE": "offline", "WANDB_SILENT": "true", "WANDB_DISABLE_GIT": "true"}
 
@@ -18,12 +18,17 @@ def _runs(where: Path) -> list[Path]:
     return sorted(where.rglob("offline-run-*"), key=lambda p: p.name)
 
 
-def test_offline_run_holds_metrics_config_and_pictures(tmp_path: Path, tiny_synth_root: Path) -> None:
+def test_offline_run_holds_metrics_config_and_pictures(tmp_path: Path, tiny_synth_root: Path,
+                                                       monkeypatch: pytest.MonkeyPatch,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
     """A tiny training with logger=wandb writes an offline run holding loss/val keys, the resolved config,
-    the git commit and pipkit version, val BEV images (PNG files) and the per-sample table."""
+    the git commit and pipkit version, val BEV images (PNG files) and the per-sample table (by the console
+    script's main in this process; the slow tier's W&B cases run the console script)."""
     data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "logger=wandb", "predict_after_fit=false"]
-    first = pipkit("train", *data, "trainer.max_steps=2", "trainer.val_check_interval=2", cwd=tmp_path,
-                   env=OFFLINE, timeout=600)
+    for key, value in OFFLINE.items():
+        monkeypatch.setenv(key, value)
+    first = pipkit_in_process("train", *data, "trainer.max_steps=2", "trainer.val_check_interval=2", cwd=tmp_path,
+                              monkeypatch=monkeypatch, capsys=capsys)
     assert first.returncode == 0, first.stderr[-3000:]
     (run_dir,) = (tmp_path / "outputs" / "train").iterdir()
     (offline,) = _runs(run_dir)
