@@ -11,3 +11,5 @@ dropout: 0.1
 history_grad: true       # false: history BEVs built without gradients, as BEVFormer (cheaper; see bench/bench_bev.py)
 temporal_conv_layers: 0   # BEVDet4D-style concat fusion of the aligned previous BEV: n dilated 3x3 convs (0: TSA only, as BEVFormer)
 temporal_self_attention: true  # false: each frame's BEV from its own images alone; the history enters through temporal_conv_layers only
+cell_queries: per_cell # shared: one learned query for every cell, no per-place prior of the ego frame
+cell_pos: rowcol          # radial: a learned function of the distance from the ego only (the same in every direction)
