@@ -134,6 +134,30 @@ def test_postprocess_fuses_the_peak_score_by_geometric_mean() -> None:
     assert pred.labels.tolist() == [3, 3] and pred.query_index.tolist() == [0, 1]
 
 
+def test_class_from_heatmap_starts_every_layer_at_the_peaks_logits_and_drops_the_peak_score() -> None:
+    """class_from_heatmap: with the class branches' last weights zeroed, every layer's logits are exactly
+    the heatmap's logits of all 10 classes at the query's peak cell (the branch's bias starts at 0); the
+    class loss sends no gradient into the heatmap (detached), there is no det_query_scores, and the head
+    needs heatmap queries."""
+    torch.manual_seed(0)
+    head = heatmap_head(class_from_heatmap=True)
+    assert all(branch[-1].bias.abs().max() == 0 for branch in head.cls_branches)
+    with torch.no_grad():
+        for branch in head.cls_branches:
+            branch[-1].weight.zero_()
+    out = head(torch.randn(2, C, 32, 16))
+    assert "det_query_scores" not in out and out["det_heatmap"].shape == (2, 10, 32, 16)
+    cells, _ = heatmap_peaks(out["det_heatmap"], 12)  # (B, 12) flat cell indices, in the head's order
+    at_peaks = out["det_heatmap"].flatten(2).gather(2, cells[:, None, :].expand(-1, 10, -1)).transpose(1, 2)
+    for layer in range(2):
+        assert torch.allclose(out["det_logits"][layer], at_peaks, atol=1e-6)
+    out["det_logits"].sum().backward()
+    assert all(p.grad is None or not p.grad.any() for p in head.heatmap_head.parameters())
+    assert heatmap_head().cls_branches[0][-1].bias[0].item() == pytest.approx(math.log(0.01 / 0.99), abs=1e-5)
+    with pytest.raises(ValueError, match="class_from_heatmap needs query_init='heatmap'"):
+        heatmap_head(query_init="learned", class_from_heatmap=True)
+
+
 def test_dense_velocity_loss_reads_the_centre_cell_of_each_in_range_gt() -> None:
     """det_vel_map is the L1 (m/s, summed over vx, vy) at each in-range GT centre's cell / their number:
     a map holding (1, -2) at (21, 5) and 0 elsewhere gives |1-3| + |-2-(-2)| = 2 for a car at (11, -5)

@@ -189,6 +189,12 @@ class DETRDetHead(DetHead):
         dropout: in attention and FFN.
         query_init: ``"learned"`` or ``"heatmap"`` (see the module docstring).
         nms_kernel: max-pool window of the heatmap peak selection.
+        class_from_heatmap: with ``query_init="heatmap"``, every layer's class logits are the
+            heatmap's logits at the query's peak cell (all classes, no gradient) plus the class
+            branch's output, whose last bias starts at 0: a query starts with the heatmap's
+            probability, trained densely by ``det_heatmap``, and the branch learns the correction.
+            The score is then the class probability alone (no ``det_query_scores``, so no geometric
+            mean with the peak in :func:`~pipkit.models.postprocess.postprocess`).
         velocity_scale_mps: the velocity outputs are in units of this many m/s (1.0:
             BEVFormer's raw m/s). Under Adam an output moves about ``lr`` per step whatever the
             loss scale, so a larger unit reaches 5-15 m/s in fewer steps. On the demo it did not
@@ -252,6 +258,7 @@ class DETRDetHead(DetHead):
         dropout: float = 0.1,
         query_init: str = "learned",
         nms_kernel: int = 3,
+        class_from_heatmap: bool = False,
         velocity_scale_mps: float = 1.0,
         dense_velocity: bool = False,
         velocity_history: bool = False,
@@ -273,6 +280,9 @@ class DETRDetHead(DetHead):
             raise ValueError(f"query_init must be one of {', '.join(QUERY_INITS)}, got {query_init!r}")
         if nms_kernel < 1 or nms_kernel % 2 == 0:
             raise ValueError(f"nms_kernel must be a positive odd integer, got {nms_kernel}")
+        if class_from_heatmap and query_init != "heatmap":
+            raise ValueError("class_from_heatmap needs query_init='heatmap' (the class logits start from its peaks)")
+        self.class_from_heatmap = bool(class_from_heatmap)
         check_positive(
             embed_dims=embed_dims, num_queries=num_queries, num_layers=num_layers,
             num_heads=num_heads, num_points=num_points, num_classes=num_classes,
@@ -357,8 +367,8 @@ class DETRDetHead(DetHead):
                 self.reference_logits.copy_(inverse_sigmoid(torch.rand(self.num_queries, 2)))
         else:
             nn.init.constant_(self.heatmap_head[-1].bias, bias_for_prior(0.01))
-        for branch in self.cls_branches:
-            nn.init.constant_(branch[-1].bias, bias_for_prior(0.01))
+        for branch in self.cls_branches:  # a residual on the heatmap's logits starts at 0
+            nn.init.constant_(branch[-1].bias, 0.0 if self.class_from_heatmap else bias_for_prior(0.01))
         for branch in self.reg_branches:
             nn.init.zeros_(branch[-1].bias)
 
@@ -374,8 +384,8 @@ class DETRDetHead(DetHead):
             dict with ``det_logits (L, B, N_A, num_classes)``, ``det_boxes (L, B, N_A, 10)``
             (x, y, z, w, l, h, sin, cos, vx, vy; metres, m/s, ego frame),
             ``agent_queries (B, N_A, C)`` (last layer) and, with ``query_init="heatmap"``,
-            ``det_heatmap (B, num_classes, H_bev, W_bev)`` logits and ``det_query_scores (B, N_A)``
-            (each query's peak probability, no gradient).
+            ``det_heatmap (B, num_classes, H_bev, W_bev)`` logits and, without ``class_from_heatmap``,
+            ``det_query_scores (B, N_A)`` (each query's peak probability, no gradient).
         """
         extra: dict[str, torch.Tensor] = {}
         if (history_bev is not None) != self.needs_history_bev:
@@ -391,8 +401,10 @@ class DETRDetHead(DetHead):
             extra["det_velocity_map"] = self.velocity_map_head(vel_in) * self.velocity_scale_mps
         velocity_map = extra["det_velocity_map"] if self.velocity_from_map else None
         all_logits, all_boxes, query, query_scores, heatmap = self._decode(bev, velocity_map)
+        if heatmap is not None:
+            extra["det_heatmap"] = heatmap
         if query_scores is not None:
-            extra["det_heatmap"], extra["det_query_scores"] = heatmap, query_scores
+            extra["det_query_scores"] = query_scores
         if self.track_velocity:
             all_boxes[-1] = self._tracked(all_boxes[-1], history_bev)
         return {
@@ -403,11 +415,14 @@ class DETRDetHead(DetHead):
         }
 
     def _decode(self, bev: torch.Tensor, velocity_map: torch.Tensor | None) -> tuple:
-        """(per-layer logits, per-layer boxes before :meth:`_orient`, last queries, peak scores or None,
-        heatmap or None)."""
+        """(per-layer logits, per-layer boxes before :meth:`_orient`, last queries, peak scores or None
+        (also None with ``class_from_heatmap``, whose logits hold the heatmap), heatmap or None)."""
         heatmap = query_scores = None
+        prior_logits: torch.Tensor | float = 0.0
         if self.query_init == "heatmap":
-            pos_embed, query, reference, heatmap, query_scores = self._heatmap_queries(bev)
+            pos_embed, query, reference, heatmap, query_scores, peak_logits = self._heatmap_queries(bev)
+            if self.class_from_heatmap:
+                prior_logits, query_scores = peak_logits, None
         else:
             pos_embed, query, reference = self._learned_queries(bev.shape[0])
         all_logits, all_boxes = [], []
@@ -417,7 +432,7 @@ class DETRDetHead(DetHead):
             boxes, centre_uv = decode_boxes(reg_branch(query), reference, self.bev_range_m, self.velocity_scale_mps)
             if velocity_map is not None:
                 boxes = torch.cat([boxes[..., :8], boxes[..., 8:10] + sample_bev(velocity_map, centre_uv)], dim=-1)
-            all_logits.append(cls_branch(query))
+            all_logits.append(cls_branch(query) + prior_logits)
             all_boxes.append(boxes)
             reference = centre_uv.detach()
         return all_logits, all_boxes, query, query_scores, heatmap
@@ -448,7 +463,9 @@ class DETRDetHead(DetHead):
                 reference.unsqueeze(0).expand(batch, -1, -1))
 
     def _heatmap_queries(self, bev: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """(pos_embed, content, reference_uv, heatmap logits, peak probabilities) from the BEV's heatmap peaks."""
+        """(pos_embed, content, reference_uv, heatmap logits, peak probabilities ``(B, N_A)``, every
+        class's heatmap logit at each peak cell ``(B, N_A, num_classes)``, no gradient) from the BEV's
+        heatmap peaks."""
         b, c, h, w = bev.shape
         heatmap = self.heatmap_head(bev)
         cells, classes = heatmap_peaks(heatmap, self.num_queries, self.nms_kernel)
@@ -457,7 +474,9 @@ class DETRDetHead(DetHead):
         pos_embed = bev.new_zeros(b, self.num_queries, c)  # position comes from the reference point alone
         flat = heatmap.detach().flatten(1)  # (B, C*H*W)
         peak_scores = flat.gather(1, classes * (h * w) + cells).sigmoid()
-        return pos_embed, content, cell_uv(cells, (h, w)).to(bev.dtype), heatmap, peak_scores
+        peak_logits = heatmap.detach().flatten(2).gather(2, cells[:, None, :].expand(-1, self.num_classes, -1))
+        return (pos_embed, content, cell_uv(cells, (h, w)).to(bev.dtype), heatmap, peak_scores,
+                peak_logits.transpose(1, 2))
 
 
 __all__ = ["BOX_CODE_SIZE", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "heatmap_peaks"]
