@@ -86,7 +86,7 @@ model:
 optim:
   lr: 1.0e-3
   warmup_steps: 50
-  time_budget_s: 450      # the cosine follows wall time: ~7.5 min of training on 2 cores (max_time below, less 60 s)
+  time_budget_s: 435      # the cosine follows wall time: ~7 min of training on 2 cores (max_time below, less 60 s)
 
 loss:
   weights:
@@ -118,10 +118,11 @@ loss:
 trainer:
   precision: ${cpu_precision:}  # bf16-mixed where the CPU has native bf16 (AVX-512 / AMX), else 32-true
   max_epochs: 4           # not reached on 2 cores: max_time ends the run
-  # 8 min 30 s, so that all of `make demo` (world, GT pictures, start-up, the last validation and the
-  # pictures: 1 min 10 s on the Zen 1 machine) stays under 10 minutes also in a slow hour: with 8 min 45 s
-  # it took 9 min 55 s at 2026-12-20 01:42 UTC (docs/experiments.md)
-  max_time: "00:00:08:30"
+  # 8 min 15 s, so that all of `make demo` (world, index and GT pictures 21-44 s, start-up 18 s, the last
+  # validation and the pictures ~30 s on the Zen 1 machine) stays under 10 minutes also in a slow hour and
+  # with a cold disk: with 8 min 45 s it took 9 min 55 s (2026-12-20 01:42 UTC), with 8 min 30 s 10 min 5 s
+  # (03:55 UTC, the prepare 25 s on a cold disk; docs/experiments.md)
+  max_time: "00:00:08:15"
   log_every_n_steps: 10
   limit_val_batches: 40   # 40 samples at batch 1
 
