@@ -9,8 +9,9 @@ detection within ``--near-m`` of a GT centre (centre distance, any class) is *ne
 *far*. For each score threshold of ``THRESHOLDS`` the table gives the share of GT boxes with a near
 detection at or above it (what a picture shows on the GT) and the far detections per sample at or
 above it (what it shows elsewhere). Below it: quantiles of each GT's best near score, of the far
-scores, and, for a head with heatmap-initialized queries, of the two factors of a near score
-(class probability and heatmap peak; the score is their geometric mean). The samples are drawn
+scores, of the class probability of the near detections and, where the head returns its heatmap
+peak scores (heatmap-initialized queries without ``class_from_heatmap``), of their peaks: the score
+is then the geometric mean of the two. The samples are drawn
 with the fixed seed of ``diagnose_agents.py``, so two checkpoints see the same ones.
 """
 

@@ -463,9 +463,9 @@ class DETRDetHead(DetHead):
                 reference.unsqueeze(0).expand(batch, -1, -1))
 
     def _heatmap_queries(self, bev: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """(pos_embed, content, reference_uv, heatmap logits, peak probabilities ``(B, N_A)``, every
-        class's heatmap logit at each peak cell ``(B, N_A, num_classes)``, no gradient) from the BEV's
-        heatmap peaks."""
+        """(pos_embed, content, reference_uv, heatmap logits, peak probabilities ``(B, N_A)``, and with
+        ``class_from_heatmap`` every class's heatmap logit at each peak cell ``(B, N_A, num_classes)``,
+        else None; no gradient) from the BEV's heatmap peaks."""
         b, c, h, w = bev.shape
         heatmap = self.heatmap_head(bev)
         cells, classes = heatmap_peaks(heatmap, self.num_queries, self.nms_kernel)
@@ -474,9 +474,11 @@ class DETRDetHead(DetHead):
         pos_embed = bev.new_zeros(b, self.num_queries, c)  # position comes from the reference point alone
         flat = heatmap.detach().flatten(1)  # (B, C*H*W)
         peak_scores = flat.gather(1, classes * (h * w) + cells).sigmoid()
-        peak_logits = heatmap.detach().flatten(2).gather(2, cells[:, None, :].expand(-1, self.num_classes, -1))
-        return (pos_embed, content, cell_uv(cells, (h, w)).to(bev.dtype), heatmap, peak_scores,
-                peak_logits.transpose(1, 2))
+        peak_logits = None
+        if self.class_from_heatmap:
+            index = cells[:, None, :].expand(-1, self.num_classes, -1)
+            peak_logits = heatmap.detach().flatten(2).gather(2, index).transpose(1, 2)
+        return pos_embed, content, cell_uv(cells, (h, w)).to(bev.dtype), heatmap, peak_scores, peak_logits
 
 
 __all__ = ["BOX_CODE_SIZE", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "heatmap_peaks"]
