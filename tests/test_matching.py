@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
-from pipkit.losses.det_map import DetLoss, MapLoss
-from pipkit.losses.focal import focal_cost, sigmoid_focal_loss
+from pipkit.losses.det_map import DetLoss, MapLoss, centre_quality
+from pipkit.losses.focal import focal_cost, sigmoid_focal_loss, varifocal_loss
 from pipkit.losses.matching import (
     encode_gt_boxes,
     is_closed,
@@ -205,3 +206,65 @@ def test_gt_outside_the_bev_range_is_dropped_before_matching_and_matches_index_t
     assert math.isclose(terms["det_reg"].item(), 1.0, abs_tol=1e-5)
     _, every = DetLoss(bev_range_m=bev_range, gt_in_bev_range=False)(logits, boxes, gt, labels)
     assert sorted(every[0].gt_idx.tolist()) == [0, 1, 2]
+
+
+def test_varifocal_loss_matches_hand_computation() -> None:
+    """varifocal_loss at logit 0 (p = 0.5): a positive of quality 0.75 costs 0.75 * BCE(0.5, 0.75) = 0.75 ln 2,
+    a negative 0.75 * 0.5^2 * ln 2; finite for extreme logits."""
+    logits = torch.tensor([[0.0, 0.0]])
+    targets = torch.tensor([[0.75, 0.0]])
+    out = varifocal_loss(logits, targets, alpha=0.75, gamma=2.0, reduction="none")
+    assert torch.allclose(out, torch.tensor([[0.75 * math.log(2.0), 0.75 * 0.25 * math.log(2.0)]]), atol=1e-6)
+    assert math.isclose(float(varifocal_loss(logits, targets, reduction="mean")), float(out.mean()), rel_tol=1e-6)
+    assert torch.isfinite(varifocal_loss(torch.tensor([[-200.0, 200.0]]), torch.tensor([[1.0, 0.0]]))).all()
+
+
+@pytest.mark.parametrize(("dist_m", "quality"), [
+    pytest.param(0.3, 1.0, id="within-0.5m"),
+    pytest.param(0.5, 0.75, id="at-0.5m-strict"),
+    pytest.param(1.5, 0.5, id="within-2m"),
+    pytest.param(3.0, 0.25, id="within-4m"),
+    pytest.param(5.0, 0.0, id="beyond-4m"),
+])
+def test_centre_quality_is_the_share_of_nuscenes_thresholds_met(dist_m: float, quality: float) -> None:
+    """A box dist_m from its GT meets the nuScenes thresholds 0.5, 1, 2, 4 m (strict <, as the devkit's
+    accumulate) that exceed dist_m; the quality is their share."""
+    pred = torch.tensor([[10.0 + dist_m, -4.0]])
+    gt = torch.tensor([[10.0, -4.0]])
+    assert math.isclose(float(centre_quality(pred, gt, (0.5, 1.0, 2.0, 4.0))[0]), quality, abs_tol=1e-6)
+
+
+def test_varifocal_det_cls_scores_the_match_against_its_quality() -> None:
+    """One GT car and two queries, one 0.3 m from it (quality 1) and one far: with cls_target=varifocal
+    det_cls equals varifocal_loss against a target 1 at the near query's car logit; moving that query 1.5 m
+    off makes the target 0.5. The default onehot target gives the focal loss instead."""
+    gt = [torch.tensor([[5.0, 2.0, 0.5, 2.0, 4.0, 1.5, 0.0, 0.0, 0.0]])]
+    labels = [torch.tensor([0])]
+    logits = torch.full((1, 2, 10), -2.0)
+    logits[0, 0, 0] = 0.5
+
+    def boxes_at(dx_m: float) -> torch.Tensor:
+        return torch.tensor([[[5.0 + dx_m, 2.0, 0.5, 2.0, 4.0, 1.5, 0.0, 1.0, 0.0, 0.0],
+                              [-20.0, 20.0, 0.5, 2.0, 4.0, 1.5, 0.0, 1.0, 0.0, 0.0]]])
+
+    for dx_m, quality in ((0.3, 1.0), (1.5, 0.5)):
+        targets = torch.zeros(1, 2, 10)
+        targets[0, 0, 0] = quality
+        got = DetLoss(cls_target="varifocal")(logits, boxes_at(dx_m), gt, labels)[0]["det_cls"]
+        assert torch.allclose(got, varifocal_loss(logits, targets, reduction="sum"), atol=1e-6)
+    onehot = torch.zeros(1, 2, 10)
+    onehot[0, 0, 0] = 1.0
+    got = DetLoss()(logits, boxes_at(0.3), gt, labels)[0]["det_cls"]
+    assert torch.allclose(got, sigmoid_focal_loss(logits, onehot, reduction="sum"), atol=1e-6)
+
+
+@pytest.mark.parametrize(("kwargs", "names"), [
+    pytest.param({"cls_target": "iou"}, "cls_target", id="unknown-target"),
+    pytest.param({"quality_thresholds_m": []}, "quality_thresholds_m", id="no-thresholds"),
+    pytest.param({"quality_thresholds_m": [1.0, -2.0]}, "quality_thresholds_m", id="negative-threshold"),
+    pytest.param({"varifocal_alpha": 0.0}, "varifocal_alpha", id="zero-alpha"),
+    pytest.param({"varifocal_gamma": "two"}, "varifocal_gamma", id="gamma-not-a-number"),
+])
+def test_bad_varifocal_options_fail_naming_the_option(kwargs: dict, names: str) -> None:
+    with pytest.raises(ValueError, match=names):
+        DetLoss(**kwargs)

@@ -20,6 +20,10 @@ det:                 # options of the detection loss (pipkit.losses.det_map.DetL
   velocity_shift_moving_weight: 1.0  # det_vel_shift: the weight of a GT moving at >= 1 m/s against 1 for the others (weighted mean over the GT)
   heading_symmetric: false     # true: (sin, cos) scored against the nearer of yaw and yaw + pi (the box axis without its front)
   gt_in_bev_range: true        # drop GT boxes centred outside the det head's BEV range before matching (BEVFormer's ObjectRangeFilter)
+  cls_target: onehot           # det_cls: onehot (focal loss, target 1) | varifocal (target = the box's quality, VarifocalNet's loss)
+  quality_thresholds_m: [0.5, 1.0, 2.0, 4.0]  # varifocal: the quality is the share of these centre distances (m) the box is within (nuScenes' thresholds)
+  varifocal_alpha: 0.75        # varifocal: the weight of the negatives (VarifocalNet: 0.75)
+  varifocal_gamma: 2.0         # varifocal: their focusing exponent
 motion:              # options of the winner-take-all motion loss (pipkit.losses.motion)
   assignment: fde    # the winning mode: fde (PIP: smallest final displacement of the current modes) | anchor (nearest of anchors_m, fixed by the GT)
   anchors_m: null    # anchor: K x [x, y] endpoint anchors (m from the centre, at 6 s); bench/endpoint_anchors.py clusters them

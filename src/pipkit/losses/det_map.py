@@ -14,7 +14,11 @@ head's centres cannot leave its grid, so such a box could only be matched to som
 edge and teach it a wrong positive. The returned matches index the GT as given.
 
 - ``det_cls``: sigmoid focal loss summed over all queries and classes (matched queries are
-  positives of their GT class, the others background) / num GT.
+  positives of their GT class, the others background) / num GT. With ``cls_target="varifocal"``
+  a matched query's target is instead its quality, the share of the nuScenes centre-distance
+  thresholds (0.5, 1, 2, 4 m) its box meets (:func:`centre_quality`), and the loss is
+  VarifocalNet's: a positive is not down-weighted, so the score of a good box rises sooner, and
+  a box 3 m off learns a lower score than one 0.3 m off.
 - ``det_reg``: L1 between the matched predictions and GT encoded as (x, y, z, log w, log l,
   log h, sin yaw, cos yaw, vx, vy), each term times ``code_weights`` (BEVFormer's
   ``1, ..., 1, 0.2, 0.2``), summed over terms and matched boxes / num GT. Non-finite GT
@@ -56,13 +60,14 @@ and the logs stay as they are.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pipkit.losses.focal import gaussian_focal_loss, sigmoid_focal_loss
+from pipkit.losses.focal import gaussian_focal_loss, sigmoid_focal_loss, varifocal_loss
 from pipkit.losses.heatmap import center_heatmap_targets, center_velocity_targets, centre_cells
 from pipkit.losses.matching import (
     DetMatch,
@@ -82,6 +87,25 @@ MOVING_MPS = 1.0
 """From this GT speed on, ``loss.det.velocity_shift_moving_weight`` weighs a GT in ``det_vel_shift``."""
 VELOCITY_MAP_LOSSES: tuple[str, ...] = ("l1", "mse")
 DEFAULT_CODE_WEIGHTS: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
+CLS_TARGETS = ("onehot", "varifocal")
+#: the nuScenes detection score's centre-distance thresholds (m), the default of ``quality_thresholds_m``
+NUSCENES_DIST_THRESHOLDS_M: tuple[float, ...] = (0.5, 1.0, 2.0, 4.0)
+
+
+def centre_quality(pred_xy_m: torch.Tensor, gt_xy_m: torch.Tensor, thresholds_m: Sequence[float]) -> torch.Tensor:
+    """The share of ``thresholds_m`` at which a box would be a true positive of the nuScenes
+    matching: ``mean_t [||pred_xy - gt_xy|| < t]``.
+
+    Args:
+        pred_xy_m, gt_xy_m: ``(n, 2)`` BEV centres (m) of matched pairs.
+        thresholds_m: the centre-distance thresholds (m).
+
+    Returns:
+        ``(n,)`` in {0, 1/T, ..., 1}, no gradient.
+    """
+    dist_m = (pred_xy_m.detach().float() - gt_xy_m.float()).norm(dim=-1)
+    t = torch.tensor(list(thresholds_m), dtype=dist_m.dtype, device=dist_m.device)
+    return (dist_m[:, None] < t[None, :]).float().mean(dim=1)
 
 
 def _with_layers(x: torch.Tensor, ndim_per_layer: int) -> torch.Tensor:
@@ -93,6 +117,28 @@ def _one_of(name: str, value: str, choices: Sequence[str]) -> str:
     if value not in choices:
         raise ValueError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
     return value
+
+
+def _positive_numbers(name: str, values: Sequence[float]) -> tuple[float, ...]:
+    """``values`` as a non-empty tuple of finite floats > 0, else a one-line error naming ``loss.det.<name>``."""
+    try:
+        out = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        out = ()
+    if not out or not all(math.isfinite(v) and v > 0 for v in out):
+        raise ValueError(f"loss.det.{name} must be a non-empty list of distances > 0 (m), got {values!r}")
+    return out
+
+
+def _number(name: str, value: object, least: float, strict: bool) -> float:
+    """``value`` as a finite float above ``least`` (or at least ``least``), else a one-line error naming ``loss.det.<name>``."""
+    try:
+        out = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        out = float("nan")
+    if isinstance(value, bool) or not math.isfinite(out) or out < least or (strict and out == least):
+        raise ValueError(f"loss.det.{name} must be a number {'>' if strict else '>='} {least:g}, got {value!r}")
+    return out
 
 
 def _nearer_heading(
@@ -152,6 +198,11 @@ class DetLoss(nn.Module):
             the few moving agents are not outvoted by the standing objects. 1: all alike.
         heading_symmetric: score (sin, cos) against the nearer of yaw and yaw + pi.
         gt_in_bev_range: drop GT boxes centred outside ``bev_range_m`` before matching.
+        cls_target: ``"onehot"`` (a matched query's class target is 1, sigmoid focal loss) or
+            ``"varifocal"`` (it is the match's quality :func:`centre_quality`, varifocal loss,
+            :func:`pipkit.losses.focal.varifocal_loss`).
+        quality_thresholds_m: the centre-distance thresholds (m) of ``"varifocal"``'s quality.
+        varifocal_alpha, varifocal_gamma: the weight and focusing exponent of its negatives.
     """
 
     def __init__(
@@ -174,8 +225,16 @@ class DetLoss(nn.Module):
         velocity_shift_moving_weight: float = 1.0,
         heading_symmetric: bool = False,
         gt_in_bev_range: bool = True,
+        cls_target: str = "onehot",
+        quality_thresholds_m: Sequence[float] = NUSCENES_DIST_THRESHOLDS_M,
+        varifocal_alpha: float = 0.75,
+        varifocal_gamma: float = 2.0,
     ) -> None:
         super().__init__()
+        self.cls_target = _one_of("cls_target", cls_target, CLS_TARGETS)
+        self.quality_thresholds_m = _positive_numbers("quality_thresholds_m", quality_thresholds_m)
+        self.varifocal = {"alpha": _number("varifocal_alpha", varifocal_alpha, 0.0, strict=True),
+                          "gamma": _number("varifocal_gamma", varifocal_gamma, 0.0, strict=False)}
         self.velocity_map_target = _one_of("velocity_map_target", velocity_map_target, VELOCITY_MAP_TARGETS)
         self.velocity_map_loss_kind = _one_of("velocity_map_loss", velocity_map_loss, VELOCITY_MAP_LOSSES)
         self.velocity_shift = dict(velocity_shift) if velocity_shift else None
@@ -297,10 +356,15 @@ class DetLoss(nn.Module):
         b_idx, p_idx, g_idx = _flat_matches(matches, logits.device)
         labels = torch.cat([gt_labels[b][m.gt_idx] for b, m in enumerate(matches)]).to(logits.device).long()
         targets = _class_targets(logits, b_idx, p_idx, labels)
-        det_cls = sigmoid_focal_loss(logits, targets, self.alpha, self.gamma, reduction="sum") / num_gt
+        gt = torch.cat([gt_boxes[b][m.gt_idx] for b, m in enumerate(matches)]).to(boxes).reshape(-1, 9)
+        if self.cls_target == "varifocal":
+            targets[b_idx, p_idx, labels] = centre_quality(boxes[b_idx, p_idx, :2], gt[:, :2],
+                                                           self.quality_thresholds_m).to(targets)
+            det_cls = varifocal_loss(logits, targets, reduction="sum", **self.varifocal) / num_gt
+        else:
+            det_cls = sigmoid_focal_loss(logits, targets, self.alpha, self.gamma, reduction="sum") / num_gt
         pred = encode_pred_boxes(boxes[b_idx, p_idx])  # (n, 10)
-        gt = torch.cat([gt_boxes[b][m.gt_idx] for b, m in enumerate(matches)]).to(boxes)
-        gt = encode_gt_boxes(gt.reshape(-1, 9))
+        gt = encode_gt_boxes(gt)
         finite = torch.isfinite(gt)
         target = torch.where(finite, gt, pred.detach())
         diff = (pred - target).abs() * self.code_weights.to(pred)

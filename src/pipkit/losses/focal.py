@@ -94,4 +94,43 @@ def gaussian_focal_loss(
     return -(pos_loss + neg_loss) / norm
 
 
-__all__ = ["focal_cost", "gaussian_focal_loss", "sigmoid_focal_loss"]
+def varifocal_loss(
+    logits: torch.Tensor,
+    targets: torch.Tensor,
+    alpha: float = 0.75,
+    gamma: float = 2.0,
+    reduction: str = "sum",
+) -> torch.Tensor:
+    """Varifocal loss (Zhang et al., VarifocalNet, CVPR 2021), element-wise.
+
+    A positive's target is its quality ``q`` in (0, 1] (how good the matched box is), and it is
+    scored by the binary cross-entropy against ``q`` weighted by ``q``, without the focal
+    down-weighting: ``-q (q log p + (1 - q) log(1 - p))``. A negative (``q = 0``) is focal:
+    ``-alpha p^gamma log(1 - p)``. So a good match is pushed up hard and its probability learns to
+    rank by quality, while the easy background is down-weighted as in the focal loss.
+
+    Args:
+        logits: ``(..., C)`` raw scores.
+        targets: same shape, qualities in [0, 1]; 0 is background.
+        alpha, gamma: the negatives' weight and focusing exponent.
+        reduction: ``"none"``, ``"sum"`` or ``"mean"``.
+
+    Returns:
+        The loss, finite for any logits (the log-probabilities come from
+        ``binary_cross_entropy_with_logits``).
+    """
+    targets = targets.to(logits.dtype)
+    p = logits.sigmoid()
+    positive = targets > 0
+    weight = torch.where(positive, targets, alpha * p.pow(gamma))
+    loss = F.binary_cross_entropy_with_logits(logits, targets, reduction="none") * weight
+    if reduction == "none":
+        return loss
+    if reduction == "sum":
+        return loss.sum()
+    if reduction == "mean":
+        return loss.mean()
+    raise ValueError(f"reduction must be 'none', 'sum' or 'mean', got {reduction!r}")
+
+
+__all__ = ["focal_cost", "gaussian_focal_loss", "sigmoid_focal_loss", "varifocal_loss"]
