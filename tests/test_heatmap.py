@@ -73,6 +73,34 @@ def test_peaks_are_local_maxima_in_score_order() -> None:
         heatmap_peaks(logits, 10 * 64 + 1)
 
 
+@pytest.mark.parametrize(("mode", "cells", "classes"), [
+    # per class: the car and the truck peak in the same cell (2, 2) each give a query, and the
+    # pedestrian next to it at (2, 3) survives the pedestrian heatmap's own NMS
+    pytest.param("per_class", [2 * 8 + 2, 2 * 8 + 2, 2 * 8 + 3], [0, 1, 8], id="per-class"),
+    # per cell: (2, 2) keeps only its car; the next peaks are the pedestrian and the cone
+    pytest.param("per_cell", [2 * 8 + 2, 2 * 8 + 3, 6 * 8 + 6], [0, 8, 9], id="per-cell"),
+    # class agnostic: the pedestrian is within the 3x3 window of the car on the max over classes
+    pytest.param("class_agnostic", [2 * 8 + 2, 6 * 8 + 6, 5 * 8 + 0], [0, 9, 2], id="class-agnostic"),
+])
+def test_peak_modes_share_cells_as_documented(mode: str, cells: list[int], classes: list[int]) -> None:
+    """A car (score 5) and a truck (4) peak in cell (2, 2), a pedestrian (3) in (2, 3), a cone (2) in (6, 6), a
+    bus (1) in (5, 0): the first three peaks of each mode, with their classes."""
+    logits = torch.full((1, 10, 8, 8), -30.0)
+    logits[0, 0, 2, 2], logits[0, 1, 2, 2], logits[0, 8, 2, 3], logits[0, 9, 6, 6] = 5.0, 4.0, 3.0, 2.0
+    logits[0, 2, 5, 0] = 1.0
+    got_cells, got_classes = heatmap_peaks(logits, 3, 3, mode)
+    assert got_cells.tolist() == [cells] and got_classes.tolist() == [classes]
+
+
+def test_bad_peak_modes_fail_naming_the_mode() -> None:
+    logits = torch.zeros(1, 10, 4, 4)
+    with pytest.raises(ValueError, match="peak mode must be one of"):
+        heatmap_peaks(logits, 2, 3, "nms")
+    with pytest.raises(ValueError, match="cannot pick 17 peaks.*'per_cell'"):
+        heatmap_peaks(logits, 17, 3, "per_cell")
+    assert heatmap_peaks(logits, 17, 3, "per_class")[0].shape == (1, 17)
+
+
 def test_gaussian_focal_loss_is_small_for_a_right_heatmap_and_finite_for_extremes() -> None:
     """The loss of logits that match the targets is far below that of the prior; +-1e4 logits stay finite."""
     t = center_heatmap_targets([torch.tensor([box(11.0, -5.0)])], [torch.tensor([0])], SHAPE, BEV_RANGE)
@@ -102,6 +130,20 @@ def test_heatmap_head_contract_and_queries_start_at_peaks() -> None:
     assert (out["det_boxes"][0, ..., :2] - peaks_xy).norm(dim=-1).median() < 4.0
     with pytest.raises(ValueError, match="query_init"):
         heatmap_head(query_init="anchors")
+
+
+def test_head_picks_its_queries_with_its_peak_mode() -> None:
+    """peak_mode=per_cell: the 12 queries' first-layer boxes start from 12 different cells (the cells of
+    heatmap_peaks(..., mode="per_cell")); a bad mode fails at construction naming the option."""
+    torch.manual_seed(0)
+    head = heatmap_head(peak_mode="per_cell")
+    out = head(torch.randn(1, C, 32, 16))
+    cells, _ = heatmap_peaks(out["det_heatmap"], 12, 3, "per_cell")
+    assert len(set(cells[0].tolist())) == 12
+    peaks_xy = normalized_to_metres(cell_uv(cells, (32, 16)), BEV_RANGE)
+    assert (out["det_boxes"][0, ..., :2] - peaks_xy).norm(dim=-1).median() < 4.0
+    with pytest.raises(ValueError, match="peak_mode must be one of"):
+        heatmap_head(peak_mode="nms")
 
 
 def test_gradients_reach_every_heatmap_head_parameter() -> None:

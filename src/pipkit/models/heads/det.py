@@ -57,29 +57,47 @@ BOX_CODE_SIZE = 10
 """``(x, y, z, w, l, h, sin, cos, vx, vy)``."""
 LOG_SIZE_CLAMP = 6.0
 QUERY_INITS: tuple[str, ...] = ("learned", "heatmap")
+PEAK_MODES: tuple[str, ...] = ("per_class", "per_cell", "class_agnostic")
 
 
-def heatmap_peaks(heatmap_logits: torch.Tensor, k: int, kernel: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
+def heatmap_peaks(
+    heatmap_logits: torch.Tensor, k: int, kernel: int = 3, mode: str = "per_class"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The k highest local maxima of a class heatmap, over all classes.
 
     Args:
         heatmap_logits: ``(B, C, H, W)``.
-        k: peaks per sample (at most ``C * H * W``).
+        k: peaks per sample (at most ``C * H * W``, or ``H * W`` for the modes that keep one per cell).
         kernel: max-pool NMS window (odd); 1 disables NMS.
+        mode: ``"per_class"`` (TransFusion): each class's heatmap is NMS-ed on its own, so one
+            cell can give a query per class; ``"per_cell"``: the same, then each cell keeps only
+            its best surviving class, so no two queries share a cell; ``"class_agnostic"``
+            (CenterPoint's one heatmap): the NMS runs on the max over classes, so no two queries
+            lie within ``kernel // 2`` cells of each other.
 
     Returns:
         ``(cell_index (B, k) long, row-major over H*W; class_index (B, k) long)``, by
         descending score; no gradient.
     """
     b, c, h, w = heatmap_logits.shape
-    if k > c * h * w:
-        raise ValueError(f"cannot pick {k} peaks from a heatmap of {c}x{h}x{w} cells")
+    if mode not in PEAK_MODES:
+        raise ValueError(f"peak mode must be one of {', '.join(PEAK_MODES)}, got {mode!r}")
+    limit = c * h * w if mode == "per_class" else h * w
+    if k > limit:
+        raise ValueError(f"cannot pick {k} peaks from a heatmap of {c}x{h}x{w} cells with peak mode {mode!r}")
     heat = heatmap_logits.detach().sigmoid()
+    if mode == "class_agnostic":
+        heat, classes = heat.max(dim=1, keepdim=True)  # (B, 1, H, W)
     if kernel > 1:
         pooled = F.max_pool2d(heat, kernel, stride=1, padding=kernel // 2)
         heat = heat * (heat == pooled)
-    top = heat.flatten(1).topk(k, dim=1).indices  # (B, k) over C*H*W
-    return top % (h * w), top // (h * w)
+    if mode == "per_cell":
+        heat, classes = heat.max(dim=1, keepdim=True)  # the best class surviving its own NMS
+    if mode == "per_class":
+        top = heat.flatten(1).topk(k, dim=1).indices  # (B, k) over C*H*W
+        return top % (h * w), top // (h * w)
+    top = heat.flatten(1).topk(k, dim=1).indices  # (B, k) over H*W
+    return top, classes.flatten(1).gather(1, top)
 
 
 def cell_uv(cell_index: torch.Tensor, bev_shape: Sequence[int]) -> torch.Tensor:
@@ -189,6 +207,8 @@ class DETRDetHead(DetHead):
         dropout: in attention and FFN.
         query_init: ``"learned"`` or ``"heatmap"`` (see the module docstring).
         nms_kernel: max-pool window of the heatmap peak selection.
+        peak_mode: how the peaks are NMS-ed: ``"per_class"``, ``"per_cell"`` or
+            ``"class_agnostic"`` (:func:`heatmap_peaks`).
         class_from_heatmap: with ``query_init="heatmap"``, every layer's class logits are the
             heatmap's logits at the query's peak cell (all classes, no gradient) plus the class
             branch's output, whose last bias starts at 0: a query starts with the heatmap's
@@ -258,6 +278,7 @@ class DETRDetHead(DetHead):
         dropout: float = 0.1,
         query_init: str = "learned",
         nms_kernel: int = 3,
+        peak_mode: str = "per_class",
         class_from_heatmap: bool = False,
         velocity_scale_mps: float = 1.0,
         dense_velocity: bool = False,
@@ -280,6 +301,9 @@ class DETRDetHead(DetHead):
             raise ValueError(f"query_init must be one of {', '.join(QUERY_INITS)}, got {query_init!r}")
         if nms_kernel < 1 or nms_kernel % 2 == 0:
             raise ValueError(f"nms_kernel must be a positive odd integer, got {nms_kernel}")
+        if peak_mode not in PEAK_MODES:
+            raise ValueError(f"peak_mode must be one of {', '.join(PEAK_MODES)}, got {peak_mode!r}")
+        self.peak_mode = peak_mode
         if class_from_heatmap and query_init != "heatmap":
             raise ValueError("class_from_heatmap needs query_init='heatmap' (the class logits start from its peaks)")
         self.class_from_heatmap = bool(class_from_heatmap)
@@ -468,7 +492,7 @@ class DETRDetHead(DetHead):
         else None; no gradient) from the BEV's heatmap peaks."""
         b, c, h, w = bev.shape
         heatmap = self.heatmap_head(bev)
-        cells, classes = heatmap_peaks(heatmap, self.num_queries, self.nms_kernel)
+        cells, classes = heatmap_peaks(heatmap, self.num_queries, self.nms_kernel, self.peak_mode)
         feats = bev.flatten(2).transpose(1, 2)  # (B, H*W, C)
         content = feats.gather(1, cells[..., None].expand(-1, -1, c)) + self.class_embedding(classes)
         pos_embed = bev.new_zeros(b, self.num_queries, c)  # position comes from the reference point alone
@@ -481,4 +505,4 @@ class DETRDetHead(DetHead):
         return pos_embed, content, cell_uv(cells, (h, w)).to(bev.dtype), heatmap, peak_scores, peak_logits
 
 
-__all__ = ["BOX_CODE_SIZE", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "heatmap_peaks"]
+__all__ = ["BOX_CODE_SIZE", "PEAK_MODES", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "heatmap_peaks"]
