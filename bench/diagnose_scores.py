@@ -11,8 +11,10 @@ detection at or above it (what a picture shows on the GT) and the far detections
 above it (what it shows elsewhere). Below it: quantiles of each GT's best near score, of the far
 scores, of the class probability of the near detections and, where the head returns its heatmap
 peak scores (heatmap-initialized queries without ``class_from_heatmap``), of their peaks: the score
-is then the geometric mean of the two. The samples are drawn
-with the fixed seed of ``diagnose_agents.py``, so two checkpoints see the same ones.
+is then the geometric mean of the two. Last, the look-alikes: how many detections lie near each
+GT box, the class probability of its best and its second-best near detection, and, for a heatmap
+head, how many distinct cells its queries start from (``model.det_head.peak_mode``). The samples
+are drawn with the fixed seed of ``diagnose_agents.py``, so two checkpoints see the same ones.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from diagnose_agents import checkpoint_and_data
 
 from pipkit.errors import PipkitError
 from pipkit.models.bev.grid import inside_bev_range
+from pipkit.models.heads.det import heatmap_peaks
 from pipkit.models.postprocess import postprocess
 
 THRESHOLDS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
@@ -41,7 +44,21 @@ def sample_scores(pred, gt_xy: torch.Tensor, near_m: float) -> tuple[torch.Tenso
     return best, pred.scores[~is_near], is_near
 
 
+def near_per_gt(pred, cls_prob: torch.Tensor, gt_xy: torch.Tensor, near_m: float) -> tuple[torch.Tensor, ...]:
+    """Per GT: ``(number of near detections (G,), class probability of the best near one (G,), of the
+    second-best (G,))``; a missing one is NaN. ``cls_prob (P,)`` is each detection's max class probability."""
+    if len(gt_xy) == 0:
+        return torch.zeros(0), torch.zeros(0), torch.zeros(0)
+    near = torch.cdist(pred.boxes[:, :2], gt_xy) < near_m  # (P, G)
+    probs = torch.where(near, cls_prob[:, None], torch.full_like(near, float("nan"), dtype=cls_prob.dtype))
+    ranked = probs.nan_to_num(-1.0).sort(dim=0, descending=True).values  # (P, G)
+    top2 = torch.cat([ranked, torch.full((2, ranked.shape[1]), -1.0)])[:2]
+    top2 = torch.where(top2 < 0, torch.full_like(top2, float("nan")), top2)
+    return near.sum(0), top2[0], top2[1]
+
+
 def quantiles(x: torch.Tensor) -> str:
+    x = x[~x.isnan()]
     return " / ".join(f"{v:.3f}" for v in x.quantile(torch.tensor(QUANTILES))) if len(x) else "-"
 
 
@@ -53,8 +70,9 @@ def main() -> None:
     parser.add_argument("--near-m", type=float, default=2.0, help="centre distance (m) that counts as on a GT box")
     args = parser.parse_args()
     model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
-    best, far, cls_near, peak_near = [], [], [], []
+    best, far, cls_near, peak_near, counts, first, second, cells = [], [], [], [], [], [], [], []
     seen = 0
+    head = model.det_head
     with torch.no_grad():
         for batch in dm.dataloader(args.split, shuffle=True):
             out = model(batch)
@@ -68,6 +86,13 @@ def main() -> None:
                 cls_near.append(cls_prob[b, pred.query_index][near])
                 if out.det_query_scores is not None:
                     peak_near.append(out.det_query_scores[b, pred.query_index][near].float())
+                n, p1, p2 = near_per_gt(pred, cls_prob[b, pred.query_index], gt_xy, args.near_m)
+                counts.append(n)
+                first.append(p1)
+                second.append(p2)
+            if out.det_heatmap is not None:
+                picked, _ = heatmap_peaks(out.det_heatmap, head.num_queries, head.nms_kernel, head.peak_mode)
+                cells.extend(len(set(row.tolist())) for row in picked)
             seen += len(batch.gt_boxes)
             if seen >= args.samples:
                 break
@@ -84,6 +109,15 @@ def main() -> None:
     print(f"  near: class probability {quantiles(torch.cat(cls_near))}")
     if peak_near:
         print(f"  near: heatmap peak      {quantiles(torch.cat(peak_near))}")
+    print(f"  per GT: best near class probability   {quantiles(torch.cat(first))}")
+    print(f"  per GT: second near class probability {quantiles(torch.cat(second))}")
+    n = torch.cat(counts).float()
+    print(f"near detections per GT: mean {n.mean().item():.2f}; share with 0 / 1 / 2 / >= 3: "
+          + " / ".join(f"{v:.2f}" for v in ((n == 0).float().mean(), (n == 1).float().mean(),
+                                             (n == 2).float().mean(), (n >= 3).float().mean())))
+    if cells:
+        print(f"distinct cells of the {head.num_queries} queries (peak_mode {head.peak_mode}): "
+              f"mean {sum(cells) / len(cells):.1f}, min {min(cells)}, max {max(cells)}")
 
 
 if __name__ == "__main__":
