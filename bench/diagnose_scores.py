@@ -13,7 +13,8 @@ scores, of the class probability of the near detections and, where the head retu
 peak scores (heatmap-initialized queries without ``class_from_heatmap``), of their peaks: the score
 is then the geometric mean of the two. Last, the look-alikes: how many detections lie near each
 GT box, the class probability of its best and its second-best near detection, and, for a heatmap
-head, how many distinct cells its queries start from (``model.det_head.peak_mode``). The samples
+head, how many distinct cells its queries start from (``model.det_head.peak_mode``); and the GT
+boxes without any near detection, by class and by the distance to their nearest neighbour. The samples
 are drawn with the fixed seed of ``diagnose_agents.py``, so two checkpoints see the same ones.
 """
 
@@ -24,6 +25,7 @@ import argparse
 import torch
 from diagnose_agents import checkpoint_and_data
 
+from pipkit.data.classes import DET_CLASSES
 from pipkit.errors import PipkitError
 from pipkit.models.bev.grid import inside_bev_range
 from pipkit.models.heads.det import heatmap_peaks
@@ -62,41 +64,48 @@ def quantiles(x: torch.Tensor) -> str:
     return " / ".join(f"{v:.3f}" for v in x.quantile(torch.tensor(QUANTILES))) if len(x) else "-"
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("ckpt")
-    parser.add_argument("--split", default="val", choices=("train", "val"))
-    parser.add_argument("--samples", type=int, default=80)
-    parser.add_argument("--near-m", type=float, default=2.0, help="centre distance (m) that counts as on a GT box")
-    args = parser.parse_args()
-    model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
-    best, far, cls_near, peak_near, counts, first, second, cells = [], [], [], [], [], [], [], []
-    seen = 0
-    head = model.det_head
+def nearest_other_m(gt_xy: torch.Tensor) -> torch.Tensor:
+    """``(G,)`` each GT centre's distance (m) to the nearest other GT centre of its sample (inf when alone)."""
+    dist = torch.cdist(gt_xy, gt_xy)
+    return dist.fill_diagonal_(float("inf")).amin(1) if len(gt_xy) else torch.zeros(0)
+
+
+def collect(model, dm, args) -> tuple[dict[str, list], int]:
+    """Per-sample results of the first ``args.samples`` samples, as lists of tensors by name."""
+    acc: dict[str, list] = {k: [] for k in ("best", "far", "cls_near", "peak_near", "count", "first", "second",
+                                            "label", "gap")}
+    acc["cells"] = []
+    head, seen = model.det_head, 0
     with torch.no_grad():
         for batch in dm.dataloader(args.split, shuffle=True):
             out = model(batch)
             cls_prob = out.det_logits[-1].sigmoid().amax(-1)  # (B, N_A)
             for b, pred in enumerate(postprocess(out, [{}] * len(batch.gt_boxes))):
-                gt = batch.gt_boxes[b]
-                gt_xy = gt[inside_bev_range(gt[:, :2], model.det_head.bev_range_m), :2]
+                inside = inside_bev_range(batch.gt_boxes[b][:, :2], head.bev_range_m)
+                gt_xy = batch.gt_boxes[b][inside, :2]
                 g, f, near = sample_scores(pred, gt_xy, args.near_m)
-                best.append(g)
-                far.append(f)
-                cls_near.append(cls_prob[b, pred.query_index][near])
+                acc["best"].append(g)
+                acc["far"].append(f)
+                acc["cls_near"].append(cls_prob[b, pred.query_index][near])
                 if out.det_query_scores is not None:
-                    peak_near.append(out.det_query_scores[b, pred.query_index][near].float())
-                n, p1, p2 = near_per_gt(pred, cls_prob[b, pred.query_index], gt_xy, args.near_m)
-                counts.append(n)
-                first.append(p1)
-                second.append(p2)
+                    acc["peak_near"].append(out.det_query_scores[b, pred.query_index][near].float())
+                for key, value in zip(("count", "first", "second"),
+                                      near_per_gt(pred, cls_prob[b, pred.query_index], gt_xy, args.near_m),
+                                      strict=True):
+                    acc[key].append(value)
+                acc["label"].append(batch.gt_labels[b][inside])
+                acc["gap"].append(nearest_other_m(gt_xy))
             if out.det_heatmap is not None:
                 picked, _ = heatmap_peaks(out.det_heatmap, head.num_queries, head.nms_kernel, head.peak_mode)
-                cells.extend(len(set(row.tolist())) for row in picked)
+                acc["cells"].extend(len(set(row.tolist())) for row in picked)
             seen += len(batch.gt_boxes)
             if seen >= args.samples:
                 break
-    best_t, far_t = torch.cat(best), torch.cat(far)
+    return acc, seen
+
+
+def report(acc: dict[str, list], args, seen: int, head) -> None:
+    best_t, far_t = torch.cat(acc["best"]), torch.cat(acc["far"])
     print(f"detection scores of {args.ckpt}, {args.split}, {seen} samples, {len(best_t)} GT boxes in the grid, "
           f"near = within {args.near_m:g} m of a GT centre")
     print("| score >= | GT with a near detection | far detections per sample |")
@@ -106,18 +115,37 @@ def main() -> None:
     print(f"quantiles {', '.join(f'{q:g}' for q in QUANTILES)}:")
     print(f"  best near score per GT:  {quantiles(best_t)}")
     print(f"  far detections' scores:  {quantiles(far_t)}")
-    print(f"  near: class probability {quantiles(torch.cat(cls_near))}")
-    if peak_near:
-        print(f"  near: heatmap peak      {quantiles(torch.cat(peak_near))}")
-    print(f"  per GT: best near class probability   {quantiles(torch.cat(first))}")
-    print(f"  per GT: second near class probability {quantiles(torch.cat(second))}")
-    n = torch.cat(counts).float()
+    print(f"  near: class probability {quantiles(torch.cat(acc['cls_near']))}")
+    if acc["peak_near"]:
+        print(f"  near: heatmap peak      {quantiles(torch.cat(acc['peak_near']))}")
+    print(f"  per GT: best near class probability   {quantiles(torch.cat(acc['first']))}")
+    print(f"  per GT: second near class probability {quantiles(torch.cat(acc['second']))}")
+    n = torch.cat(acc["count"]).float()
     print(f"near detections per GT: mean {n.mean().item():.2f}; share with 0 / 1 / 2 / >= 3: "
           + " / ".join(f"{v:.2f}" for v in ((n == 0).float().mean(), (n == 1).float().mean(),
                                              (n == 2).float().mean(), (n >= 3).float().mean())))
-    if cells:
+    missed, labels, gap = n == 0, torch.cat(acc["label"]), torch.cat(acc["gap"])
+    by_class = ", ".join(f"{DET_CLASSES[c]} {missed[labels == c].float().mean().item():.2f}"
+                         for c in range(len(DET_CLASSES)) if (labels == c).any())
+    print(f"GT without a near detection, by class: {by_class}")
+    print(f"  nearest other GT (m), median: {gap[missed].median().item() if missed.any() else float('nan'):.1f} "
+          f"without a near detection, {gap[~missed].median().item() if (~missed).any() else float('nan'):.1f} with one")
+    if acc["cells"]:
+        cells = acc["cells"]
         print(f"distinct cells of the {head.num_queries} queries (peak_mode {head.peak_mode}): "
               f"mean {sum(cells) / len(cells):.1f}, min {min(cells)}, max {max(cells)}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("ckpt")
+    parser.add_argument("--split", default="val", choices=("train", "val"))
+    parser.add_argument("--samples", type=int, default=80)
+    parser.add_argument("--near-m", type=float, default=2.0, help="centre distance (m) that counts as on a GT box")
+    args = parser.parse_args()
+    model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
+    acc, seen = collect(model, dm, args)
+    report(acc, args, seen, model.det_head)
 
 
 if __name__ == "__main__":
