@@ -72,6 +72,12 @@ model:
     num_layers: 2
     dropout: 0.0
     query_init: heatmap   # queries start on heatmap peaks: boxes learn within the CPU budget
+    # one query per object: per-class peaks gave the 60 queries ~36 cells, and the look-alike queries on
+    # one box split its class probability (median 0.18-0.19 best, 0.17-0.18 second). Class-agnostic peaks
+    # put a box >= 0.3 on 22-29 % of the GT in the grid against 6-8 %, with the same precision there and
+    # det mAP 0.026-0.030 against 0.031-0.033; but objects within ~4 m of a stronger one get no query, so
+    # half the GT have no box within 2 m, against a quarter (600-step runs A, A1, E6, E6s1 in docs/experiments.md)
+    peak_mode: class_agnostic
     heading_along_velocity_mps: 1.0  # a box moving against its (axis-only) heading turns by pi
     # in eval mode a box moving >= 2 m/s points along its velocity: on the 17:03 checkpoint the heading
     # error (modulo pi, median) 0.49 -> 0.17 rad for all agents, 0.88 -> 0.17 for the fast ones (docs/experiments.md)
