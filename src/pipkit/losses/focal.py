@@ -6,6 +6,17 @@ import torch
 import torch.nn.functional as F
 
 
+def _reduce(loss: torch.Tensor, reduction: str) -> torch.Tensor:
+    """``loss`` as it is (``"none"``), summed or averaged."""
+    if reduction == "none":
+        return loss
+    if reduction == "sum":
+        return loss.sum()
+    if reduction == "mean":
+        return loss.mean()
+    raise ValueError(f"reduction must be 'none', 'sum' or 'mean', got {reduction!r}")
+
+
 def sigmoid_focal_loss(
     logits: torch.Tensor,
     targets: torch.Tensor,
@@ -34,13 +45,7 @@ def sigmoid_focal_loss(
     loss = ce * (1 - p_t).pow(gamma)
     if alpha >= 0:
         loss = loss * (alpha * targets + (1 - alpha) * (1 - targets))
-    if reduction == "none":
-        return loss
-    if reduction == "sum":
-        return loss.sum()
-    if reduction == "mean":
-        return loss.mean()
-    raise ValueError(f"reduction must be 'none', 'sum' or 'mean', got {reduction!r}")
+    return _reduce(loss, reduction)
 
 
 def focal_cost(logits: torch.Tensor, labels: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0) -> torch.Tensor:
@@ -124,13 +129,7 @@ def varifocal_loss(
     positive = targets > 0
     weight = torch.where(positive, targets, alpha * p.pow(gamma))
     loss = F.binary_cross_entropy_with_logits(logits, targets, reduction="none") * weight
-    if reduction == "none":
-        return loss
-    if reduction == "sum":
-        return loss.sum()
-    if reduction == "mean":
-        return loss.mean()
-    raise ValueError(f"reduction must be 'none', 'sum' or 'mean', got {reduction!r}")
+    return _reduce(loss, reduction)
 
 
 __all__ = ["focal_cost", "gaussian_focal_loss", "sigmoid_focal_loss", "varifocal_loss"]
