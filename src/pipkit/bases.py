@@ -77,6 +77,10 @@ class DetHead(nn.Module):
 
     needs_history_bev: bool = False
 
+    def check_bev_shape(self, bev_shape: tuple[int, int]) -> None:
+        """Raise ``ValueError`` naming the option when the head cannot work on a BEV of ``bev_shape``
+        (H_bev, W_bev); the model assembler calls it once, before any batch. The base accepts any."""
+
 
 class MapHead(nn.Module):
     """Online vectorized map from the BEV with N_I instance x N_P point queries.

@@ -87,6 +87,11 @@ class PIP(nn.Module):
         self.bev_encoder = registry.build("bev_encoder", bev_encoder)
         bev_range = tuple(self.bev_encoder.bev_range_m)
         self.det_head = registry.build("det_head", det_head, bev_range_m=bev_range) if det_head else None
+        if self.det_head is not None:
+            try:
+                self.det_head.check_bev_shape(tuple(self.bev_encoder.bev_shape))
+            except ValueError as exc:
+                raise ConfigError(f"model.det_head: {exc}") from None
         self.map_head = (
             registry.build("map_head", map_head, bev_range_m=bev_range, map_range_m=self.map_range_m)
             if map_head

@@ -479,6 +479,17 @@ class DETRDetHead(DetHead):
             boxes = heading_from_velocity(boxes, self.heading_from_velocity_mps)
         return boxes
 
+    def check_bev_shape(self, bev_shape: tuple[int, int]) -> None:
+        """Heatmap queries need ``num_queries`` peaks: at most one per cell and class (``per_class``) or
+        one per cell (``per_cell``, ``class_agnostic``)."""
+        if self.query_init != "heatmap":
+            return
+        cells = int(bev_shape[0]) * int(bev_shape[1])
+        limit = cells * (self.num_classes if self.peak_mode == "per_class" else 1)
+        if self.num_queries > limit:
+            raise ValueError(f"num_queries={self.num_queries} heatmap queries do not fit a {bev_shape[0]}x"
+                             f"{bev_shape[1]} BEV with peak_mode={self.peak_mode!r} (at most {limit})")
+
     def _learned_queries(self, batch: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(pos_embed, content, reference_uv), each with a leading batch dim."""
         pos_embed, query = self.query_embedding.weight.split(self.embed_dims, dim=-1)
