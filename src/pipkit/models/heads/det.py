@@ -20,9 +20,9 @@ Query initialization (``query_init``):
 - ``"heatmap"`` (TransFusion / CenterPoint-style): a small convolutional head predicts a dense
   BEV class heatmap ``det_heatmap (B, num_classes, H_bev, W_bev)`` (logits, trained with a
   Gaussian focal loss, :func:`pipkit.losses.det_map.center_heatmap_targets`); its N_A highest
-  local maxima (3×3 max-pool NMS, over all classes) give the reference points (the cell
-  centres), and each query's content is the BEV feature at its cell plus an embedding of the
-  peak's class. Selection is not differentiable (the indices are detached); the heatmap learns
+  local maxima (3×3 max-pool NMS, per class unless ``peak_mode`` says otherwise, see
+  :func:`heatmap_peaks`) give the reference points (the cell centres), and each query's
+  content is the BEV feature at its cell plus an embedding of the peak's class. Selection is not differentiable (the indices are detached); the heatmap learns
   from its own loss. The peak's heatmap probability is returned as ``det_query_scores`` and
   fused into the final scores by :func:`pipkit.models.postprocess.postprocess` (TransFusion
   multiplies the two; pipkit takes their geometric mean, which keeps a probability's scale). Queries start on likely objects, so the decoder only has to refine, which
