@@ -26,16 +26,18 @@ import torch
 from diagnose_agents import checkpoint_and_data
 
 from pipkit.data.classes import DET_CLASSES
+from pipkit.data.datamodule import PIPDataModule
 from pipkit.errors import PipkitError
 from pipkit.models.bev.grid import inside_bev_range
-from pipkit.models.heads.det import heatmap_peaks
-from pipkit.models.postprocess import postprocess
+from pipkit.models.heads.det import DETRDetHead, heatmap_peaks
+from pipkit.models.pip import PIP
+from pipkit.models.postprocess import Predictions, postprocess
 
 THRESHOLDS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
 QUANTILES = (0.5, 0.75, 0.9, 0.99)
 
 
-def sample_scores(pred, gt_xy: torch.Tensor, near_m: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def sample_scores(pred: Predictions, gt_xy: torch.Tensor, near_m: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``(best near score per GT (G,), far scores (F,), near mask over the detections (P,))``; a GT
     without a near detection gets 0."""
     if len(gt_xy) == 0:
@@ -46,7 +48,7 @@ def sample_scores(pred, gt_xy: torch.Tensor, near_m: float) -> tuple[torch.Tenso
     return best, pred.scores[~is_near], is_near
 
 
-def near_per_gt(pred, cls_prob: torch.Tensor, gt_xy: torch.Tensor, near_m: float) -> tuple[torch.Tensor, ...]:
+def near_per_gt(pred: Predictions, cls_prob: torch.Tensor, gt_xy: torch.Tensor, near_m: float) -> tuple[torch.Tensor, ...]:
     """Per GT: ``(number of near detections (G,), class probability of the best near one (G,), of the
     second-best (G,))``; a missing one is NaN. ``cls_prob (P,)`` is each detection's max class probability."""
     if len(gt_xy) == 0:
@@ -70,7 +72,7 @@ def nearest_other_m(gt_xy: torch.Tensor) -> torch.Tensor:
     return dist.fill_diagonal_(float("inf")).amin(1) if len(gt_xy) else torch.zeros(0)
 
 
-def collect(model, dm, args) -> tuple[dict[str, list], int]:
+def collect(model: PIP, dm: PIPDataModule, args: argparse.Namespace) -> tuple[dict[str, list], int]:
     """Per-sample results of the first ``args.samples`` samples, as lists of tensors by name."""
     acc: dict[str, list] = {k: [] for k in ("best", "far", "cls_near", "peak_near", "count", "first", "second",
                                             "label", "gap")}
@@ -104,7 +106,8 @@ def collect(model, dm, args) -> tuple[dict[str, list], int]:
     return acc, seen
 
 
-def report(acc: dict[str, list], args, seen: int, head) -> None:
+def report(acc: dict[str, list], args: argparse.Namespace, seen: int, head: DETRDetHead) -> None:
+    """Print the table and the quantiles of :func:`collect`'s results."""
     best_t, far_t = torch.cat(acc["best"]), torch.cat(acc["far"])
     print(f"detection scores of {args.ckpt}, {args.split}, {seen} samples, {len(best_t)} GT boxes in the grid, "
           f"near = within {args.near_m:g} m of a GT centre")
