@@ -242,14 +242,8 @@ class DetLoss(nn.Module):
                 or velocity_shift_window < 0:
             raise ValueError(f"loss.det.velocity_shift_window must be an integer >= 0, got {velocity_shift_window!r}")
         self.velocity_shift_window = velocity_shift_window
-        try:
-            moving_weight = float(velocity_shift_moving_weight)
-        except (TypeError, ValueError):
-            moving_weight = float("nan")
-        if isinstance(velocity_shift_moving_weight, bool) or not moving_weight > 0:
-            raise ValueError("loss.det.velocity_shift_moving_weight must be a number > 0, "
-                             f"got {velocity_shift_moving_weight!r}")
-        self.velocity_shift_moving_weight = moving_weight
+        self.velocity_shift_moving_weight = _number("velocity_shift_moving_weight", velocity_shift_moving_weight,
+                                                    0.0, strict=True)
         self.heading_symmetric = bool(heading_symmetric)
         self.gt_in_bev_range = bool(gt_in_bev_range)
         if len(code_weights) != 10:

@@ -60,6 +60,15 @@ QUERY_INITS: tuple[str, ...] = ("learned", "heatmap")
 PEAK_MODES: tuple[str, ...] = ("per_class", "per_cell", "class_agnostic")
 
 
+def max_peaks(num_classes: int, bev_shape: Sequence[int], mode: str) -> int:
+    """How many peaks :func:`heatmap_peaks` can pick in ``mode`` from a ``num_classes`` x H x W heatmap:
+    one per cell and class (``"per_class"``) or one per cell (the others)."""
+    if mode not in PEAK_MODES:
+        raise ValueError(f"peak mode must be one of {', '.join(PEAK_MODES)}, got {mode!r}")
+    cells = int(bev_shape[0]) * int(bev_shape[1])
+    return cells * num_classes if mode == "per_class" else cells
+
+
 def heatmap_peaks(
     heatmap_logits: torch.Tensor, k: int, kernel: int = 3, mode: str = "per_class"
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -80,9 +89,7 @@ def heatmap_peaks(
         descending score; no gradient.
     """
     b, c, h, w = heatmap_logits.shape
-    if mode not in PEAK_MODES:
-        raise ValueError(f"peak mode must be one of {', '.join(PEAK_MODES)}, got {mode!r}")
-    limit = c * h * w if mode == "per_class" else h * w
+    limit = max_peaks(c, (h, w), mode)
     if k > limit:
         raise ValueError(f"cannot pick {k} peaks from a heatmap of {c}x{h}x{w} cells with peak mode {mode!r}")
     heat = heatmap_logits.detach().sigmoid()
@@ -484,8 +491,7 @@ class DETRDetHead(DetHead):
         one per cell (``per_cell``, ``class_agnostic``)."""
         if self.query_init != "heatmap":
             return
-        cells = int(bev_shape[0]) * int(bev_shape[1])
-        limit = cells * (self.num_classes if self.peak_mode == "per_class" else 1)
+        limit = max_peaks(self.num_classes, bev_shape, self.peak_mode)
         if self.num_queries > limit:
             raise ValueError(f"num_queries={self.num_queries} heatmap queries do not fit a {bev_shape[0]}x"
                              f"{bev_shape[1]} BEV with peak_mode={self.peak_mode!r} (at most {limit})")
@@ -516,4 +522,4 @@ class DETRDetHead(DetHead):
         return pos_embed, content, cell_uv(cells, (h, w)).to(bev.dtype), heatmap, peak_scores, peak_logits
 
 
-__all__ = ["BOX_CODE_SIZE", "PEAK_MODES", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "heatmap_peaks"]
+__all__ = ["BOX_CODE_SIZE", "PEAK_MODES", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "heatmap_peaks", "max_peaks"]
