@@ -21,6 +21,7 @@ are drawn with the fixed seed of ``diagnose_agents.py``, so two checkpoints see 
 from __future__ import annotations
 
 import argparse
+import math
 
 import torch
 from diagnose_agents import checkpoint_and_data
@@ -37,27 +38,27 @@ THRESHOLDS = (0.1, 0.15, 0.2, 0.25, 0.3, 0.4, 0.5)
 QUANTILES = (0.5, 0.75, 0.9, 0.99)
 
 
-def sample_scores(pred: Predictions, gt_xy: torch.Tensor, near_m: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(best near score per GT (G,), far scores (F,), near mask over the detections (P,))``; a GT
-    without a near detection gets 0."""
+def near_pairs(pred: Predictions, gt_xy: torch.Tensor, near_m: float) -> torch.Tensor:
+    """``(P, G)``: detection p lies within ``near_m`` of GT centre g."""
     if len(gt_xy) == 0:
-        return torch.zeros(0), pred.scores, torch.zeros(len(pred.scores), dtype=torch.bool)
-    near = torch.cdist(pred.boxes[:, :2], gt_xy) < near_m  # (P, G)
-    best = torch.where(near, pred.scores[:, None], torch.zeros_like(near, dtype=pred.scores.dtype)).amax(0)
+        return torch.zeros(len(pred.scores), 0, dtype=torch.bool)
+    return torch.cdist(pred.boxes[:, :2], gt_xy) < near_m
+
+
+def sample_scores(pred: Predictions, near: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``(best near score per GT (G,), far scores (F,), near mask over the detections (P,))`` from
+    :func:`near_pairs`; a GT without a near detection gets 0."""
+    best = torch.where(near, pred.scores[:, None], torch.zeros_like(near, dtype=pred.scores.dtype))
     is_near = near.any(1)
-    return best, pred.scores[~is_near], is_near
+    return (best.amax(0) if near.shape[1] else torch.zeros(0)), pred.scores[~is_near], is_near
 
 
-def near_per_gt(pred: Predictions, cls_prob: torch.Tensor, gt_xy: torch.Tensor, near_m: float) -> tuple[torch.Tensor, ...]:
+def near_per_gt(near: torch.Tensor, cls_prob: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per GT: ``(number of near detections (G,), class probability of the best near one (G,), of the
-    second-best (G,))``; a missing one is NaN. ``cls_prob (P,)`` is each detection's max class probability."""
-    if len(gt_xy) == 0:
-        return torch.zeros(0), torch.zeros(0), torch.zeros(0)
-    near = torch.cdist(pred.boxes[:, :2], gt_xy) < near_m  # (P, G)
-    probs = torch.where(near, cls_prob[:, None], torch.full_like(near, float("nan"), dtype=cls_prob.dtype))
-    ranked = probs.nan_to_num(-1.0).sort(dim=0, descending=True).values  # (P, G)
-    top2 = torch.cat([ranked, torch.full((2, ranked.shape[1]), -1.0)])[:2]
-    top2 = torch.where(top2 < 0, torch.full_like(top2, float("nan")), top2)
+    second-best (G,))``, NaN where there is none; ``cls_prob (P,)`` is each detection's max class probability."""
+    scored = torch.where(near, cls_prob[:, None], torch.full_like(near, -math.inf, dtype=cls_prob.dtype))
+    top2 = torch.cat([scored, scored.new_full((2, near.shape[1]), -math.inf)]).topk(2, dim=0).values
+    top2 = top2.masked_fill(top2.isinf(), math.nan)
     return near.sum(0), top2[0], top2[1]
 
 
@@ -85,14 +86,15 @@ def collect(model: PIP, dm: PIPDataModule, args: argparse.Namespace) -> tuple[di
             for b, pred in enumerate(postprocess(out, [{}] * len(batch.gt_boxes))):
                 inside = inside_bev_range(batch.gt_boxes[b][:, :2], head.bev_range_m)
                 gt_xy = batch.gt_boxes[b][inside, :2]
-                g, f, near = sample_scores(pred, gt_xy, args.near_m)
+                pairs = near_pairs(pred, gt_xy, args.near_m)
+                g, f, near = sample_scores(pred, pairs)
                 acc["best"].append(g)
                 acc["far"].append(f)
                 acc["cls_near"].append(cls_prob[b, pred.query_index][near])
                 if out.det_query_scores is not None:
                     acc["peak_near"].append(out.det_query_scores[b, pred.query_index][near].float())
                 for key, value in zip(("count", "first", "second"),
-                                      near_per_gt(pred, cls_prob[b, pred.query_index], gt_xy, args.near_m),
+                                      near_per_gt(pairs, cls_prob[b, pred.query_index]),
                                       strict=True):
                     acc[key].append(value)
                 acc["label"].append(batch.gt_labels[b][inside])
