@@ -24,6 +24,7 @@ det:                 # options of the detection loss (pipkit.losses.det_map.DetL
   quality_thresholds_m: [0.5, 1.0, 2.0, 4.0]  # varifocal: the quality is the share of these centre distances (m) the box is within (nuScenes' thresholds)
   varifocal_alpha: 0.75        # varifocal: the weight of the negatives (VarifocalNet: 0.75)
   varifocal_gamma: 2.0         # varifocal: their focusing exponent
+  aux_weight: 1.0              # the one-to-many auxiliary queries' terms (model.det_head.num_aux_queries > 0) are added into det_cls / det_reg times this
 motion:              # options of the winner-take-all motion loss (pipkit.losses.motion)
   assignment: fde    # the winning mode: fde (PIP: smallest final displacement of the current modes) | anchor (nearest of anchors_m, fixed by the GT)
   anchors_m: null    # anchor: K x [x, y] endpoint anchors (m from the centre, at 6 s); bench/endpoint_anchors.py clusters them

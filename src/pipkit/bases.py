@@ -73,6 +73,8 @@ class DetHead(nn.Module):
 
     A head whose ``needs_history_bev`` is True is called ``forward(bev, history_bev)`` with the
     encoder's aligned previous-frame BEV (:meth:`BEVEncoder.forward_with_history`).
+    Optional keys: ``det_logits_aux`` / ``det_boxes_aux`` (one-to-many queries, training only; a
+    head that returns them has an ``aux_repeat``, the GT repeats the loss matches them to).
     """
 
     needs_history_bev: bool = False

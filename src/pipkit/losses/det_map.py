@@ -49,7 +49,14 @@ edge and teach it a wrong positive. The returned matches index the GT as given.
   the prediction and of the ordered GT, in metres, averaged over the N_P - 1 segments, summed
   over matched elements / num GT (MapTR's direction loss; its weight there is 0.005).
 
-One-to-many auxiliary queries (MapTRv2's hybrid matching; heads such as ``maptr_decoupled`` return
+One-to-many auxiliary detection queries (H-DETR's hybrid matching; ``detr`` with ``num_aux_queries``
+returns ``det_logits_aux`` / ``det_boxes_aux`` in training): each layer's auxiliary predictions are
+matched, with the same :func:`~pipkit.losses.matching.match_detections`, to each sample's in-range
+GT **repeated** ``aux_repeat`` times, normalized by the repeated GT count, and added with weight
+``aux_weight`` **into** that layer's ``det_cls`` / ``det_reg`` before the layer reduction (no new loss
+keys). The matches returned for the motion loss are always the primary queries'.
+
+One-to-many auxiliary map queries (MapTRv2's hybrid matching; heads such as ``maptr_decoupled`` return
 ``map_logits_aux`` / ``map_pts_aux`` in training): each layer's auxiliary predictions are matched,
 with the same :func:`~pipkit.losses.matching.match_map`, to each sample's GT **repeated**
 ``aux_repeat`` times (so up to ``aux_repeat`` auxiliary queries learn every element), normalized by
@@ -203,6 +210,9 @@ class DetLoss(nn.Module):
             :func:`pipkit.losses.focal.varifocal_loss`).
         quality_thresholds_m: the centre-distance thresholds (m) of ``"varifocal"``'s quality.
         varifocal_alpha, varifocal_gamma: the weight and focusing exponent of its negatives.
+        aux_repeat: how often the GT is repeated for the one-to-many auxiliary predictions (the
+            multi-task loss sets it from the det head's ``aux_repeat``).
+        aux_weight: weight of the auxiliary terms inside ``det_cls`` / ``det_reg``.
     """
 
     def __init__(
@@ -229,8 +239,14 @@ class DetLoss(nn.Module):
         quality_thresholds_m: Sequence[float] = NUSCENES_DIST_THRESHOLDS_M,
         varifocal_alpha: float = 0.75,
         varifocal_gamma: float = 2.0,
+        aux_repeat: int = 6,
+        aux_weight: float = 1.0,
     ) -> None:
         super().__init__()
+        if isinstance(aux_repeat, bool) or not isinstance(aux_repeat, int) or aux_repeat < 1:
+            raise ValueError(f"loss.det.aux_repeat must be an integer >= 1, got {aux_repeat!r}")
+        self.aux_repeat = aux_repeat
+        self.aux_weight = _number("aux_weight", aux_weight, 0.0, strict=False)
         self.cls_target = _one_of("cls_target", cls_target, CLS_TARGETS)
         self.quality_thresholds_m = _positive_numbers("quality_thresholds_m", quality_thresholds_m)
         self.varifocal = {"alpha": _number("varifocal_alpha", varifocal_alpha, 0.0, strict=True),
@@ -376,6 +392,8 @@ class DetLoss(nn.Module):
         det_heatmap: torch.Tensor | None = None,
         det_velocity_map: torch.Tensor | None = None,
         det_velocity_logits: torch.Tensor | None = None,
+        det_logits_aux: torch.Tensor | None = None,
+        det_boxes_aux: torch.Tensor | None = None,
     ) -> tuple[dict[str, torch.Tensor], list[DetMatch]]:
         """Losses of every layer, reduced over layers.
 
@@ -387,6 +405,9 @@ class DetLoss(nn.Module):
             det_heatmap: ``(B, C, H, W)`` heatmap logits, if the head has one.
             det_velocity_map: ``(B, 2, H, W)`` dense velocity (m/s), if the head has one.
             det_velocity_logits: ``(B, K, H, W)`` its shift logits, if it is a cost volume's.
+            det_logits_aux, det_boxes_aux: ``(L, B, N_aux, C)`` / ``(L, B, N_aux, 10)`` one-to-many
+                auxiliary predictions (both or neither); matched to the GT repeated ``aux_repeat``
+                times and added, times ``aux_weight``, into the same terms.
 
         Returns:
             ``({"det_cls", "det_reg"[, "det_heatmap"]} scalars, the last layer's per-sample
@@ -398,9 +419,13 @@ class DetLoss(nn.Module):
             gt_boxes = [g[k] for g, k in zip(gt_boxes, kept, strict=True)]
             gt_labels = [lab[k] for lab, k in zip(gt_labels, kept, strict=True)]
         num_gt = global_count(sum(int(g.shape[0]) for g in gt_boxes), det_logits.device)
+        aux = self._aux_inputs(det_logits, det_logits_aux, det_boxes_aux, gt_boxes, gt_labels)
         per_layer, matches = [], []
-        for logits, boxes in zip(det_logits, det_boxes, strict=True):
+        for layer, (logits, boxes) in enumerate(zip(det_logits, det_boxes, strict=True)):
             losses, matches = self.layer_loss(logits, boxes, gt_boxes, gt_labels, num_gt)
+            if aux is not None:
+                aux_losses, _ = self.layer_loss(aux[0][layer], aux[1][layer], *aux[2:])
+                losses = {k: v + self.aux_weight * aux_losses[k] for k, v in losses.items()}
             per_layer.append(losses)
         terms = _reduce_layers(per_layer, self.layer_reduction)
         if det_heatmap is not None:
@@ -413,6 +438,28 @@ class DetLoss(nn.Module):
             matches = [DetMatch(m.pred_idx, k.nonzero().squeeze(1)[m.gt_idx.to(k.device)].to(m.gt_idx.device))
                        for m, k in zip(matches, kept, strict=True)]
         return terms, matches
+
+    def _aux_inputs(
+        self,
+        det_logits: torch.Tensor,
+        logits_aux: torch.Tensor | None,
+        boxes_aux: torch.Tensor | None,
+        gt_boxes: list[torch.Tensor],
+        gt_labels: list[torch.Tensor],
+    ) -> tuple | None:
+        """``(logits (L, B, N_aux, C), boxes (L, B, N_aux, 10), repeated GT boxes, repeated labels, their
+        count)`` for the auxiliary layer losses, or None without auxiliary predictions."""
+        if (logits_aux is None) != (boxes_aux is None):
+            raise ValueError("det_logits_aux and det_boxes_aux come together")
+        if logits_aux is None:
+            return None
+        logits_aux, boxes_aux = _with_layers(logits_aux, 3), _with_layers(boxes_aux, 3)
+        if logits_aux.shape[0] != det_logits.shape[0]:
+            raise ValueError(f"{logits_aux.shape[0]} auxiliary layers for {det_logits.shape[0]} layers")
+        rep_boxes = [g.repeat(self.aux_repeat, *([1] * (g.dim() - 1))) for g in gt_boxes]
+        rep_labels = [g.repeat(self.aux_repeat) for g in gt_labels]
+        num_rep = global_count(sum(int(g.shape[0]) for g in rep_boxes), det_logits.device)
+        return logits_aux, boxes_aux, rep_boxes, rep_labels, num_rep
 
     def gt_kept(self, gt_boxes: list[torch.Tensor]) -> list[torch.Tensor] | None:
         """Per sample, the ``(M_b,)`` mask of GT boxes centred inside ``bev_range_m`` (None: keep all)."""

@@ -102,6 +102,8 @@ class MultiTaskLoss(nn.Module):
         need_det = self.active["det"] or self.active["motion"]
         det_args = {"bev_range_m": getattr(model.det_head, "bev_range_m", None),
                     "velocity_shift": _velocity_shift(model.det_head), **dict(det or {})}
+        if getattr(model.det_head, "num_aux_queries", 0):  # a head with one-to-many auxiliary queries
+            det_args.setdefault("aux_repeat", model.det_head.aux_repeat)
         with _named_options("loss.det"):
             self.det_loss = DetLoss(**focal, **det_args) if need_det else None
         map_args = {"with_dir": self.weights["map_dir"] > 0, **dict(map or {})}
@@ -121,7 +123,7 @@ class MultiTaskLoss(nn.Module):
         if self.det_loss is not None:
             det_terms, matches = self.det_loss(
                 out.det_logits, out.det_boxes, batch.gt_boxes, batch.gt_labels, out.det_heatmap,
-                out.det_velocity_map, out.det_velocity_logits,
+                out.det_velocity_map, out.det_velocity_logits, out.det_logits_aux, out.det_boxes_aux,
             )
             assignment = [(m.pred_idx, m.gt_idx) for m in matches]
             if self.active["det"]:

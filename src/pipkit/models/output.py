@@ -27,6 +27,10 @@ class PIPOutput:
             with ``dense_velocity``, trained at the GT centres (``det_vel_map``); None otherwise.
         det_velocity_logits: ``(B, K, H_bev, W_bev)`` the shift logits behind that map, of a head
             with ``velocity_cost_volume`` (``det_vel_shift``); None otherwise.
+        det_logits_aux: ``(L_det, B, N_aux, 10)`` logits of a det head's one-to-many auxiliary
+            queries (``num_aux_queries`` > 0, training mode only; DetLoss matches them to the GT
+            repeated ``aux_repeat`` times); None otherwise. Never used at inference.
+        det_boxes_aux: ``(L_det, B, N_aux, 10)`` their decoded boxes; None otherwise.
         map_logits: ``(L_map, B, N_I, 3)`` class logits.
         map_pts: ``(L_map, B, N_I, N_P, 2)`` points, ego frame, metres.
         map_logits_aux: ``(L_map, B, N_aux, 3)`` logits of a map head's one-to-many auxiliary
@@ -50,6 +54,8 @@ class PIPOutput:
     det_query_scores: torch.Tensor | None = None
     det_velocity_map: torch.Tensor | None = None
     det_velocity_logits: torch.Tensor | None = None
+    det_logits_aux: torch.Tensor | None = None
+    det_boxes_aux: torch.Tensor | None = None
     map_logits: torch.Tensor | None = None
     map_pts: torch.Tensor | None = None
     map_logits_aux: torch.Tensor | None = None

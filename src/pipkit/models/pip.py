@@ -187,6 +187,7 @@ class PIP(nn.Module):
             out.det_heatmap, out.det_query_scores = det.get("det_heatmap"), det.get("det_query_scores")
             out.det_velocity_map = det.get("det_velocity_map")
             out.det_velocity_logits = det.get("det_velocity_logits")
+            out.det_logits_aux, out.det_boxes_aux = det.get("det_logits_aux"), det.get("det_boxes_aux")
         if maps is not None:
             out.map_logits, out.map_pts = maps["map_logits"], maps["map_pts"]
             out.map_logits_aux, out.map_pts_aux = maps.get("map_logits_aux"), maps.get("map_pts_aux")

@@ -175,10 +175,13 @@ class DecoderLayer(nn.Module):
         self.norm2 = nn.LayerNorm(embed_dims)
         self.norm3 = nn.LayerNorm(embed_dims)
 
-    def self_attention(self, query: torch.Tensor, query_pos: torch.Tensor, **kwargs: object) -> torch.Tensor:
-        """Full self-attention over all ``(B, Q, C)`` queries -> ``(B, Q, C)`` (no residual)."""
+    def self_attention(
+        self, query: torch.Tensor, query_pos: torch.Tensor, attn_mask: torch.Tensor | None = None, **kwargs: object
+    ) -> torch.Tensor:
+        """Self-attention over the ``(B, Q, C)`` queries -> ``(B, Q, C)`` (no residual); ``attn_mask (Q, Q)``
+        bool, True where query i may **not** attend to query j (None: all to all)."""
         qk = query + query_pos
-        out, _ = self.self_attn(qk, qk, query, need_weights=False)
+        out, _ = self.self_attn(qk, qk, query, attn_mask=attn_mask, need_weights=False)
         return out
 
     def forward(

@@ -27,6 +27,19 @@ Query initialization (``query_init``):
   fused into the final scores by :func:`pipkit.models.postprocess.postprocess` (TransFusion
   multiplies the two; pipkit takes their geometric mean, which keeps a probability's scale). Queries start on likely objects, so the decoder only has to refine, which
   is what makes detection learn in minutes on a CPU.
+
+**One-to-many auxiliary queries** (H-DETR's hybrid matching; ``num_aux_queries`` > 0). In training
+mode the head also decodes ``num_aux_queries`` extra queries through the same layers and branches,
+as a separate group: the self-attention mask is block-diagonal, so no information flows between
+the primary and the auxiliary queries, and the primary outputs are those of the head without them
+(up to float rounding). Heatmap-initialized auxiliary queries start on the top peaks of the same
+heatmap picked with ``aux_peak_mode`` (default ``"per_class"``, which gives an object several
+queries); learned ones have their own embeddings and reference points. Their predictions are
+returned as ``det_logits_aux (L, B, N_aux, num_classes)`` and ``det_boxes_aux (L, B, N_aux, 10)``;
+:class:`~pipkit.losses.det_map.DetLoss` matches them to each sample's GT repeated ``aux_repeat``
+times, so up to that many of them learn every object, and the class branch sees that many more
+positives per step. In eval mode only the primary queries are decoded; the motion interactor and
+the post-processing only ever see those.
 """
 
 from __future__ import annotations
@@ -105,6 +118,14 @@ def heatmap_peaks(
         return top % (h * w), top // (h * w)
     top = heat.flatten(1).topk(k, dim=1).indices  # (B, k) over H*W
     return top, classes.flatten(1).gather(1, top)
+
+
+def group_attention_mask(group_sizes: Sequence[int], device: torch.device | None = None) -> torch.Tensor:
+    """``(Q, Q)`` bool self-attention mask, Q = sum of ``group_sizes``, True (blocked) wherever query i and
+    query j lie in different consecutive groups: each group attends only within itself."""
+    group = torch.repeat_interleave(torch.arange(len(group_sizes), device=device),
+                                    torch.tensor(list(group_sizes), device=device))
+    return group[:, None] != group[None, :]
 
 
 def cell_uv(cell_index: torch.Tensor, bev_shape: Sequence[int]) -> torch.Tensor:
@@ -270,6 +291,10 @@ class DETRDetHead(DetHead):
             moves at least this fast takes its heading from its velocity
             (:func:`heading_from_velocity`); training still scores the head's own heading.
             ``None``: off.
+        num_aux_queries: N_aux one-to-many auxiliary queries, decoded in training mode only (see
+            the module docstring); 0: off.
+        aux_repeat: how often the loss repeats each sample's GT for them (H-DETR: k = 6).
+        aux_peak_mode: the ``peak_mode`` that picks heatmap-initialized auxiliary queries.
     """
 
     def __init__(
@@ -302,6 +327,9 @@ class DETRDetHead(DetHead):
         track_gate_m: float = 4.0,
         track_min_score: float = 0.3,
         track_min_speed_mps: float = 3.0,
+        num_aux_queries: int = 0,
+        aux_repeat: int = 6,
+        aux_peak_mode: str = "per_class",
     ) -> None:
         super().__init__()
         if query_init not in QUERY_INITS:
@@ -311,6 +339,13 @@ class DETRDetHead(DetHead):
         if peak_mode not in PEAK_MODES:
             raise ValueError(f"peak_mode must be one of {', '.join(PEAK_MODES)}, got {peak_mode!r}")
         self.peak_mode = peak_mode
+        if isinstance(num_aux_queries, bool) or not isinstance(num_aux_queries, int) or num_aux_queries < 0:
+            raise ValueError(f"num_aux_queries must be an integer >= 0, got {num_aux_queries!r}")
+        if isinstance(aux_repeat, bool) or not isinstance(aux_repeat, int) or aux_repeat < 1:
+            raise ValueError(f"aux_repeat must be an integer >= 1, got {aux_repeat!r}")
+        if aux_peak_mode not in PEAK_MODES:
+            raise ValueError(f"aux_peak_mode must be one of {', '.join(PEAK_MODES)}, got {aux_peak_mode!r}")
+        self.num_aux_queries, self.aux_repeat, self.aux_peak_mode = num_aux_queries, aux_repeat, aux_peak_mode
         if class_from_heatmap and query_init != "heatmap":
             raise ValueError("class_from_heatmap needs query_init='heatmap' (the class logits start from its peaks)")
         self.class_from_heatmap = bool(class_from_heatmap)
@@ -330,6 +365,9 @@ class DETRDetHead(DetHead):
         if query_init == "learned":
             self.query_embedding = nn.Embedding(num_queries, 2 * embed_dims)  # (positional, content)
             self.reference_logits = nn.Parameter(torch.empty(num_queries, 2))
+            if num_aux_queries:
+                self.aux_query_embedding = nn.Embedding(num_aux_queries, 2 * embed_dims)
+                self.aux_reference_logits = nn.Parameter(torch.empty(num_aux_queries, 2))
         else:
             self.heatmap_head = nn.Sequential(
                 nn.Conv2d(embed_dims, embed_dims, 3, padding=1),
@@ -396,6 +434,8 @@ class DETRDetHead(DetHead):
         if self.query_init == "learned":
             with torch.no_grad():
                 self.reference_logits.copy_(inverse_sigmoid(torch.rand(self.num_queries, 2)))
+                if self.num_aux_queries:
+                    self.aux_reference_logits.copy_(inverse_sigmoid(torch.rand(self.num_aux_queries, 2)))
         else:
             nn.init.constant_(self.heatmap_head[-1].bias, bias_for_prior(0.01))
         for branch in self.cls_branches:  # a residual on the heatmap's logits starts at 0
@@ -416,7 +456,9 @@ class DETRDetHead(DetHead):
             (x, y, z, w, l, h, sin, cos, vx, vy; metres, m/s, ego frame),
             ``agent_queries (B, N_A, C)`` (last layer) and, with ``query_init="heatmap"``,
             ``det_heatmap (B, num_classes, H_bev, W_bev)`` logits and, without ``class_from_heatmap``,
-            ``det_query_scores (B, N_A)`` (each query's peak probability, no gradient).
+            ``det_query_scores (B, N_A)`` (each query's peak probability, no gradient); in training
+            mode with ``num_aux_queries`` > 0 also ``det_logits_aux (L, B, N_aux, num_classes)`` and
+            ``det_boxes_aux (L, B, N_aux, 10)``.
         """
         extra: dict[str, torch.Tensor] = {}
         if (history_bev is not None) != self.needs_history_bev:
@@ -431,7 +473,15 @@ class DETRDetHead(DetHead):
                 vel_in = torch.cat([vel_in, corr.to(vel_in.dtype)], dim=1)
             extra["det_velocity_map"] = self.velocity_map_head(vel_in) * self.velocity_scale_mps
         velocity_map = extra["det_velocity_map"] if self.velocity_from_map else None
-        all_logits, all_boxes, query, query_scores, heatmap = self._decode(bev, velocity_map)
+        with_aux = self.training and self.num_aux_queries > 0
+        all_logits, all_boxes, query, query_scores, heatmap = self._decode(bev, velocity_map, with_aux)
+        if with_aux:
+            n = self.num_queries
+            extra["det_logits_aux"] = torch.stack([logits[:, n:] for logits in all_logits])
+            extra["det_boxes_aux"] = torch.stack([self._orient(boxes[:, n:]) for boxes in all_boxes])
+            all_logits, all_boxes = [x[:, :n] for x in all_logits], [x[:, :n] for x in all_boxes]
+            query = query[:, :n]
+            query_scores = query_scores[:, :n] if query_scores is not None else None
         if heatmap is not None:
             extra["det_heatmap"] = heatmap
         if query_scores is not None:
@@ -445,21 +495,24 @@ class DETRDetHead(DetHead):
             **extra,
         }
 
-    def _decode(self, bev: torch.Tensor, velocity_map: torch.Tensor | None) -> tuple:
+    def _decode(self, bev: torch.Tensor, velocity_map: torch.Tensor | None, with_aux: bool = False) -> tuple:
         """(per-layer logits, per-layer boxes before :meth:`_orient`, last queries, peak scores or None
-        (also None with ``class_from_heatmap``, whose logits hold the heatmap), heatmap or None)."""
+        (also None with ``class_from_heatmap``, whose logits hold the heatmap), heatmap or None). With
+        ``with_aux`` the query dimension holds the N_A primary queries, then the N_aux auxiliary ones."""
         heatmap = query_scores = None
         prior_logits: torch.Tensor | float = 0.0
+        groups = [self.num_queries] + ([self.num_aux_queries] if with_aux else [])
         if self.query_init == "heatmap":
-            pos_embed, query, reference, heatmap, query_scores, peak_logits = self._heatmap_queries(bev)
+            pos_embed, query, reference, heatmap, query_scores, peak_logits = self._heatmap_queries(bev, with_aux)
             if self.class_from_heatmap:
                 prior_logits, query_scores = peak_logits, None
         else:
-            pos_embed, query, reference = self._learned_queries(bev.shape[0])
+            pos_embed, query, reference = self._learned_queries(bev.shape[0], with_aux)
+        attn_mask = group_attention_mask(groups, bev.device) if with_aux else None
         all_logits, all_boxes = [], []
         for layer, cls_branch, reg_branch in zip(self.layers, self.cls_branches, self.reg_branches, strict=True):
             query_pos = pos_embed + self.ref_pos_mlp(sine_embedding(reference, self.embed_dims // 2))
-            query = layer(query, query_pos, reference, bev)
+            query = layer(query, query_pos, reference, bev, attn_mask=attn_mask)
             boxes, centre_uv = decode_boxes(reg_branch(query), reference, self.bev_range_m, self.velocity_scale_mps)
             if velocity_map is not None:
                 boxes = torch.cat([boxes[..., :8], boxes[..., 8:10] + sample_bev(velocity_map, centre_uv)], dim=-1)
@@ -487,32 +540,44 @@ class DETRDetHead(DetHead):
         return boxes
 
     def check_bev_shape(self, bev_shape: tuple[int, int]) -> None:
-        """Heatmap queries need ``num_queries`` peaks: at most one per cell and class (``per_class``) or
-        one per cell (``per_cell``, ``class_agnostic``)."""
+        """Heatmap queries need ``num_queries`` (and ``num_aux_queries``) peaks: at most one per cell and
+        class (``per_class``) or one per cell (``per_cell``, ``class_agnostic``)."""
         if self.query_init != "heatmap":
             return
-        limit = max_peaks(self.num_classes, bev_shape, self.peak_mode)
-        if self.num_queries > limit:
-            raise ValueError(f"num_queries={self.num_queries} heatmap queries do not fit a {bev_shape[0]}x"
-                             f"{bev_shape[1]} BEV with peak_mode={self.peak_mode!r} (at most {limit})")
+        for name, count, mode_name, mode in (("num_queries", self.num_queries, "peak_mode", self.peak_mode),
+                                             ("num_aux_queries", self.num_aux_queries, "aux_peak_mode",
+                                              self.aux_peak_mode)):
+            limit = max_peaks(self.num_classes, bev_shape, mode)
+            if count > limit:
+                raise ValueError(f"{name}={count} heatmap queries do not fit a {bev_shape[0]}x"
+                                 f"{bev_shape[1]} BEV with {mode_name}={mode!r} (at most {limit})")
 
-    def _learned_queries(self, batch: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(pos_embed, content, reference_uv), each with a leading batch dim."""
-        pos_embed, query = self.query_embedding.weight.split(self.embed_dims, dim=-1)
-        reference = self.reference_logits.sigmoid()
+    def _learned_queries(self, batch: int, with_aux: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(pos_embed, content, reference_uv), each with a leading batch dim; with ``with_aux`` the
+        auxiliary queries follow the primary ones."""
+        embedding, reference_logits = self.query_embedding.weight, self.reference_logits
+        if with_aux:
+            embedding = torch.cat([embedding, self.aux_query_embedding.weight])
+            reference_logits = torch.cat([reference_logits, self.aux_reference_logits])
+        pos_embed, query = embedding.split(self.embed_dims, dim=-1)
+        reference = reference_logits.sigmoid()
         return (pos_embed.unsqueeze(0).expand(batch, -1, -1), query.unsqueeze(0).expand(batch, -1, -1),
                 reference.unsqueeze(0).expand(batch, -1, -1))
 
-    def _heatmap_queries(self, bev: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """(pos_embed, content, reference_uv, heatmap logits, peak probabilities ``(B, N_A)``, and with
-        ``class_from_heatmap`` every class's heatmap logit at each peak cell ``(B, N_A, num_classes)``,
-        else None; no gradient) from the BEV's heatmap peaks."""
+    def _heatmap_queries(self, bev: torch.Tensor, with_aux: bool = False) -> tuple[torch.Tensor, ...]:
+        """(pos_embed, content, reference_uv, heatmap logits, peak probabilities ``(B, Q)``, and with
+        ``class_from_heatmap`` every class's heatmap logit at each peak cell ``(B, Q, num_classes)``,
+        else None; no gradient) from the BEV's heatmap peaks: Q = N_A peaks picked with ``peak_mode``,
+        then with ``with_aux`` N_aux more picked with ``aux_peak_mode``."""
         b, c, h, w = bev.shape
         heatmap = self.heatmap_head(bev)
         cells, classes = heatmap_peaks(heatmap, self.num_queries, self.nms_kernel, self.peak_mode)
+        if with_aux:
+            aux_cells, aux_classes = heatmap_peaks(heatmap, self.num_aux_queries, self.nms_kernel, self.aux_peak_mode)
+            cells, classes = torch.cat([cells, aux_cells], dim=1), torch.cat([classes, aux_classes], dim=1)
         feats = bev.flatten(2).transpose(1, 2)  # (B, H*W, C)
         content = feats.gather(1, cells[..., None].expand(-1, -1, c)) + self.class_embedding(classes)
-        pos_embed = bev.new_zeros(b, self.num_queries, c)  # position comes from the reference point alone
+        pos_embed = bev.new_zeros(b, cells.shape[1], c)  # position comes from the reference point alone
         flat = heatmap.detach().flatten(1)  # (B, C*H*W)
         peak_scores = flat.gather(1, classes * (h * w) + cells).sigmoid()
         peak_logits = None
@@ -522,4 +587,7 @@ class DETRDetHead(DetHead):
         return pos_embed, content, cell_uv(cells, (h, w)).to(bev.dtype), heatmap, peak_scores, peak_logits
 
 
-__all__ = ["BOX_CODE_SIZE", "PEAK_MODES", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "heatmap_peaks", "max_peaks"]
+__all__ = [
+    "BOX_CODE_SIZE", "PEAK_MODES", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "group_attention_mask",
+    "heatmap_peaks", "max_peaks",
+]
