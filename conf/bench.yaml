@@ -23,6 +23,8 @@ out: ${paths.output_dir}/bench.json
 postprocess:
   max_agents: 100
   max_map_elements: 50
+  nms_radius_m: 0.0
+  nms_class_agnostic: false
 
 hydra:
   run:

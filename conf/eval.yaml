@@ -17,6 +17,12 @@ split: val
 variant: null            # a row label (W&B job type)
 devkit: true             # also run the nuScenes devkit's DetectionEval (official mAP / NDS)
 
+postprocess:             # the checkpoint's post-processing; a value set here replaces its own (null keeps it)
+  max_agents: null
+  max_map_elements: null
+  nms_radius_m: null      # m: > 0 drops a box within this of a higher-scored box of its class; 0 = off
+  nms_class_agnostic: null  # true: the NMS compares boxes of every class, not only of one
+
 metrics:                 # the metrics of the split
   enabled: true
   protocol: pip          # motion-metric protocol: pip | vip3d | vad (see README, "Metrics")

@@ -13,6 +13,12 @@ ckpt_path: ???
 split: val
 out: ${paths.output_dir}/predictions.pkl
 
+postprocess:             # the checkpoint's post-processing; a value set here replaces its own (null keeps it)
+  max_agents: null
+  max_map_elements: null
+  nms_radius_m: null      # m: > 0 drops a box within this of a higher-scored box of its class; 0 = off
+  nms_class_agnostic: null  # true: the NMS compares boxes of every class, not only of one
+
 hydra:
   run:
     dir: ${paths.log_dir}/${task_name}/${now:%Y-%m-%d_%H-%M-%S}

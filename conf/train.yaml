@@ -34,6 +34,8 @@ optim:
 postprocess:
   max_agents: 100
   max_map_elements: 50
+  nms_radius_m: 0.0       # m: > 0 drops a box within this of a higher-scored box of its class (circle NMS on the BEV centres); 0 = off
+  nms_class_agnostic: false  # true: the NMS compares boxes of every class, not only of one
 
 metrics:                 # val/test metrics, logged per epoch as val/<key>, test/<key>
   enabled: true

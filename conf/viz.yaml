@@ -21,6 +21,13 @@ indices: null            # sample: several indices in one process, e.g. [0,1,2];
 token: null
 out: null                # default: viz/<what>_<sample token or scene>.<png|mp4|gif> in the current directory
 ckpt_path: null          # required by pred, attention and modes; optional for scene
+
+postprocess:             # the checkpoint's post-processing; a value set here replaces its own (null keeps it)
+  max_agents: null
+  max_map_elements: null
+  nms_radius_m: null      # m: > 0 drops a box within this of a higher-scored box of its class; 0 = off
+  nms_class_agnostic: null  # true: the NMS compares boxes of every class, not only of one
+
 score_threshold: 0.3     # predictions drawn (and used by modes) from this score
 agent: null              # attention: rank of the prediction by score (0 = best, the default)
 top_k: 4                 # attention: map elements highlighted

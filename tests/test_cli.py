@@ -467,6 +467,18 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
                               f"out={tmp_path / 'other.pkl'}", **in_process)
     assert_one_line_error(other, "was trained with data.history_stride=2", "add data.history_stride=2")
     assert not (tmp_path / "other.pkl").exists()
+    # postprocess.nms_radius_m replaces the checkpoint's 0 (off): a 40 m circle NMS keeps fewer agents
+    nms_target = tmp_path / "nms.pkl"
+    nms = pipkit_in_process("predict", *data, f"ckpt_path={ckpt}", "postprocess.nms_radius_m=40",
+                            f"out={nms_target}", **in_process)
+    assert nms.returncode == 0, nms.stderr[-3000:]
+    kept = [len(r["boxes"]) for r in pickle.loads(nms_target.read_bytes())]
+    assert all(k <= len(r["boxes"]) for k, r in zip(kept, records, strict=True)) and sum(kept) < sum(
+        len(r["boxes"]) for r in records)
+    bad_nms = pipkit_in_process("predict", *data, f"ckpt_path={ckpt}", "postprocess.nms_radius_m=-1",
+                                f"out={tmp_path / 'bad_nms.pkl'}", **in_process)
+    assert_one_line_error(bad_nms, "postprocess.nms_radius_m must be a distance >= 0 (m; 0 = off), got -1")
+    assert not (tmp_path / "bad_nms.pkl").exists()
 
     ev = pipkit("eval", *data, f"ckpt_path={ckpt}", "metrics.protocol=vad", cwd=tmp_path, timeout=600)
     assert ev.returncode == 0, ev.stderr[-3000:]

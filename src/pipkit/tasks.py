@@ -128,6 +128,7 @@ def _viz_predictor(cfg: DictConfig, needs_motion: str | None = None):
     if not cfg.get("ckpt_path"):
         return None
     model, post_cfg, _ = load_checkpoint_model(resolve_ckpt(cfg.ckpt_path, cfg))
+    post_cfg = postprocess_overrides(post_cfg, cfg)
     if needs_motion and not model.has_motion:
         raise PipkitError(f"{needs_motion}: the checkpoint's model has no motion head")
     cfg.data.num_history_frames = model.num_history_frames
@@ -289,7 +290,9 @@ def load_checkpoint_model(ckpt: str):
     missing, unexpected = model.load_state_dict(own, strict=False)
     if missing:
         raise PipkitError(f"ckpt_path={ckpt}: the checkpoint lacks {len(missing)} model weights, e.g. {missing[0]}")
-    post_cfg = {"max_agents": 100, "max_map_elements": 50, **dict(hparams.get("postprocess") or {})}
+    from pipkit.models.postprocess import postprocess_options
+
+    post_cfg = postprocess_options(hparams.get("postprocess"))
     return model.eval(), post_cfg, hparams
 
 
@@ -342,6 +345,14 @@ class _progress:
 
 
 # ---------------------------------------------------------------------------- training
+def postprocess_overrides(post_cfg: dict[str, Any], cfg: DictConfig) -> dict[str, Any]:
+    """A checkpoint's postprocess options with the non-null ``cfg.postprocess`` values of a command that
+    reads it (``eval``, ``predict``, ``viz``: null keeps the checkpoint's), checked."""
+    from pipkit.models.postprocess import postprocess_options
+
+    return postprocess_options(post_cfg, _container(cfg.get("postprocess")))
+
+
 def _load_module(module_cls, ckpt: str, **overrides: Any):
     """``module_cls.load_from_checkpoint`` on CPU; a file that is not a pipkit checkpoint is one line."""
     from pipkit.training.checkpoints import CHECKPOINT_ERRORS, checkpoint_error
@@ -564,11 +575,13 @@ def predict(cfg: DictConfig) -> None:
     import pickle
 
     ckpt = resolve_ckpt(cfg.ckpt_path, cfg)  # a bad path fails before the heavy imports
+    postprocess_overrides({}, cfg)  # and so does a bad postprocess value
     from pipkit.training.module import PIPModule
 
     dm = build_datamodule(cfg)
     dm.setup("predict")
     module = _load_module(PIPModule, ckpt)
+    module.post_cfg = postprocess_overrides(module.post_cfg, cfg)
     check_history_stride(module.model, cfg, ckpt)
     trainer = build_trainer(cfg, logger=False, callbacks=[])
     loader = dm.dataloader(cfg.split, shuffle=False)
@@ -590,6 +603,7 @@ def evaluate(cfg: DictConfig) -> None:
     also go through the nuScenes devkit's DetectionEval (official mAP / NDS).
     """
     ckpt = resolve_ckpt(cfg.ckpt_path, cfg)  # a bad path fails before the heavy imports
+    postprocess_overrides({}, cfg)  # and so does a bad postprocess value
     from pipkit.metrics.nuscenes_devkit import devkit_split, run_detection_eval
     from pipkit.metrics.report import split_stage_metrics, write_report
     from pipkit.training.callbacks import DevkitResultsCollector
@@ -598,6 +612,7 @@ def evaluate(cfg: DictConfig) -> None:
     dm = build_datamodule(cfg)
     dm.setup("test")
     module = _load_module(PIPModule, ckpt, metrics=_container(cfg.metrics))
+    module.post_cfg = postprocess_overrides(module.post_cfg, cfg)
     check_history_stride(module.model, cfg, ckpt)
     collector = DevkitResultsCollector()
     trainer = build_trainer(cfg, callbacks=[collector])
@@ -645,7 +660,7 @@ def bench(cfg: DictConfig) -> None:
         model, post_cfg, _ = load_checkpoint_model(ckpt)
     else:
         model = PIP(**_container(cfg.model)).eval()
-        post_cfg = dict(_container(cfg.get("postprocess")) or {})
+        post_cfg = postprocess_overrides({}, cfg)
     model = model.to(device)
     batch = B.synthetic_batch(tuple(cfg.data.image_size), model.num_history_frames, model.num_cameras,
                               int(cfg.batch_size), device, seed=int(cfg.seed))

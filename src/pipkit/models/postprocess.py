@@ -7,12 +7,61 @@ predicted box centre), map polylines in metres. Everything is batched: no loop o
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import torch
 
+from pipkit.errors import ConfigError
 from pipkit.models.output import PIPOutput, cumulate
+
+POSTPROCESS_DEFAULTS: dict[str, Any] = {"max_agents": 100, "max_map_elements": 50, "nms_radius_m": 0.0,
+                                        "nms_class_agnostic": False}
+"""The ``postprocess`` options and their defaults (conf/train.yaml)."""
+
+
+def postprocess_options(options: Mapping[str, Any] | None, overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """:data:`POSTPROCESS_DEFAULTS` updated by ``options`` and then by the non-null ``overrides``, checked:
+    an unknown key or a bad value is a :class:`~pipkit.errors.ConfigError` naming ``postprocess.<key>``."""
+    merged = {**POSTPROCESS_DEFAULTS, **dict(options or {})}
+    merged.update({k: v for k, v in dict(overrides or {}).items() if v is not None})
+    unknown = sorted(set(merged) - set(POSTPROCESS_DEFAULTS))
+    if unknown:
+        raise ConfigError(f"postprocess has unknown options {unknown}; known: {', '.join(POSTPROCESS_DEFAULTS)}")
+    for key in ("max_agents", "max_map_elements"):
+        value = merged[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ConfigError(f"postprocess.{key} must be an integer >= 1, got {value!r}")
+    radius = merged["nms_radius_m"]
+    if isinstance(radius, bool) or not isinstance(radius, int | float) or not math.isfinite(radius) or radius < 0:
+        raise ConfigError(f"postprocess.nms_radius_m must be a distance >= 0 (m; 0 = off), got {radius!r}")
+    merged["nms_radius_m"] = float(radius)
+    if not isinstance(merged["nms_class_agnostic"], bool):
+        raise ConfigError(f"postprocess.nms_class_agnostic must be true or false, got {merged['nms_class_agnostic']!r}")
+    return merged
+
+
+def circle_nms_keep(xy_m: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor, radius_m: float) -> torch.Tensor:
+    """Which boxes survive a per-class circle NMS on their BEV centres, in its parallel form (YOLACT's
+    "fast NMS"): a box is dropped when a box of its class with a higher score (on a tie, the lower index)
+    lies strictly within ``radius_m`` of its centre, whether or not that box is dropped itself.
+
+    Args:
+        xy_m: ``(B, N, 2)`` box centres (m). scores: ``(B, N)``. labels: ``(B, N)`` classes.
+
+    Returns:
+        ``(B, N)`` bool, True where the box is kept.
+    """
+    n = scores.shape[1]
+    order = scores.argsort(dim=1, descending=True, stable=True)  # (B, N)
+    xy = xy_m.float().gather(1, order[..., None].expand(-1, -1, 2))
+    lab = labels.gather(1, order)
+    near = (torch.cdist(xy, xy) < radius_m) & (lab[:, :, None] == lab[:, None, :])  # (B, N, N): [i, j]
+    before = torch.ones(n, n, dtype=torch.bool, device=scores.device).triu(1)  # i ranks above j
+    dropped = (near & before).any(dim=1)  # (B, N) in rank order
+    return torch.zeros_like(dropped).scatter(1, order, ~dropped)
 
 
 @dataclass
@@ -68,18 +117,25 @@ def postprocess(
     metas: list[dict[str, Any]],
     max_agents: int = 100,
     max_map_elements: int = 50,
+    nms_radius_m: float = 0.0,
+    nms_class_agnostic: bool = False,
 ) -> list[Predictions]:
     """Top ``max_agents`` agents and ``max_map_elements`` map elements of each sample, by score.
 
     An agent's score is its max class probability; for a head with heatmap-initialized queries
     (``out.det_query_scores`` set) each class probability is first replaced by its geometric
-    mean with the query's heatmap peak probability, ``sqrt(p_cls * p_peak)``.
+    mean with the query's heatmap peak probability, ``sqrt(p_cls * p_peak)``. With
+    ``nms_radius_m`` > 0 the agents first go through :func:`circle_nms_keep` (per class, on the
+    BEV centres; CenterPoint's circle NMS; with ``nms_class_agnostic`` across classes), so a sample may
+    keep fewer than ``max_agents``.
     """
     batch = len(metas)
-    agents = _float32(_agents(out, max_agents, batch))
+    agents = _agents(out, max_agents, batch, nms_radius_m, nms_class_agnostic)
+    kept = agents.pop("kept")
+    agents = _float32(agents)
     maps = _float32(_maps(out, max_map_elements, batch))
     return [
-        Predictions(**{k: (v[i] if v is not None else None) for k, v in agents.items()},
+        Predictions(**{k: (v[i, :kept[i]] if v is not None else None) for k, v in agents.items()},
                     **{k: v[i] for k, v in maps.items()}, meta=metas[i])
         for i in range(batch)
     ]
@@ -91,24 +147,33 @@ def _float32(fields: dict[str, torch.Tensor | None]) -> dict[str, torch.Tensor |
     return {k: v.float() if v is not None and v.is_floating_point() else v for k, v in fields.items()}
 
 
-def _agents(out: PIPOutput, max_agents: int, batch: int) -> dict[str, torch.Tensor | None]:
+def _agents(
+    out: PIPOutput, max_agents: int, batch: int, nms_radius_m: float = 0.0, nms_class_agnostic: bool = False
+) -> dict[str, Any]:
+    """The top agents' fields ``(B, k, ...)`` and ``kept``: how many of the k lead each sample's list
+    (all k without NMS; the boxes NMS dropped are ranked last, at score -1)."""
     if out.det_logits is None:
         empty = torch.zeros(batch, 0)
         return {"boxes": torch.zeros(batch, 0, 9), "scores": empty, "labels": empty.long(), "trajs": None,
-                "mode_scores": None, "query_index": empty.long()}
+                "mode_scores": None, "query_index": empty.long(), "kept": [0] * batch}
     probs = out.det_logits[-1].sigmoid()  # (B, N_A, 10)
     if out.det_query_scores is not None:  # heatmap-initialized queries: geometric mean with the peak score
         probs = (probs * out.det_query_scores[..., None].to(probs)).sqrt()
     scores, labels = probs.max(dim=-1)
+    if nms_radius_m > 0:
+        nms_labels = torch.zeros_like(labels) if nms_class_agnostic else labels
+        keep = circle_nms_keep(out.det_boxes[-1][..., :2], scores, nms_labels, nms_radius_m)
+        scores = torch.where(keep, scores, torch.full_like(scores, -1.0))
     k = min(max_agents, scores.shape[1])
     top_scores, idx = scores.topk(k, dim=1)
+    kept = (top_scores >= 0).sum(dim=1).tolist()
     boxes = decode_boxes(_gather(out.det_boxes[-1], idx))
     trajs = mode_scores = None
     if out.traj is not None:
         trajs = cumulate(_gather(out.traj, idx), boxes[..., :2])
         mode_scores = _gather(out.mode_logits, idx).softmax(dim=-1)
     return {"boxes": boxes, "scores": top_scores, "labels": labels.gather(1, idx), "trajs": trajs,
-            "mode_scores": mode_scores, "query_index": idx}
+            "mode_scores": mode_scores, "query_index": idx, "kept": kept}
 
 
 def _maps(out: PIPOutput, max_elements: int, batch: int) -> dict[str, torch.Tensor]:

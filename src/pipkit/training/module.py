@@ -15,7 +15,7 @@ from pipkit.data.types import Batch
 from pipkit.errors import ConfigError, PipkitError
 from pipkit.losses.multitask import MultiTaskLoss, check_motion_options
 from pipkit.models.pip import PIP
-from pipkit.models.postprocess import Predictions, postprocess
+from pipkit.models.postprocess import Predictions, postprocess, postprocess_options
 
 
 class NonFiniteLossError(PipkitError):
@@ -65,7 +65,7 @@ class PIPModule(L.LightningModule):
         if self.optim_cfg["fused"] not in (None, True, False):
             raise ConfigError(f"optim.fused must be null (auto), true or false, got {self.optim_cfg['fused']!r}")
         self._param_groups()  # a bad optim.lr_mult fails here, before any data is read
-        self.post_cfg = {"max_agents": 100, "max_map_elements": 50, **dict(postprocess or {})}
+        self.post_cfg = postprocess_options(postprocess)
         metrics_cfg = {"protocol": "pip", "cv_baseline": True, "enabled": True, "min_score": 0.3,
                        "score_threshold": None, **dict(metrics or {})}
         self.val_metrics = self._stage_metrics(metrics_cfg) if metrics_cfg["enabled"] else None
