@@ -14,7 +14,11 @@ peak scores (heatmap-initialized queries without ``class_from_heatmap``), of the
 is then the geometric mean of the two. Last, the look-alikes: how many detections lie near each
 GT box, the class probability of its best and its second-best near detection, and, for a heatmap
 head, how many distinct cells its queries start from (``model.det_head.peak_mode``); and the GT
-boxes without any near detection, by class and by the distance to their nearest neighbour. The samples
+boxes without any near detection, by class and by the distance to their nearest neighbour; and the
+classes of the near detections: how often their post-processed label and the decoder's most probable
+class are that of the nearest GT, the
+probability of that GT class and the sum of the class probabilities (a sum well above the top
+class's probability means the head spreads a box over look-alike classes). The samples
 are drawn with the fixed seed of ``diagnose_agents.py``, so two checkpoints see the same ones.
 """
 
@@ -62,6 +66,22 @@ def near_per_gt(near: torch.Tensor, cls_prob: torch.Tensor) -> tuple[torch.Tenso
     return near.sum(0), top2[0], top2[1]
 
 
+def near_classes(
+    pred: Predictions, gt_xy: torch.Tensor, gt_labels: torch.Tensor, near: torch.Tensor, class_probs: torch.Tensor
+) -> tuple[torch.Tensor, ...]:
+    """For each near detection (``near (P,)`` from :func:`sample_scores`), against its nearest GT: ``(the
+    decoder's most probable class is the GT's (n,) bool, the probability of the GT's class (n,), the sum of
+    its class probabilities (n,), its post-processed label is the GT's (n,) bool)``; ``class_probs (N_A, C)``
+    are the decoder's, indexed by ``pred.query_index``."""
+    if not near.any():
+        return torch.zeros(0, dtype=torch.bool), torch.zeros(0), torch.zeros(0), torch.zeros(0, dtype=torch.bool)
+    nearest = torch.cdist(pred.boxes[near, :2], gt_xy).argmin(1)
+    labels = gt_labels[nearest].long()
+    probs = class_probs[pred.query_index[near]]  # (n, C)
+    return (probs.argmax(1) == labels, probs.gather(1, labels[:, None]).squeeze(1), probs.sum(1),
+            pred.labels[near] == labels)
+
+
 def quantiles(x: torch.Tensor) -> str:
     x = x[~x.isnan()]
     return " / ".join(f"{v:.3f}" for v in x.quantile(torch.tensor(QUANTILES))) if len(x) else "-"
@@ -76,13 +96,14 @@ def nearest_other_m(gt_xy: torch.Tensor) -> torch.Tensor:
 def collect(model: PIP, dm: PIPDataModule, args: argparse.Namespace) -> tuple[dict[str, list], int]:
     """Per-sample results of the first ``args.samples`` samples, as lists of tensors by name."""
     acc: dict[str, list] = {k: [] for k in ("best", "far", "cls_near", "peak_near", "count", "first", "second",
-                                            "label", "gap")}
+                                            "label", "gap", "right", "p_gt", "p_sum", "label_right")}
     acc["cells"] = []
     head, seen = model.det_head, 0
     with torch.no_grad():
         for batch in dm.dataloader(args.split, shuffle=True):
             out = model(batch)
-            cls_prob = out.det_logits[-1].sigmoid().amax(-1)  # (B, N_A)
+            class_probs = out.det_logits[-1].float().sigmoid()  # (B, N_A, C)
+            cls_prob = class_probs.amax(-1)  # (B, N_A)
             for b, pred in enumerate(postprocess(out, [{}] * len(batch.gt_boxes))):
                 inside = inside_bev_range(batch.gt_boxes[b][:, :2], head.bev_range_m)
                 gt_xy = batch.gt_boxes[b][inside, :2]
@@ -92,13 +113,17 @@ def collect(model: PIP, dm: PIPDataModule, args: argparse.Namespace) -> tuple[di
                 acc["far"].append(f)
                 acc["cls_near"].append(cls_prob[b, pred.query_index][near])
                 if out.det_query_scores is not None:
-                    acc["peak_near"].append(out.det_query_scores[b, pred.query_index][near].float())
+                    peak = out.det_query_scores[b, pred.query_index][near].float()
+                    acc["peak_near"].append(peak.amax(-1) if peak.dim() == 2 else peak)  # every_class: the cell's best
                 for key, value in zip(("count", "first", "second"),
                                       near_per_gt(pairs, cls_prob[b, pred.query_index]),
                                       strict=True):
                     acc[key].append(value)
                 acc["label"].append(batch.gt_labels[b][inside])
                 acc["gap"].append(nearest_other_m(gt_xy))
+                for key, value in zip(("right", "p_gt", "p_sum", "label_right"), near_classes(
+                        pred, gt_xy, batch.gt_labels[b][inside], near, class_probs[b]), strict=True):
+                    acc[key].append(value)
             if out.det_heatmap is not None:
                 picked, _ = heatmap_peaks(out.det_heatmap, head.num_queries, head.nms_kernel, head.peak_mode)
                 acc["cells"].extend(len(set(row.tolist())) for row in picked)
@@ -135,6 +160,11 @@ def report(acc: dict[str, list], args: argparse.Namespace, seen: int, head: DETR
     print(f"GT without a near detection, by class: {by_class}")
     print(f"  nearest other GT (m), median: {gap[missed].median().item() if missed.any() else float('nan'):.1f} "
           f"without a near detection, {gap[~missed].median().item() if (~missed).any() else float('nan'):.1f} with one")
+    right, label_right = torch.cat(acc["right"]).float(), torch.cat(acc["label_right"]).float()
+    print(f"near detections labelled as the nearest GT: {label_right.mean().item():.2f} (post-processed), "
+          f"{right.mean().item():.2f} (the decoder's top class); the decoder's "
+          f"probability of the GT's class {quantiles(torch.cat(acc['p_gt']))}; "
+          f"sum over the classes {quantiles(torch.cat(acc['p_sum']))}")
     if acc["cells"]:
         cells = acc["cells"]
         print(f"distinct cells of the {head.num_queries} queries (peak_mode {head.peak_mode}): "

@@ -176,6 +176,46 @@ def test_postprocess_fuses_the_peak_score_by_geometric_mean() -> None:
     assert pred.labels.tolist() == [3, 3] and pred.query_index.tolist() == [0, 1]
 
 
+def test_every_class_peak_scores_hold_each_class_heatmap_probability_at_the_query_cell() -> None:
+    """peak_score=every_class: det_query_scores (B, N_A, 10) is sigmoid(heatmap) of every class at each
+    query's peak cell; its entry for the peak's own class is the peak_class score."""
+    torch.manual_seed(0)
+    head = heatmap_head(peak_score="every_class", peak_mode="class_agnostic")
+    out = head(torch.randn(2, C, 32, 16))
+    cells, classes = heatmap_peaks(out["det_heatmap"], 12, 3, "class_agnostic")
+    scores = out["det_query_scores"]
+    assert scores.shape == (2, 12, 10)
+    rows, cols = cells // 16, cells % 16
+    for b in range(2):
+        torch.testing.assert_close(scores[b], out["det_heatmap"][b][:, rows[b], cols[b]].T.sigmoid())
+    # the peak's own class: what the default peak_class score of the same head holds
+    default = heatmap_head(peak_mode="class_agnostic")
+    default.load_state_dict(head.state_dict())
+    torch.manual_seed(1)
+    bev = torch.randn(2, C, 32, 16)
+    own, every = default(bev)["det_query_scores"], head(bev)["det_query_scores"]
+    _, classes = heatmap_peaks(head.heatmap_head(bev), 12, 3, "class_agnostic")
+    assert own.shape == (2, 12)
+    torch.testing.assert_close(every.gather(2, classes[..., None]).squeeze(2), own)
+    with pytest.raises(ValueError, match="peak_score must be one of peak_class, every_class, got 'max'"):
+        heatmap_head(peak_score="max")
+
+
+def test_postprocess_fuses_per_class_peak_scores_class_by_class() -> None:
+    """Per-class scores (B, N_A, 10): the decoder says car 0.64 / truck 0.36, the heatmap car 0.25 / truck
+    0.81: sqrt(0.64 * 0.25) = 0.4 < sqrt(0.36 * 0.81) = 0.54, so the box is a truck scored 0.54."""
+    from pipkit.models.output import PIPOutput
+    from pipkit.models.postprocess import postprocess
+
+    logits = torch.full((1, 1, 1, 10), -20.0)
+    logits[0, 0, 0, 0], logits[0, 0, 0, 1] = math.log(0.64 / 0.36), math.log(0.36 / 0.64)
+    heat = torch.full((1, 1, 10), 1e-4)
+    heat[0, 0, 0], heat[0, 0, 1] = 0.25, 0.81
+    out = PIPOutput(det_logits=logits, det_boxes=torch.zeros(1, 1, 1, 10), det_query_scores=heat)
+    pred = postprocess(out, [{}], max_agents=1)[0]
+    assert pred.labels.tolist() == [1] and pred.scores.tolist() == pytest.approx([0.54], rel=1e-4)
+
+
 def test_class_from_heatmap_starts_every_layer_at_the_peaks_logits_and_drops_the_peak_score() -> None:
     """class_from_heatmap: with the class branches' last weights zeroed, every layer's logits are exactly
     the heatmap's logits of all 10 classes at the query's peak cell (the branch's bias starts at 0); the

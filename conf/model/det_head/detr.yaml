@@ -14,6 +14,7 @@ peak_mode: per_class      # heatmap peaks: per_class (NMS per class; a cell may 
 num_aux_queries: 0        # N_aux one-to-many auxiliary queries (H-DETR's hybrid matching; training only); 0 = off
 aux_repeat: 6             # the loss matches them to each sample's GT repeated this often (H-DETR: 6)
 aux_peak_mode: per_class  # heatmap init: the peak_mode that picks the auxiliary queries' peaks
+peak_score: peak_class    # heatmap init: the post-processing fuses each class probability with the peak class's heatmap probability (peak_class) or with that class's own at the query's cell (every_class)
 class_from_heatmap: false # heatmap queries: class logits = the heatmap's logits at the peak + the branch's residual (score: that alone)
 velocity_scale_mps: 1.0   # velocity outputs in units of this (1.0: BEVFormer's raw m/s)
 dense_velocity: false     # true (heatmap init only): CenterPoint-style dense velocity map, loss term det_vel_map

@@ -43,6 +43,16 @@ def postprocess_options(options: Mapping[str, Any] | None, overrides: Mapping[st
     return merged
 
 
+def fused_class_probs(class_probs: torch.Tensor, query_scores: torch.Tensor | None) -> torch.Tensor:
+    """``class_probs (B, N, C)`` fused with a heatmap head's ``query_scores`` by geometric mean:
+    ``sqrt(p_c * s)`` for peak scores ``(B, N)``, ``sqrt(p_c * s_c)`` for per-class scores ``(B, N, C)``;
+    unchanged for None."""
+    if query_scores is None:
+        return class_probs
+    scores = query_scores.to(class_probs)
+    return (class_probs * (scores if scores.dim() == 3 else scores[..., None])).sqrt()
+
+
 def circle_nms_keep(xy_m: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor, radius_m: float) -> torch.Tensor:
     """Which boxes survive a per-class circle NMS on their BEV centres, in its parallel form (YOLACT's
     "fast NMS"): a box is dropped when a box of its class with a higher score (on a tie, the lower index)
@@ -124,7 +134,8 @@ def postprocess(
 
     An agent's score is its max class probability; for a head with heatmap-initialized queries
     (``out.det_query_scores`` set) each class probability is first replaced by its geometric
-    mean with the query's heatmap peak probability, ``sqrt(p_cls * p_peak)``. With
+    mean with the query's heatmap peak probability, ``sqrt(p_cls * p_peak)`` (or, for a head with
+    ``peak_score="every_class"``, with that class's heatmap probability at the query's cell). With
     ``nms_radius_m`` > 0 the agents first go through :func:`circle_nms_keep` (per class, on the
     BEV centres; CenterPoint's circle NMS; with ``nms_class_agnostic`` across classes), so a sample may
     keep fewer than ``max_agents``.
@@ -156,9 +167,8 @@ def _agents(
         empty = torch.zeros(batch, 0)
         return {"boxes": torch.zeros(batch, 0, 9), "scores": empty, "labels": empty.long(), "trajs": None,
                 "mode_scores": None, "query_index": empty.long(), "kept": [0] * batch}
-    probs = out.det_logits[-1].sigmoid()  # (B, N_A, 10)
-    if out.det_query_scores is not None:  # heatmap-initialized queries: geometric mean with the peak score
-        probs = (probs * out.det_query_scores[..., None].to(probs)).sqrt()
+    # heatmap-initialized queries: geometric mean with the heatmap's score
+    probs = fused_class_probs(out.det_logits[-1].sigmoid(), out.det_query_scores)  # (B, N_A, 10)
     scores, labels = probs.max(dim=-1)
     if nms_radius_m > 0:
         nms_labels = torch.zeros_like(labels) if nms_class_agnostic else labels

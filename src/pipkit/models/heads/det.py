@@ -64,6 +64,7 @@ from pipkit.models.heads.common import (
 )
 from pipkit.models.heads.velocity import CostVolumeVelocity, dilated_conv_head
 from pipkit.models.ops.correlation import correlation_shifts, local_correlation
+from pipkit.models.postprocess import fused_class_probs
 from pipkit.registry import register
 
 BOX_CODE_SIZE = 10
@@ -71,6 +72,7 @@ BOX_CODE_SIZE = 10
 LOG_SIZE_CLAMP = 6.0
 QUERY_INITS: tuple[str, ...] = ("learned", "heatmap")
 PEAK_MODES: tuple[str, ...] = ("per_class", "per_cell", "class_agnostic")
+PEAK_SCORES: tuple[str, ...] = ("peak_class", "every_class")
 
 
 def max_peaks(num_classes: int, bev_shape: Sequence[int], mode: str) -> int:
@@ -237,6 +239,11 @@ class DETRDetHead(DetHead):
         nms_kernel: max-pool window of the heatmap peak selection.
         peak_mode: how the peaks are NMS-ed: ``"per_class"``, ``"per_cell"`` or
             ``"class_agnostic"`` (:func:`heatmap_peaks`).
+        peak_score: what ``det_query_scores`` holds for the post-processing to fuse with the class
+            probabilities: ``"peak_class"``, the heatmap probability of the peak's own class ``(B, N_A)``
+            (every class is scaled by it), or ``"every_class"``, the heatmap probability of every class
+            at the query's cell ``(B, N_A, num_classes)``, so that each class is scored by both
+            classifiers, the decoder's and the heatmap's.
         class_from_heatmap: with ``query_init="heatmap"``, every layer's class logits are the
             heatmap's logits at the query's peak cell (all classes, no gradient) plus the class
             branch's output, whose last bias starts at 0: a query starts with the heatmap's
@@ -312,6 +319,7 @@ class DETRDetHead(DetHead):
         nms_kernel: int = 3,
         peak_mode: str = "per_class",
         class_from_heatmap: bool = False,
+        peak_score: str = "peak_class",
         velocity_scale_mps: float = 1.0,
         dense_velocity: bool = False,
         velocity_history: bool = False,
@@ -339,6 +347,9 @@ class DETRDetHead(DetHead):
         if peak_mode not in PEAK_MODES:
             raise ValueError(f"peak_mode must be one of {', '.join(PEAK_MODES)}, got {peak_mode!r}")
         self.peak_mode = peak_mode
+        if peak_score not in PEAK_SCORES:
+            raise ValueError(f"peak_score must be one of {', '.join(PEAK_SCORES)}, got {peak_score!r}")
+        self.peak_score = peak_score
         if isinstance(num_aux_queries, bool) or not isinstance(num_aux_queries, int) or num_aux_queries < 0:
             raise ValueError(f"num_aux_queries must be an integer >= 0, got {num_aux_queries!r}")
         if isinstance(aux_repeat, bool) or not isinstance(aux_repeat, int) or aux_repeat < 1:
@@ -456,7 +467,8 @@ class DETRDetHead(DetHead):
             (x, y, z, w, l, h, sin, cos, vx, vy; metres, m/s, ego frame),
             ``agent_queries (B, N_A, C)`` (last layer) and, with ``query_init="heatmap"``,
             ``det_heatmap (B, num_classes, H_bev, W_bev)`` logits and, without ``class_from_heatmap``,
-            ``det_query_scores (B, N_A)`` (each query's peak probability, no gradient); in training
+            ``det_query_scores (B, N_A)`` (each query's peak probability, or ``(B, N_A, num_classes)``
+            with ``peak_score="every_class"``; no gradient); in training
             mode with ``num_aux_queries`` > 0 also ``det_logits_aux (L, B, N_aux, num_classes)`` and
             ``det_boxes_aux (L, B, N_aux, 10)``.
         """
@@ -525,9 +537,7 @@ class DETRDetHead(DetHead):
         """``boxes (B, Q, 10)`` with the velocity of their track in ``history_bev``'s detections."""
         with torch.no_grad():
             logits, previous, _, peak, _ = self._decode(history_bev, None)
-            scores = logits[-1].float().sigmoid().amax(dim=-1)
-            if peak is not None:  # heatmap queries: as the post-processing scores them
-                scores = (scores * peak.float()).sqrt()
+            scores = fused_class_probs(logits[-1].float().sigmoid(), peak).amax(dim=-1)  # as postprocess scores them
         return velocity_from_track(boxes, previous[-1][..., :2], scores, self.frame_interval_s, **self.track)
 
     def _orient(self, boxes: torch.Tensor) -> torch.Tensor:
@@ -565,7 +575,8 @@ class DETRDetHead(DetHead):
                 reference.unsqueeze(0).expand(batch, -1, -1))
 
     def _heatmap_queries(self, bev: torch.Tensor, with_aux: bool = False) -> tuple[torch.Tensor, ...]:
-        """(pos_embed, content, reference_uv, heatmap logits, peak probabilities ``(B, Q)``, and with
+        """(pos_embed, content, reference_uv, heatmap logits, peak probabilities ``(B, Q)`` (with
+        ``peak_score="every_class"`` every class's at the peak cell, ``(B, Q, num_classes)``), and with
         ``class_from_heatmap`` every class's heatmap logit at each peak cell ``(B, Q, num_classes)``,
         else None; no gradient) from the BEV's heatmap peaks: Q = N_A peaks picked with ``peak_mode``,
         then with ``with_aux`` N_aux more picked with ``aux_peak_mode``."""
@@ -578,16 +589,17 @@ class DETRDetHead(DetHead):
         feats = bev.flatten(2).transpose(1, 2)  # (B, H*W, C)
         content = feats.gather(1, cells[..., None].expand(-1, -1, c)) + self.class_embedding(classes)
         pos_embed = bev.new_zeros(b, cells.shape[1], c)  # position comes from the reference point alone
-        flat = heatmap.detach().flatten(1)  # (B, C*H*W)
-        peak_scores = flat.gather(1, classes * (h * w) + cells).sigmoid()
-        peak_logits = None
-        if self.class_from_heatmap:
-            index = cells[:, None, :].expand(-1, self.num_classes, -1)
-            peak_logits = heatmap.detach().flatten(2).gather(2, index).transpose(1, 2)
+        index = cells[:, None, :].expand(-1, self.num_classes, -1)
+        cell_logits = heatmap.detach().flatten(2).gather(2, index).transpose(1, 2)  # (B, Q, num_classes)
+        if self.peak_score == "every_class":
+            peak_scores = cell_logits.sigmoid()
+        else:
+            peak_scores = cell_logits.gather(2, classes[..., None]).squeeze(2).sigmoid()
+        peak_logits = cell_logits if self.class_from_heatmap else None
         return pos_embed, content, cell_uv(cells, (h, w)).to(bev.dtype), heatmap, peak_scores, peak_logits
 
 
 __all__ = [
-    "BOX_CODE_SIZE", "PEAK_MODES", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "group_attention_mask",
+    "BOX_CODE_SIZE", "PEAK_MODES", "PEAK_SCORES", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "group_attention_mask",
     "heatmap_peaks", "max_peaks",
 ]
