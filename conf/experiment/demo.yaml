@@ -78,6 +78,12 @@ model:
     # det mAP 0.026-0.030 against 0.031-0.033; but objects within ~4 m of a stronger one get no query, so
     # half the GT have no box within 2 m, against a quarter (600-step runs A, A1, E6, E6s1 in docs/experiments.md)
     peak_mode: class_agnostic
+    # each class scored by both classifiers: the decoder's class probability times that class's heatmap
+    # probability at the query's cell (geometric mean). After 600 steps the decoder calls 97 % of the trucks
+    # and all buses cars, the heatmap 73 % and 92 % right; det mAP 0.026 -> 0.037 and 0.030 -> 0.046 on the
+    # two class-agnostic checkpoints (E6, E6s1), a box >= 0.3 on 18 % of the GT in the grid against 22 %
+    # (docs/experiments.md, "The decoder does not tell the classes apart")
+    peak_score: every_class
     heading_along_velocity_mps: 1.0  # a box moving against its (axis-only) heading turns by pi
     # in eval mode a box moving >= 2 m/s points along its velocity: on the 17:03 checkpoint the heading
     # error (modulo pi, median) 0.49 -> 0.17 rad for all agents, 0.88 -> 0.17 for the fast ones (docs/experiments.md)
