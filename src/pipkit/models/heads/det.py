@@ -221,6 +221,38 @@ def velocity_from_track(
     return torch.cat([boxes[..., :8], torch.where(use[..., None], tracked.to(velocity.dtype), velocity)], dim=-1)
 
 
+def _check_query_options(
+    *, query_init: str, nms_kernel: int, peak_mode: str, peak_score: str, num_aux_queries: int, aux_repeat: int,
+    aux_peak_mode: str, class_from_heatmap: bool,
+) -> None:
+    """The query-selection options of :class:`DETRDetHead`; a bad one is a ``ValueError`` naming it."""
+    for name, value, choices in (("query_init", query_init, QUERY_INITS), ("peak_mode", peak_mode, PEAK_MODES),
+                                 ("peak_score", peak_score, PEAK_SCORES), ("aux_peak_mode", aux_peak_mode, PEAK_MODES)):
+        if value not in choices:
+            raise ValueError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
+    if nms_kernel < 1 or nms_kernel % 2 == 0:
+        raise ValueError(f"nms_kernel must be a positive odd integer, got {nms_kernel}")
+    for name, value, least in (("num_aux_queries", num_aux_queries, 0), ("aux_repeat", aux_repeat, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
+    if class_from_heatmap and query_init != "heatmap":
+        raise ValueError("class_from_heatmap needs query_init='heatmap' (the class logits start from its peaks)")
+
+
+def _check_track_options(
+    track_velocity: bool, velocity_history: bool, gate_m: float, min_score: float, min_speed_mps: float
+) -> None:
+    """The track options of :class:`DETRDetHead`; bad ones are one ``ValueError`` naming them."""
+    if track_velocity and not velocity_history:
+        raise ValueError("track_velocity needs velocity_history=true (the previous frame's BEV)")
+    bad = {k: v for k, v in (("track_gate_m", gate_m), ("track_min_speed_mps", min_speed_mps)) if not v > 0}
+    if not 0.0 <= min_score <= 1.0:
+        bad["track_min_score"] = min_score
+    if bad:
+        raise ValueError("expected track_gate_m > 0, track_min_speed_mps > 0, 0 <= track_min_score <= 1, got "
+                         + ", ".join(f"{k}={v}" for k, v in bad.items()))
+
+
 @register("det_head", "detr")
 class DETRDetHead(DetHead):
     """DETR detection head with iterative reference-point refinement; see the module docstring.
@@ -340,25 +372,11 @@ class DETRDetHead(DetHead):
         aux_peak_mode: str = "per_class",
     ) -> None:
         super().__init__()
-        if query_init not in QUERY_INITS:
-            raise ValueError(f"query_init must be one of {', '.join(QUERY_INITS)}, got {query_init!r}")
-        if nms_kernel < 1 or nms_kernel % 2 == 0:
-            raise ValueError(f"nms_kernel must be a positive odd integer, got {nms_kernel}")
-        if peak_mode not in PEAK_MODES:
-            raise ValueError(f"peak_mode must be one of {', '.join(PEAK_MODES)}, got {peak_mode!r}")
-        self.peak_mode = peak_mode
-        if peak_score not in PEAK_SCORES:
-            raise ValueError(f"peak_score must be one of {', '.join(PEAK_SCORES)}, got {peak_score!r}")
-        self.peak_score = peak_score
-        if isinstance(num_aux_queries, bool) or not isinstance(num_aux_queries, int) or num_aux_queries < 0:
-            raise ValueError(f"num_aux_queries must be an integer >= 0, got {num_aux_queries!r}")
-        if isinstance(aux_repeat, bool) or not isinstance(aux_repeat, int) or aux_repeat < 1:
-            raise ValueError(f"aux_repeat must be an integer >= 1, got {aux_repeat!r}")
-        if aux_peak_mode not in PEAK_MODES:
-            raise ValueError(f"aux_peak_mode must be one of {', '.join(PEAK_MODES)}, got {aux_peak_mode!r}")
+        _check_query_options(query_init=query_init, nms_kernel=nms_kernel, peak_mode=peak_mode, peak_score=peak_score,
+                             num_aux_queries=num_aux_queries, aux_repeat=aux_repeat, aux_peak_mode=aux_peak_mode,
+                             class_from_heatmap=class_from_heatmap)
+        self.peak_mode, self.peak_score = peak_mode, peak_score
         self.num_aux_queries, self.aux_repeat, self.aux_peak_mode = num_aux_queries, aux_repeat, aux_peak_mode
-        if class_from_heatmap and query_init != "heatmap":
-            raise ValueError("class_from_heatmap needs query_init='heatmap' (the class logits start from its peaks)")
         self.class_from_heatmap = bool(class_from_heatmap)
         check_positive(
             embed_dims=embed_dims, num_queries=num_queries, num_layers=num_layers,
@@ -400,15 +418,7 @@ class DETRDetHead(DetHead):
         if heading_from_velocity_mps is not None and not heading_from_velocity_mps > 0:
             raise ValueError(f"heading_from_velocity_mps must be > 0 or null, got {heading_from_velocity_mps}")
         self.heading_from_velocity_mps = heading_from_velocity_mps
-        if track_velocity and not velocity_history:
-            raise ValueError("track_velocity needs velocity_history=true (the previous frame's BEV)")
-        bad = {k: v for k, v in (("track_gate_m", track_gate_m), ("track_min_speed_mps", track_min_speed_mps))
-               if not v > 0}
-        if not 0.0 <= track_min_score <= 1.0:
-            bad["track_min_score"] = track_min_score
-        if bad:
-            raise ValueError("expected track_gate_m > 0, track_min_speed_mps > 0, 0 <= track_min_score <= 1, got "
-                             + ", ".join(f"{k}={v}" for k, v in bad.items()))
+        _check_track_options(track_velocity, velocity_history, track_gate_m, track_min_score, track_min_speed_mps)
         self.track_velocity = bool(track_velocity)
         self.track = {"gate_m": float(track_gate_m), "min_score": float(track_min_score),
                       "min_speed_mps": float(track_min_speed_mps)}
