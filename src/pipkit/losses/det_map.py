@@ -158,6 +158,16 @@ def _nearer_heading(
     return torch.cat([diff[:, :6], torch.where(use_flipped, flipped, diff[:, 6:8]), diff[:, 8:]], dim=1)
 
 
+def repeat_gt(
+    gt: list[torch.Tensor], labels: list[torch.Tensor], repeat: int, device: torch.device
+) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor]:
+    """Each sample's GT ``(M_b, ...)`` and labels ``(M_b,)`` repeated ``repeat`` times along M (the
+    targets of one-to-many auxiliary queries), and their :func:`global_count`, the normalizer."""
+    rep = [g.repeat(repeat, *([1] * (g.dim() - 1))) for g in gt]
+    rep_labels = [lab.repeat(repeat) for lab in labels]
+    return rep, rep_labels, global_count(sum(int(g.shape[0]) for g in rep), device)
+
+
 def _reduce_layers(per_layer: list[dict[str, torch.Tensor]], reduction: str) -> dict[str, torch.Tensor]:
     stacked = {k: torch.stack([d[k] for d in per_layer]) for k in per_layer[0]}
     if reduction == "mean":
@@ -456,10 +466,7 @@ class DetLoss(nn.Module):
         logits_aux, boxes_aux = _with_layers(logits_aux, 3), _with_layers(boxes_aux, 3)
         if logits_aux.shape[0] != det_logits.shape[0]:
             raise ValueError(f"{logits_aux.shape[0]} auxiliary layers for {det_logits.shape[0]} layers")
-        rep_boxes = [g.repeat(self.aux_repeat, *([1] * (g.dim() - 1))) for g in gt_boxes]
-        rep_labels = [g.repeat(self.aux_repeat) for g in gt_labels]
-        num_rep = global_count(sum(int(g.shape[0]) for g in rep_boxes), det_logits.device)
-        return logits_aux, boxes_aux, rep_boxes, rep_labels, num_rep
+        return logits_aux, boxes_aux, *repeat_gt(gt_boxes, gt_labels, self.aux_repeat, det_logits.device)
 
     def gt_kept(self, gt_boxes: list[torch.Tensor]) -> list[torch.Tensor] | None:
         """Per sample, the ``(M_b,)`` mask of GT boxes centred inside ``bev_range_m`` (None: keep all)."""
@@ -575,10 +582,7 @@ class MapLoss(nn.Module):
             aux_logits, aux_pts = _with_layers(map_logits_aux, 3), _with_layers(map_pts_aux, 4)
             if aux_logits.shape[0] != map_logits.shape[0]:
                 raise ValueError(f"{aux_logits.shape[0]} auxiliary layers for {map_logits.shape[0]} layers")
-            rep_pts = [g.repeat(self.aux_repeat, *([1] * (g.dim() - 1))) for g in gt_map_pts]
-            rep_labels = [g.repeat(self.aux_repeat) for g in gt_map_labels]
-            num_rep = global_count(sum(int(g.shape[0]) for g in rep_pts), map_logits.device)
-            aux = (aux_logits, aux_pts, rep_pts, rep_labels, num_rep)
+            aux = (aux_logits, aux_pts, *repeat_gt(gt_map_pts, gt_map_labels, self.aux_repeat, map_logits.device))
         per_layer, matches = [], []
         for layer, (logits, pts) in enumerate(zip(map_logits, map_pts, strict=True)):
             losses, matches = self.layer_loss(logits, pts, gt_map_pts, gt_map_labels, num_gt)
