@@ -199,6 +199,10 @@ def test_every_class_peak_scores_hold_each_class_heatmap_probability_at_the_quer
     torch.testing.assert_close(every.gather(2, classes[..., None]).squeeze(2), own)
     with pytest.raises(ValueError, match="peak_score must be one of peak_class, every_class, got 'max'"):
         heatmap_head(peak_score="max")
+    for other in ({"query_init": "learned"}, {"class_from_heatmap": True}):  # no peak score to fuse
+        with pytest.raises(ValueError, match="peak_score='every_class' needs query_init='heatmap' and "
+                                             "class_from_heatmap=false"):
+            heatmap_head(peak_score="every_class", **other)
 
 
 def test_postprocess_fuses_per_class_peak_scores_class_by_class() -> None:

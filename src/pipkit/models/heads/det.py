@@ -237,6 +237,9 @@ def _check_query_options(
             raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
     if class_from_heatmap and query_init != "heatmap":
         raise ValueError("class_from_heatmap needs query_init='heatmap' (the class logits start from its peaks)")
+    if peak_score == "every_class" and (query_init != "heatmap" or class_from_heatmap):
+        raise ValueError("peak_score='every_class' needs query_init='heatmap' and class_from_heatmap=false (only "
+                         "then does the post-processing fuse the heatmap's scores with the class probabilities)")
 
 
 def _check_track_options(
