@@ -551,3 +551,42 @@ def test_track_velocity_changes_only_the_last_layers_velocity_and_needs_the_hist
     for bad in ({"track_gate_m": 0.0}, {"track_min_score": 1.5}, {"track_min_speed_mps": -1.0}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             heatmap_head(**base, track_velocity=True, **bad)
+
+
+def test_upsampled_heatmap_starts_queries_on_the_finer_cells() -> None:
+    """heatmap_upsample=2 on a 32x16 BEV of 2 m cells: det_heatmap is 64x32 (1 m cells), and a peak forced
+    at fine cell (43, 10) starts its query (zero box offsets) at that cell's centre, x = -32 + 43.5 = 11.5 m,
+    y = -16 + 10.5 = -5.5 m. The peak count check counts the finer cells; 0 is refused."""
+    torch.manual_seed(0)
+    head = heatmap_head(heatmap_upsample=2, peak_mode="class_agnostic", num_queries=1)
+    for branch in head.reg_branches:
+        torch.nn.init.zeros_(branch[-1].weight)
+
+    def forced(fine_bev: torch.Tensor) -> torch.Tensor:
+        assert fine_bev.shape[-2:] == (64, 32)
+        logits = torch.full((fine_bev.shape[0], 10, 64, 32), -30.0)
+        logits[:, 3, 43, 10] = 4.0
+        return logits
+
+    head.heatmap_head.forward = forced  # type: ignore[method-assign]
+    out = head(torch.randn(1, C, 32, 16))
+    assert out["det_heatmap"].shape == (1, 10, 64, 32)
+    torch.testing.assert_close(out["det_boxes"][0, 0, 0, :2], torch.tensor([11.5, -5.5]))
+    head.check_bev_shape((2, 1))  # 2x1 BEV cells -> 4x2 = 8 heatmap cells for 1 query
+    with pytest.raises(ValueError, match=r"num_queries=20 heatmap queries do not fit a 4x2 BEV"):
+        heatmap_head(heatmap_upsample=2, peak_mode="class_agnostic", num_queries=20).check_bev_shape((2, 1))
+    with pytest.raises(ValueError, match="heatmap_upsample must be an integer >= 1, got 0"):
+        heatmap_head(heatmap_upsample=0)
+
+
+def test_heatmap_targets_follow_the_upsampled_grid() -> None:
+    """The det_heatmap loss of a 64x32 heatmap over the same range draws each GT centre's peak on the finer
+    grid: a perfect fine heatmap scores far below one built on the coarse grid and upsampled."""
+    gt = [torch.tensor([box(11.0, -5.0)])]
+    fine = center_heatmap_targets(gt, [torch.tensor([0])], (10, 64, 32), BEV_RANGE)
+    coarse = center_heatmap_targets(gt, [torch.tensor([0])], SHAPE, BEV_RANGE)
+    assert fine[0, 0].argmax() == 43 * 32 + 11 and fine.shape == (1, 10, 64, 32)  # x 11 m -> row 43, y -5 m -> col 11
+    as_logits = lambda t: torch.logit(t.clamp(1e-4, 1 - 1e-4)) - 4.0 * (t < 1)  # noqa: E731
+    loss = DetLoss(bev_range_m=BEV_RANGE).heatmap_loss
+    upsampled = torch.nn.functional.interpolate(coarse, scale_factor=2, mode="nearest")
+    assert loss(as_logits(fine), gt, [torch.tensor([0])]) < 0.5 * loss(as_logits(upsampled), gt, [torch.tensor([0])])

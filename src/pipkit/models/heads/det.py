@@ -223,7 +223,7 @@ def velocity_from_track(
 
 def _check_query_options(
     *, query_init: str, nms_kernel: int, peak_mode: str, peak_score: str, num_aux_queries: int, aux_repeat: int,
-    aux_peak_mode: str, class_from_heatmap: bool,
+    aux_peak_mode: str, class_from_heatmap: bool, heatmap_upsample: int = 1,
 ) -> None:
     """The query-selection options of :class:`DETRDetHead`; a bad one is a ``ValueError`` naming it."""
     for name, value, choices in (("query_init", query_init, QUERY_INITS), ("peak_mode", peak_mode, PEAK_MODES),
@@ -232,7 +232,8 @@ def _check_query_options(
             raise ValueError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
     if nms_kernel < 1 or nms_kernel % 2 == 0:
         raise ValueError(f"nms_kernel must be a positive odd integer, got {nms_kernel}")
-    for name, value, least in (("num_aux_queries", num_aux_queries, 0), ("aux_repeat", aux_repeat, 1)):
+    for name, value, least in (("num_aux_queries", num_aux_queries, 0), ("aux_repeat", aux_repeat, 1),
+                               ("heatmap_upsample", heatmap_upsample, 1)):
         if isinstance(value, bool) or not isinstance(value, int) or value < least:
             raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
     if class_from_heatmap and query_init != "heatmap":
@@ -272,6 +273,9 @@ class DETRDetHead(DetHead):
         dropout: in attention and FFN.
         query_init: ``"learned"`` or ``"heatmap"`` (see the module docstring).
         nms_kernel: max-pool window of the heatmap peak selection.
+        heatmap_upsample: u >= 1: the heatmap (and the queries' start cells and content) lives on the BEV
+            upsampled u times (bilinear), so that with 2 m BEV cells and u = 2 two objects 2-3 m apart
+            fall in cells that the NMS window does not merge; the targets follow the finer grid.
         peak_mode: how the peaks are NMS-ed: ``"per_class"``, ``"per_cell"`` or
             ``"class_agnostic"`` (:func:`heatmap_peaks`).
         peak_score: what ``det_query_scores`` holds for the post-processing to fuse with the class
@@ -352,6 +356,7 @@ class DETRDetHead(DetHead):
         dropout: float = 0.1,
         query_init: str = "learned",
         nms_kernel: int = 3,
+        heatmap_upsample: int = 1,
         peak_mode: str = "per_class",
         class_from_heatmap: bool = False,
         peak_score: str = "peak_class",
@@ -377,7 +382,8 @@ class DETRDetHead(DetHead):
         super().__init__()
         _check_query_options(query_init=query_init, nms_kernel=nms_kernel, peak_mode=peak_mode, peak_score=peak_score,
                              num_aux_queries=num_aux_queries, aux_repeat=aux_repeat, aux_peak_mode=aux_peak_mode,
-                             class_from_heatmap=class_from_heatmap)
+                             class_from_heatmap=class_from_heatmap, heatmap_upsample=heatmap_upsample)
+        self.heatmap_upsample = heatmap_upsample
         self.peak_mode, self.peak_score = peak_mode, peak_score
         self.num_aux_queries, self.aux_repeat, self.aux_peak_mode = num_aux_queries, aux_repeat, aux_peak_mode
         self.class_from_heatmap = bool(class_from_heatmap)
@@ -479,7 +485,7 @@ class DETRDetHead(DetHead):
             dict with ``det_logits (L, B, N_A, num_classes)``, ``det_boxes (L, B, N_A, 10)``
             (x, y, z, w, l, h, sin, cos, vx, vy; metres, m/s, ego frame),
             ``agent_queries (B, N_A, C)`` (last layer) and, with ``query_init="heatmap"``,
-            ``det_heatmap (B, num_classes, H_bev, W_bev)`` logits and, without ``class_from_heatmap``,
+            ``det_heatmap (B, num_classes, u * H_bev, u * W_bev)`` logits (u = ``heatmap_upsample``) and, without ``class_from_heatmap``,
             ``det_query_scores (B, N_A)`` (each query's peak probability, or ``(B, N_A, num_classes)``
             with ``peak_score="every_class"``; no gradient); in training
             mode with ``num_aux_queries`` > 0 also ``det_logits_aux (L, B, N_aux, num_classes)`` and
@@ -567,6 +573,7 @@ class DETRDetHead(DetHead):
         class (``per_class``) or one per cell (``per_cell``, ``class_agnostic``)."""
         if self.query_init != "heatmap":
             return
+        bev_shape = (bev_shape[0] * self.heatmap_upsample, bev_shape[1] * self.heatmap_upsample)
         for name, count, mode_name, mode in (("num_queries", self.num_queries, "peak_mode", self.peak_mode),
                                              ("num_aux_queries", self.num_aux_queries, "aux_peak_mode",
                                               self.aux_peak_mode)):
@@ -592,7 +599,10 @@ class DETRDetHead(DetHead):
         ``peak_score="every_class"`` every class's at the peak cell, ``(B, Q, num_classes)``), and with
         ``class_from_heatmap`` every class's heatmap logit at each peak cell ``(B, Q, num_classes)``,
         else None; no gradient) from the BEV's heatmap peaks: Q = N_A peaks picked with ``peak_mode``,
-        then with ``with_aux`` N_aux more picked with ``aux_peak_mode``."""
+        then with ``with_aux`` N_aux more picked with ``aux_peak_mode``. With ``heatmap_upsample`` u > 1
+        the heatmap, the cells and their features are those of the BEV upsampled u times."""
+        if self.heatmap_upsample > 1:
+            bev = F.interpolate(bev, scale_factor=self.heatmap_upsample, mode="bilinear", align_corners=False)
         b, c, h, w = bev.shape
         heatmap = self.heatmap_head(bev)
         cells, classes = heatmap_peaks(heatmap, self.num_queries, self.nms_kernel, self.peak_mode)
