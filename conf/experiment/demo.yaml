@@ -84,6 +84,11 @@ model:
     # two class-agnostic checkpoints (E6, E6s1), a box >= 0.3 on 18 % of the GT in the grid against 22 %
     # (docs/experiments.md, "The decoder does not tell the classes apart")
     peak_score: every_class
+    # the heatmap and the queries' start cells on the BEV upsampled twice (1 m cells): neighbours 2-3 m
+    # apart no longer share one NMS window. det mAP 0.037 / 0.046 -> 0.058 / 0.060 (runs E6 / E6s1 against
+    # U1 / U1s1), GT with a detection within 2 m 0.50 -> 0.58, near labels right 59 -> 74-78 %, boxes >= 0.3
+    # elsewhere per sample 0.96 -> 0.4, but a box >= 0.3 on 13-16 % of the GT against 18 % (docs/experiments.md)
+    heatmap_upsample: 2
     heading_along_velocity_mps: 1.0  # a box moving against its (axis-only) heading turns by pi
     # in eval mode a box moving >= 2 m/s points along its velocity: on the 17:03 checkpoint the heading
     # error (modulo pi, median) 0.49 -> 0.17 rad for all agents, 0.88 -> 0.17 for the fast ones (docs/experiments.md)
