@@ -104,9 +104,9 @@ def test_bad_config_fails_before_any_work(tmp_path: Path, args: list[str], needl
         ("model.det_head.frame_interval_s=0", "det_head 'detr': frame_interval_s must be positive, got 0"),
         ("model.bev_encoder.bev_shape=[0,0]", "bev_encoder 'bevformer': bev_shape must be 2 positive integers"),
         ("data.history_stride=0", "data.history_stride must be an integer >= 1, got 0"),
-        # the demo's class-agnostic heatmap peaks give at most one query per cell of the 16 x 16 grid
-        ("model.num_agent_queries=300", "model.det_head: num_queries=300 heatmap queries do not fit a 16x16 BEV "
-                                        "with peak_mode='class_agnostic' (at most 256)"),
+        # the demo's class-agnostic heatmap peaks give at most one query per cell of the 16 x 16 grid, upsampled 2x
+        ("model.num_agent_queries=1100", "model.det_head: num_queries=1100 heatmap queries do not fit a 32x32 BEV "
+                                         "(a 16x16 BEV upsampled 2x) with peak_mode='class_agnostic' (at most 1024)"),
     ],
     ids=["component-value", "bev-shape", "resolver-value", "queries-over-cells"],
 )

@@ -199,10 +199,6 @@ def test_every_class_peak_scores_hold_each_class_heatmap_probability_at_the_quer
     torch.testing.assert_close(every.gather(2, classes[..., None]).squeeze(2), own)
     with pytest.raises(ValueError, match="peak_score must be one of peak_class, every_class, got 'max'"):
         heatmap_head(peak_score="max")
-    for other in ({"query_init": "learned"}, {"class_from_heatmap": True}):  # no peak score to fuse
-        with pytest.raises(ValueError, match="peak_score='every_class' needs query_init='heatmap' and "
-                                             "class_from_heatmap=false"):
-            heatmap_head(peak_score="every_class", **other)
 
 
 def test_postprocess_fuses_per_class_peak_scores_class_by_class() -> None:
@@ -573,7 +569,8 @@ def test_upsampled_heatmap_starts_queries_on_the_finer_cells() -> None:
     assert out["det_heatmap"].shape == (1, 10, 64, 32)
     torch.testing.assert_close(out["det_boxes"][0, 0, 0, :2], torch.tensor([11.5, -5.5]))
     head.check_bev_shape((2, 1))  # 2x1 BEV cells -> 4x2 = 8 heatmap cells for 1 query
-    with pytest.raises(ValueError, match=r"num_queries=20 heatmap queries do not fit a 4x2 BEV"):
+    with pytest.raises(ValueError, match=r"num_queries=20 heatmap queries do not fit a 4x2 BEV \(a 2x1 BEV "
+                                         r"upsampled 2x\) with peak_mode='class_agnostic' \(at most 8\)"):
         heatmap_head(heatmap_upsample=2, peak_mode="class_agnostic", num_queries=20).check_bev_shape((2, 1))
     with pytest.raises(ValueError, match="heatmap_upsample must be an integer >= 1, got 0"):
         heatmap_head(heatmap_upsample=0)

@@ -238,9 +238,6 @@ def _check_query_options(
             raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
     if class_from_heatmap and query_init != "heatmap":
         raise ValueError("class_from_heatmap needs query_init='heatmap' (the class logits start from its peaks)")
-    if peak_score == "every_class" and (query_init != "heatmap" or class_from_heatmap):
-        raise ValueError("peak_score='every_class' needs query_init='heatmap' and class_from_heatmap=false (only "
-                         "then does the post-processing fuse the heatmap's scores with the class probabilities)")
 
 
 def _check_track_options(
@@ -573,14 +570,16 @@ class DETRDetHead(DetHead):
         class (``per_class``) or one per cell (``per_cell``, ``class_agnostic``)."""
         if self.query_init != "heatmap":
             return
-        bev_shape = (bev_shape[0] * self.heatmap_upsample, bev_shape[1] * self.heatmap_upsample)
+        u = self.heatmap_upsample
+        grid = (bev_shape[0] * u, bev_shape[1] * u)
+        where = f"{grid[0]}x{grid[1]} BEV" + (f" (a {bev_shape[0]}x{bev_shape[1]} BEV upsampled {u}x)" if u > 1 else "")
         for name, count, mode_name, mode in (("num_queries", self.num_queries, "peak_mode", self.peak_mode),
                                              ("num_aux_queries", self.num_aux_queries, "aux_peak_mode",
                                               self.aux_peak_mode)):
-            limit = max_peaks(self.num_classes, bev_shape, mode)
+            limit = max_peaks(self.num_classes, grid, mode)
             if count > limit:
-                raise ValueError(f"{name}={count} heatmap queries do not fit a {bev_shape[0]}x"
-                                 f"{bev_shape[1]} BEV with {mode_name}={mode!r} (at most {limit})")
+                raise ValueError(f"{name}={count} heatmap queries do not fit a {where} with {mode_name}={mode!r} "
+                                 f"(at most {limit})")
 
     def _learned_queries(self, batch: int, with_aux: bool = False) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(pos_embed, content, reference_uv), each with a leading batch dim; with ``with_aux`` the
