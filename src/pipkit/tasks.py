@@ -276,6 +276,14 @@ def _viz_scene(cfg: DictConfig) -> None:
     print(f"{len(frames)} key frames of {scene} -> {path}")
 
 
+def postprocess_overrides(post_cfg: dict[str, Any], cfg: DictConfig) -> dict[str, Any]:
+    """A checkpoint's postprocess options with the non-null ``cfg.postprocess`` values of a command that
+    reads it (``eval``, ``predict``, ``viz``: null keeps the checkpoint's), checked."""
+    from pipkit.models.postprocess import postprocess_options
+
+    return postprocess_options(post_cfg, _container(cfg.get("postprocess")))
+
+
 def load_checkpoint_model(ckpt: str):
     """(PIP in eval mode on CPU, postprocess config, hyper-parameters) of a PIPModule checkpoint,
     without Lightning's Trainer."""
@@ -345,14 +353,6 @@ class _progress:
 
 
 # ---------------------------------------------------------------------------- training
-def postprocess_overrides(post_cfg: dict[str, Any], cfg: DictConfig) -> dict[str, Any]:
-    """A checkpoint's postprocess options with the non-null ``cfg.postprocess`` values of a command that
-    reads it (``eval``, ``predict``, ``viz``: null keeps the checkpoint's), checked."""
-    from pipkit.models.postprocess import postprocess_options
-
-    return postprocess_options(post_cfg, _container(cfg.get("postprocess")))
-
-
 def _load_module(module_cls, ckpt: str, **overrides: Any):
     """``module_cls.load_from_checkpoint`` on CPU; a file that is not a pipkit checkpoint is one line."""
     from pipkit.training.checkpoints import CHECKPOINT_ERRORS, checkpoint_error
