@@ -1,11 +1,13 @@
-"""Time to read one training item, with and without the BEV rotation (``data.bev_rotation``).
+"""Time to read one training item, with and without the BEV rotation (``data.bev_rotation``), and
+with the turned ego (``data.bev_rotation.warp_images``: the images warped as well).
 
     python bench/bench_dataset.py                 # experiment=demo's data, 40 items, max_deg 30
     python bench/bench_dataset.py --items 100 --max-deg 45
 
 Reads the same train items in one process (images decoded and resized, GT from the index) with
-``bev_rotation`` off and with every item turned (share 1.0), and prints a table of the median and
-mean milliseconds per item: the difference is the turn, almost all of it the map vectorized again.
+``bev_rotation`` off, with every item turned (share 1.0), and with every item turned and its
+images warped, and prints a table of the median and mean milliseconds per item: the second row's
+difference is almost all the map vectorized again, the third's the warp.
 Nothing is trained or written.
 """
 
@@ -30,7 +32,9 @@ def main() -> None:
     dm = build_datamodule(cfg, lightning=False)
     dm.setup("fit")
     print("| bev_rotation | items | median (ms) | mean (ms) |\n|---|---|---|---|")
-    for label, rotation in (("off", None), (f"max_deg {args.max_deg:g}, share 1", {"max_deg": args.max_deg})):
+    turned = {"max_deg": args.max_deg}
+    for label, rotation in (("off", None), (f"max_deg {args.max_deg:g}, share 1", turned),
+                            (f"max_deg {args.max_deg:g}, share 1, warp_images", {**turned, "warp_images": True})):
         ds = NuScenesDataset(dm.index, "train", image_size=tuple(cfg.data.image_size), bev_rotation=rotation)
         ds[0]  # loads the map files once
         step = max(1, len(ds) // args.items)

@@ -4,6 +4,7 @@
     python bench/diagnose_map.py CKPT --samples 40 --split train
     python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20   # straight and turned roads apart
     python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20 --turn-deg 25  # every sample turned by 25 deg
+    python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20 --turn-deg 25 --turn-ego  # ... and the images warped
     python bench/diagnose_map.py CKPT --samples 240 --blind   # each image replaced by its mean colour
     python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20 --road-frame on   # decode in the road frame
 
@@ -17,7 +18,10 @@ samples whose GT dividers lie less and at least D degrees off the ego's axes
 (:func:`road_angles.off_axis_deg`): where the ego turns, a map drawn along the ego's own axes
 scores on the straight samples only. ``--turn-deg A`` shows every sample from an ego frame turned by
 A degrees (``data.bev_rotation``'s turn, fixed): the same places with their roads off the axes, which
-tells a map that fails on the angle from one that fails on the places where the ego turns. For a head
+tells a map that fails on the angle from one that fails on the places where the ego turns; with
+``--turn-ego`` the cameras keep their place on the car and the images are warped to them
+(``data.bev_rotation.warp_images``), so the road is turned in the images too, as where the ego
+turns. For a head
 with a BEV segmentation the IoU of its cells (sigmoid >= 0.5) against the rasterized GT is given per
 class, in each group. ``--blind`` replaces every image by its mean colour (the cameras' poses are
 kept): what the map scores without reading the images, the prior of its queries and of the
@@ -141,6 +145,8 @@ def main() -> None:
                         help="also score the samples with roads less and at least this far off the ego axes apart")
     parser.add_argument("--turn-deg", type=float, default=0.0,
                         help="show every sample from an ego frame turned by this many degrees (0, the default: as recorded)")
+    parser.add_argument("--turn-ego", action="store_true",
+                        help="with --turn-deg: the cameras stay on the car and the images are warped (a turned ego)")
     parser.add_argument("--blind", action="store_true", help="replace every image by its mean colour")
     parser.add_argument("--road-frame", choices=("on", "off"), default=None,
                         help="decode the map in the road frame of its segmentation, or not (default: as trained)")
@@ -152,7 +158,7 @@ def main() -> None:
         set_road_frame(model.map_head, args.road_frame == "on")
     loader = dm.dataloader(args.split, shuffle=True)
     if args.turn_deg > 0.0:
-        dm.datasets[args.split].bev_rotation = FixedTurn(max_deg=args.turn_deg)
+        dm.datasets[args.split].bev_rotation = FixedTurn(max_deg=args.turn_deg, warp_images=args.turn_ego)
     seg_range_m = getattr(model.map_head, "bev_range_m", None)
     seg_iou = {group: SegmentationIoU(len(MAP_CLASSES)) for group in ("all", "straight", "turned")}
     angle_err: dict[str, list[float]] = {"straight": [], "turned": []}
@@ -188,6 +194,7 @@ def main() -> None:
             if seen >= args.samples:
                 break
     turned_by = f", every sample turned by {args.turn_deg:g} deg" if args.turn_deg > 0.0 else ""
+    turned_by += " (a turned ego: images warped)" if args.turn_deg > 0.0 and args.turn_ego else ""
     blind = ", every image replaced by its mean colour" if args.blind else ""
     print(f"map of {args.ckpt}, {args.split}, {seen} samples{turned_by}{blind}")
     for name, metric in (("MapTR thresholds 0.5 / 1 / 1.5 m", strict), ("lenient thresholds 1 / 2 / 3 m", lenient)):

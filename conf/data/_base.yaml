@@ -10,6 +10,7 @@ photometric_aug: false
 bev_rotation:                   # train samples' ego frame turned about +z (pipkit.data.bev_rotation)
   max_deg: 0.0                  #   by a yaw uniform in [-max_deg, max_deg] (0: off)
   share: 1.0                    #   for this share of the samples (the others unturned)
+  warp_images: false            #   true: the cameras stay on the car, the images warped (a turned ego; pipkit.data.ego_turn)
 batch_size: 2
 num_workers: 2
 val_every_n: 1                  # the fit loop validates on every n-th val sample (eval and predict read all)

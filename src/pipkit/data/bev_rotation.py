@@ -78,10 +78,17 @@ def rotate_cameras(img_from_ego: np.ndarray, ego_from_past: np.ndarray, yaw_rad:
 class BevRotation:
     """The draw of a sample's turn: with probability ``share`` a yaw uniform in
     [-``max_deg``, ``max_deg``] degrees, else none (``max_deg`` 0: off). A bad field is a
-    ConfigError naming ``data.bev_rotation.<field>``."""
+    ConfigError naming ``data.bev_rotation.<field>``.
+
+    ``warp_images`` False (BEVDet's rotation): the cameras turn with the frame and the images
+    stay as they are, so the road keeps its angle in the images. True: the cameras keep their
+    orientation on the car and each image is warped to it (:mod:`pipkit.data.ego_turn`), so the
+    sample is what an ego turned by the yaw against the road would see: the road turned in the
+    BEV and in the images alike, as where the ego really turns."""
 
     max_deg: float = 0.0
     share: float = 1.0
+    warp_images: bool = False
 
     def __post_init__(self) -> None:
         for name, value, high in (("max_deg", self.max_deg, 180.0), ("share", self.share, 1.0)):
@@ -89,6 +96,8 @@ class BevRotation:
             if not ok:
                 raise ConfigError(f"data.bev_rotation.{name} must be a number in [0, {high:g}], got {value!r}")
             object.__setattr__(self, name, float(value))
+        if not isinstance(self.warp_images, bool):
+            raise ConfigError(f"data.bev_rotation.warp_images must be true or false, got {self.warp_images!r}")
 
     @classmethod
     def from_config(cls, value: BevRotation | Mapping[str, Any] | None) -> BevRotation:
@@ -97,9 +106,9 @@ class BevRotation:
             return value or cls()
         if not isinstance(value, Mapping):
             raise ConfigError(f"data.bev_rotation must be a mapping with max_deg and share, got {value!r}")
-        unknown = sorted(set(value) - {"max_deg", "share"})
+        unknown = sorted(set(value) - {"max_deg", "share", "warp_images"})
         if unknown:
-            raise ConfigError(f"data.bev_rotation has unknown keys {unknown} (known: max_deg, share)")
+            raise ConfigError(f"data.bev_rotation has unknown keys {unknown} (known: max_deg, share, warp_images)")
         return cls(**dict(value))
 
     @property

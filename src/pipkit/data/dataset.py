@@ -17,6 +17,7 @@ from torch.utils.data import get_worker_info
 
 from pipkit.bases import DatasetBase
 from pipkit.data.bev_rotation import BevRotation, rotate_boxes, rotate_cameras, rotate_xy, yaw_se3
+from pipkit.data.ego_turn import RigWarp, apply_rig_warp, rig_warp
 from pipkit.data.index import Index, MapFiles, load_index
 from pipkit.data.map_vectors import vectorize_map
 from pipkit.data.transforms import (
@@ -68,9 +69,11 @@ class NuScenesDataset(DatasetBase):
             index, per-process draw count), so a run seeded with ``seed_everything`` repeats.
         jitter: strengths of the jitter (a :class:`PhotometricJitter` or its fields).
         bev_rotation: turn items' ego frame by a yaw (a :class:`~pipkit.data.bev_rotation.BevRotation`
-            or its fields ``max_deg``, ``share``; None: off). The map of a turned item is
-            vectorized again from the root's map expansion files, loaded once per process.
-            Seeded like the jitter.
+            or its fields ``max_deg``, ``share``, ``warp_images``; None: off). The map of a turned
+            item is vectorized again from the root's map expansion files, loaded once per
+            process. With ``warp_images`` the cameras are first yawed back on the car and their
+            images warped, so the item is seen by an ego turned against the road. Seeded like the
+            jitter.
 
     Items are :class:`Sample`; ``meta`` holds ``sample_token``, ``scene_name``,
     ``timestamp_us``, ``instance_tokens`` [M], ``location``, ``frame_tokens`` [T_h],
@@ -117,28 +120,41 @@ class NuScenesDataset(DatasetBase):
         return np.random.default_rng([base % (2**63), item, self._draws])
 
     def _load_camera(self, filename: str, rng: np.random.Generator | None) -> tuple[np.ndarray, float, float]:
-        """``(3, H, W)`` normalized image of one file and its x, y resize factors."""
+        """``(H, W, 3)`` RGB image of one file (uint8, float in [0, 1] once jittered) and its x, y
+        resize factors."""
         img, sx, sy = resize_image(read_image_rgb(self.root / filename), self.image_size)
         if rng is not None:
             img = self.jitter(img, rng)
-        return to_chw_normalized(img), sx, sy
+        return img, sx, sy
 
-    def _cameras(self, rec: dict[str, Any], rng: np.random.Generator | None) -> tuple[np.ndarray, np.ndarray]:
-        """imgs ``(T_h, N_v, 3, H, W)`` and img_from_ego ``(T_h, N_v, 4, 4)`` of a record."""
+    def _cameras(
+        self, rec: dict[str, Any], rng: np.random.Generator | None, rig_yaw_rad: float = 0.0
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """imgs ``(T_h, N_v, 3, H, W)`` and img_from_ego ``(T_h, N_v, 4, 4)`` of a record; with
+        ``rig_yaw_rad`` every frame's cameras yawed on the car and their images warped to them
+        (:func:`pipkit.data.ego_turn.rig_warp`)."""
         names = rec["filenames"]
         t_h, n_v = len(names), len(names[0])
         imgs = np.empty((t_h, n_v, 3, *self.image_size), np.float32)
         proj = np.empty((t_h, n_v, 4, 4), np.float32)
         done: dict[str, tuple[np.ndarray, float, float]] = {}  # padded frames repeat files
+        warps: dict[bytes, RigWarp] = {}  # frames of one rig share the warp
         for t in range(t_h):
             for v in range(n_v):
-                name = names[t][v]
-                if name not in done:
-                    done[name] = self._load_camera(name, rng)
-                img, sx, sy = done[name]
-                imgs[t, v] = img
-                k = scale_intrinsics(rec["intrinsics"][t, v], sx, sy)
-                proj[t, v] = img_from_ego(k, rec["cam_from_ego"][t, v].astype(np.float64))
+                if names[t][v] not in done:
+                    done[names[t][v]] = self._load_camera(names[t][v], rng)
+            frame = [done[names[t][v]] for v in range(n_v)]
+            intrinsics = np.stack([scale_intrinsics(rec["intrinsics"][t, v], sx, sy) for v, (_, sx, sy) in enumerate(frame)])
+            pixels = np.stack([img for img, _, _ in frame])
+            cam_from_ego = rec["cam_from_ego"][t].astype(np.float64)
+            if rig_yaw_rad:
+                key = intrinsics.tobytes() + cam_from_ego.tobytes()
+                if key not in warps:
+                    warps[key] = rig_warp(intrinsics, cam_from_ego, rig_yaw_rad, self.image_size)
+                pixels, cam_from_ego = apply_rig_warp(pixels, warps[key]), warps[key].cam_from_ego
+            for v in range(n_v):
+                imgs[t, v] = to_chw_normalized(pixels[v])
+                proj[t, v] = img_from_ego(intrinsics[v], cam_from_ego[v])
         return imgs, proj
 
     def _rotated(self, rec: dict[str, Any], arrays: dict[str, np.ndarray], yaw_rad: float) -> dict[str, np.ndarray]:
@@ -164,7 +180,8 @@ class NuScenesDataset(DatasetBase):
         rec = self.records[item]
         rng = self._rng(item) if self.photometric_aug or self.bev_rotation.enabled else None
         yaw_rad = 0.0 if rng is None else self.bev_rotation.draw_rad(rng)
-        imgs, proj = self._cameras(rec, rng if self.photometric_aug else None)
+        rig_yaw_rad = -yaw_rad if self.bev_rotation.warp_images else 0.0  # the frame's turn undoes it
+        imgs, proj = self._cameras(rec, rng if self.photometric_aug else None, rig_yaw_rad)
         global_from_ego = rec["global_from_ego"]  # (T_h, 4, 4), current last
         ego_from_past = invert_se3(global_from_ego[-1]) @ global_from_ego
         ego_from_past[-1] = np.eye(4)
