@@ -403,13 +403,22 @@ def test_picture_options_are_checked_before_training(tmp_path: Path, tiny_synth_
     assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
 
 
-def test_a_bad_bev_rotation_is_one_line_before_any_work(tmp_path: Path, tiny_synth_root: Path,
+@pytest.mark.parametrize(
+    ("override", "needle"),
+    [
+        ("data.bev_rotation.max_deg=200", "data.bev_rotation.max_deg must be a number in [0, 180], got 200"),
+        ("data.bev_rotation.warp_images=sometimes",
+         "config key 'data.bev_rotation.warp_images' expects true or false, got 'sometimes'"),
+    ],
+    ids=["max-deg-past-180", "warp-images-not-a-bool"],
+)
+def test_a_bad_bev_rotation_is_one_line_before_any_work(override: str, needle: str, tmp_path: Path, tiny_synth_root: Path,
                                                         monkeypatch: pytest.MonkeyPatch,
                                                         capsys: pytest.CaptureFixture[str]) -> None:
-    """data.bev_rotation.max_deg past 180 is named in one line before the index is built."""
+    """A bad data.bev_rotation field is named in one line before the index is built."""
     out = pipkit_in_process("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL,
-                            "data.bev_rotation.max_deg=200", cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)
-    assert_one_line_error(out, "data.bev_rotation.max_deg must be a number in [0, 180], got 200")
+                            override, cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)
+    assert_one_line_error(out, needle)
     assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
 
 
