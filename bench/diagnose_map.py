@@ -153,6 +153,8 @@ def main() -> None:
     args = parser.parse_args()
     if not 0.0 <= args.turn_deg <= 180.0:
         raise SystemExit(f"diagnose_map: --turn-deg must be in [0, 180], got {args.turn_deg:g}")
+    if args.turn_ego and args.turn_deg == 0.0:
+        raise SystemExit("diagnose_map: --turn-ego needs --turn-deg A > 0 (the ego's turn)")
     model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
     if args.road_frame is not None:
         set_road_frame(model.map_head, args.road_frame == "on")
