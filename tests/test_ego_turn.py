@@ -77,13 +77,14 @@ def test_a_marked_point_lands_where_the_yawed_front_camera_sees_it(xyz, source, 
     imgs = np.zeros((6, H, W, 3), np.uint8)
     (u, v), depth = _pixel(intrinsics[source], cam_from_ego[source], xyz)
     assert depth > 0 and 2 <= u < W - 2 and 2 <= v < H - 2
-    imgs[source, round(v) - 1:round(v) + 2, round(u) - 1:round(u) + 2] = 255
+    col, row = int(u), int(v)  # pixel-edge convention: pixel i spans [i, i + 1), as the BEV encoders project
+    imgs[source, row - 1:row + 2, col - 1:col + 2] = 255
     out, rig = warp_to_yawed_rig(imgs, intrinsics, cam_from_ego, math.radians(yaw_deg))
     (u2, v2), depth2 = _pixel(intrinsics[0], rig[0], xyz)
     assert depth2 > 0 and 0 <= u2 < W and 0 <= v2 < H
     spot = np.argwhere(out[0, ..., 0] > 128)
     assert len(spot) > 0, "the spot is gone"
-    centre_vu = spot.mean(axis=0)
+    centre_vu = spot.mean(axis=0) + 0.5  # the spot's centre in the same convention
     assert abs(centre_vu[1] - u2) <= 1.0 and abs(centre_vu[0] - v2) <= 1.0, (centre_vu, (v2, u2))
 
 

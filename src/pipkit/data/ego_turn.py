@@ -66,7 +66,8 @@ def _ray_points(
     rows = np.unique(np.r_[np.arange(0, h, step), h - 1])
     cols = np.unique(np.r_[np.arange(0, w, step), w - 1])
     ys, xs = np.meshgrid(rows, cols, indexing="ij")
-    pix = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)], axis=0).astype(np.float64)  # (3, P)
+    # pixel centres in the pixel-edge convention of the BEV encoders' projection (pixel i spans [i, i + 1))
+    pix = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5, np.ones(xs.size)], axis=0).astype(np.float64)  # (3, P)
     dirs = ((ego_from_cam[:, :3, :3] @ np.linalg.inv(intrinsics)) @ pix).transpose(0, 2, 1)  # (N_v, P, 3)
     dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
     centre = ego_from_cam[:, None, :3, 3]  # (N_v, 1, 3)
@@ -77,8 +78,9 @@ def _ray_points(
 
 
 def _project(pts: np.ndarray, intrinsics: np.ndarray, cam_from_ego: np.ndarray, size_hw: tuple[int, int]):
-    """``pts (P, 3)`` ego points into ``S`` cameras: pixel coordinates ``(P, S, 2)`` and whether
-    each camera saw the point ``(P, S)`` (in front of it and inside its image)."""
+    """``pts (P, 3)`` ego points into ``S`` cameras: pixel coordinates ``(P, S, 2)`` (pixel-edge
+    convention: the image spans [0, W] x [0, H]) and whether each camera saw the point ``(P, S)``
+    (in front of it and inside its image)."""
     h, w = size_hw
     n_s = len(cam_from_ego)
     rot = cam_from_ego[:, :3, :3].transpose(2, 0, 1).reshape(3, n_s * 3)  # x @ rot: every R_s x
@@ -87,7 +89,7 @@ def _project(pts: np.ndarray, intrinsics: np.ndarray, cam_from_ego: np.ndarray, 
     x, y = cam[..., 0] / z, cam[..., 1] / z
     u = intrinsics[:, 0, 0] * x + intrinsics[:, 0, 1] * y + intrinsics[:, 0, 2]
     v = intrinsics[:, 1, 1] * y + intrinsics[:, 1, 2]
-    seen = (cam[..., 2] > NEAR_M) & (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)
+    seen = (cam[..., 2] > NEAR_M) & (u >= 0.0) & (u <= w) & (v >= 0.0) & (v <= h)
     return np.stack([u, v], axis=-1), seen
 
 
@@ -136,7 +138,7 @@ def rig_warp(
         score[:, 0] += 4.0  # the camera's own pixels first: a pure rotation, exact at every depth
         pick = np.argmax(np.where(seen, score, -np.inf), axis=-1)
         pick[~seen.any(axis=-1)] = 0  # seen by none (the sky past an image's top): the own border pixel
-        picked = uv[np.arange(len(pick)), pick]  # (HW, 2)
+        picked = uv[np.arange(len(pick)), pick] - 0.5  # (HW, 2) in cv2's convention (pixel i centred at i)
         map_x[v] = np.clip(picked[:, 0], 0.0, w - 1.001) + sources[pick] * w
         map_y[v] = np.clip(picked[:, 1], 0.0, h - 1.0)
     side = lambda a: a.reshape(n_v, h, w).transpose(1, 0, 2).reshape(h, n_v * w).astype(np.float32)  # noqa: E731
