@@ -20,6 +20,7 @@ from pipkit.data.index import IndexConfig, build_index, load_index
 from pipkit.data.synth.render import Camera, background, camera_rig, render_camera
 from pipkit.data.synth.scene import world_for
 from pipkit.errors import ConfigError
+from pipkit.geometry import invert_se3
 
 W, H = 176, 96
 
@@ -50,6 +51,13 @@ def test_yawed_rig_keeps_each_centre_and_turns_each_axis(yaw_deg) -> None:
     front = np.linalg.inv(out[0])[:3, 2]
     if yaw_deg == 90.0:
         np.testing.assert_allclose(front, [0.0, 1.0, 0.0], atol=1e-9)
+
+
+def test_invert_se3_inverts_a_batch_as_each_one() -> None:
+    """geometry.invert_se3 on the rig's (6, 4, 4) stack equals the general inverse of each."""
+    _, _, cam_from_ego = _rig()
+    np.testing.assert_allclose(invert_se3(cam_from_ego), np.linalg.inv(cam_from_ego), atol=1e-12)
+    np.testing.assert_allclose(invert_se3(cam_from_ego[0]), np.linalg.inv(cam_from_ego[0]), atol=1e-12)
 
 
 def test_zero_yaw_is_the_identity() -> None:

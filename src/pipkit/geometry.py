@@ -22,11 +22,12 @@ def se3(rotation_wxyz: Sequence[float], translation: Sequence[float]) -> np.ndar
 
 
 def invert_se3(mat: np.ndarray) -> np.ndarray:
-    """Inverse of a rigid transform (4, 4) without a general matrix inverse."""
-    rot = mat[:3, :3]
-    inv = np.eye(4, dtype=mat.dtype)
-    inv[:3, :3] = rot.T
-    inv[:3, 3] = -rot.T @ mat[:3, 3]
+    """Inverse of a rigid transform ``(..., 4, 4)`` (one or a batch) without a general matrix inverse."""
+    rot_t = np.swapaxes(mat[..., :3, :3], -1, -2)
+    inv = np.zeros_like(mat)
+    inv[..., :3, :3] = rot_t
+    inv[..., :3, 3] = -(rot_t @ mat[..., :3, 3:4])[..., 0]
+    inv[..., 3, 3] = 1
     return inv
 
 

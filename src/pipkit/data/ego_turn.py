@@ -23,37 +23,24 @@ road's, which is what a turning ego sees.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from pipkit.data.bev_rotation import yaw_se3
+from pipkit.geometry import invert_se3
+
 NEAR_M = 0.1
-
-
-def _invert_rigid(mats: np.ndarray) -> np.ndarray:
-    """``(N, 4, 4)`` inverses of rigid transforms."""
-    rot_t = mats[:, :3, :3].transpose(0, 2, 1)
-    out = np.zeros_like(mats)
-    out[:, :3, :3] = rot_t
-    out[:, :3, 3] = -(rot_t @ mats[:, :3, 3:4])[..., 0]
-    out[:, 3, 3] = 1.0
-    return out
-
-
-def _yaw3(yaw_rad: float) -> np.ndarray:
-    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def yawed_rig(cam_from_ego: np.ndarray, yaw_rad: float) -> np.ndarray:
     """``(N_v, 4, 4)`` float64 ``cam'_from_ego`` of every camera yawed by ``yaw_rad`` about the
     ego's +z axis through its own optical centre (the centre stays, the orientation turns)."""
-    ego_from_cam = _invert_rigid(np.asarray(cam_from_ego, dtype=np.float64))
+    ego_from_cam = invert_se3(np.asarray(cam_from_ego, dtype=np.float64))
     turned = ego_from_cam.copy()
-    turned[:, :3, :3] = _yaw3(yaw_rad) @ ego_from_cam[:, :3, :3]
-    return _invert_rigid(turned)
+    turned[:, :3, :3] = yaw_se3(yaw_rad)[:3, :3] @ ego_from_cam[:, :3, :3]
+    return invert_se3(turned)
 
 
 def _ray_points(
@@ -123,8 +110,8 @@ def rig_warp(
     intrinsics = np.asarray(intrinsics, dtype=np.float64)
     n_v = len(cam_from_ego)
     new_cam_from_ego = yawed_rig(cam_from_ego, yaw_rad)
-    new_ego_from_cam = _invert_rigid(new_cam_from_ego)
-    axes = _invert_rigid(cam_from_ego)[:, :3, 2]  # (S, 3) the old optical axes in the ego frame
+    new_ego_from_cam = invert_se3(new_cam_from_ego)
+    axes = invert_se3(cam_from_ego)[:, :3, 2]  # (S, 3) the old optical axes in the ego frame
     coarse = _ray_points(intrinsics, new_ego_from_cam, size_hw, far_m, step=8)
     full = _ray_points(intrinsics, new_ego_from_cam, size_hw, far_m)  # (V, HW, 3)
     map_x = np.empty((n_v, h * w), np.float64)
