@@ -107,8 +107,10 @@ def test_bad_config_fails_before_any_work(tmp_path: Path, args: list[str], needl
         # the demo's class-agnostic heatmap peaks give at most one query per cell of the 16 x 16 grid, upsampled 2x
         ("model.num_agent_queries=1100", "model.det_head: num_queries=1100 heatmap queries do not fit a 32x32 BEV "
                                          "(a 16x16 BEV upsampled 2x) with peak_mode='class_agnostic' (at most 1024)"),
+        ("model.det_head.heatmap_upsample_mode=nearest",
+         "det_head 'detr': heatmap_upsample_mode must be one of bev, subpixel, got 'nearest'"),
     ],
-    ids=["component-value", "bev-shape", "resolver-value", "queries-over-cells"],
+    ids=["component-value", "bev-shape", "resolver-value", "queries-over-cells", "upsample-mode"],
 )
 def test_a_bad_model_value_is_one_line_before_any_work(tmp_path: Path, override: str, needle: str,
                                                        monkeypatch: pytest.MonkeyPatch,

@@ -10,6 +10,7 @@ import torch
 from pipkit.losses.det_map import DetLoss
 from pipkit.losses.focal import gaussian_focal_loss
 from pipkit.losses.heatmap import center_heatmap_targets, center_velocity_targets, gaussian_radius
+from pipkit.models.bev.grid import sample_bev
 from pipkit.models.heads import DETRDetHead
 from pipkit.models.heads.common import normalized_to_metres
 from pipkit.models.heads.det import cell_uv, heatmap_peaks
@@ -574,6 +575,52 @@ def test_upsampled_heatmap_starts_queries_on_the_finer_cells() -> None:
         heatmap_head(heatmap_upsample=2, peak_mode="class_agnostic", num_queries=20).check_bev_shape((2, 1))
     with pytest.raises(ValueError, match="heatmap_upsample must be an integer >= 1, got 0"):
         heatmap_head(heatmap_upsample=0)
+
+
+def test_subpixel_heatmap_convolves_the_coarse_bev_and_shuffles_its_logits() -> None:
+    """heatmap_upsample_mode=subpixel on a 32x16 BEV: the heatmap head's 3x3 conv sees the 32x16 cells, its
+    last conv gives 10 * 2 * 2 logits per cell, and the heatmap is 64x32. Channel 3 * 4 + 1 * 2 + 0 = 14 of
+    coarse cell (21, 5) is class 3 at fine cell (2 * 21 + 1, 2 * 5 + 0) = (43, 10): a BEV that lights only
+    that logit starts the query at x = -32 + 43.5 = 11.5 m, y = -16 + 10.5 = -5.5 m, with the content of
+    the BEV read at that fine cell's centre."""
+    torch.manual_seed(0)
+    head = heatmap_head(heatmap_upsample=2, heatmap_upsample_mode="subpixel", peak_mode="class_agnostic",
+                        num_queries=1)
+    seen: list[tuple[int, ...]] = []
+    head.heatmap_head[0].register_forward_hook(lambda m, args, out: seen.append(tuple(args[0].shape)))
+    out = head(torch.randn(1, C, 32, 16))
+    assert seen == [(1, C, 32, 16)] and out["det_heatmap"].shape == (1, 10, 64, 32)
+    assert head.heatmap_logits_conv.out_channels == 40
+
+    for i in range(3):  # the conv trunk passes the BEV through; the 1x1 conv reads channel 0 into logit 14
+        head.heatmap_head[i] = torch.nn.Identity()
+    with torch.no_grad():
+        head.heatmap_logits_conv.weight.zero_()
+        head.heatmap_logits_conv.bias.fill_(-30.0)
+        head.heatmap_logits_conv.weight[14, 0] = 34.0
+    for branch in head.reg_branches:
+        torch.nn.init.zeros_(branch[-1].weight)
+    bev = torch.zeros(1, C, 32, 16)
+    bev[0, 0, 21, 5] = 1.0
+    out = head(bev)
+    heatmap = out["det_heatmap"][0]
+    assert heatmap[3, 43, 10] == 4.0 and (heatmap > -30.0).sum() == 1
+    torch.testing.assert_close(out["det_boxes"][0, 0, 0, :2], torch.tensor([11.5, -5.5]))
+
+
+def test_subpixel_content_equals_the_interpolated_bev_at_every_fine_cell() -> None:
+    """The subpixel mode reads a query's content from the coarse BEV at the fine cell's centre
+    (``sample_bev``); at every fine cell of a random 7x5 BEV, border rows included, that is the value the
+    ``bev`` mode gathers from the BEV interpolated 2x and 3x."""
+    torch.manual_seed(0)
+    bev = torch.randn(2, C, 7, 5)
+    for u in (2, 3):
+        fine = torch.nn.functional.interpolate(bev, scale_factor=u, mode="bilinear", align_corners=False)
+        cells = torch.arange(7 * u * 5 * u).expand(2, -1)
+        read = sample_bev(bev, cell_uv(cells, (7 * u, 5 * u)))
+        torch.testing.assert_close(read, fine.flatten(2).transpose(1, 2), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match="heatmap_upsample_mode must be one of bev, subpixel, got 'nearest'"):
+        heatmap_head(heatmap_upsample=2, heatmap_upsample_mode="nearest")
 
 
 def test_heatmap_targets_follow_the_upsampled_grid() -> None:

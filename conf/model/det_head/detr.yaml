@@ -11,6 +11,7 @@ dropout: 0.1
 query_init: learned       # learned (BEVFormer / ViP3D) | heatmap (TransFusion-style top-k of a BEV heatmap)
 nms_kernel: 3             # max-pool window of the heatmap peak selection
 heatmap_upsample: 1       # heatmap init: the heatmap lives on the BEV upsampled this many times (finer start cells)
+heatmap_upsample_mode: bev  # how (upsample > 1): bev (the heatmap conv on the interpolated BEV) | subpixel (the conv on the BEV's cells, u*u logits per cell, pixel_shuffle)
 peak_mode: per_class      # heatmap peaks: per_class (NMS per class; a cell may give a query per class) | per_cell (one query per cell) | class_agnostic (NMS on the max over classes)
 num_aux_queries: 0        # N_aux one-to-many auxiliary queries (H-DETR's hybrid matching; training only); 0 = off
 aux_repeat: 6             # the loss matches them to each sample's GT repeated this often (H-DETR: 6)

@@ -73,6 +73,7 @@ LOG_SIZE_CLAMP = 6.0
 QUERY_INITS: tuple[str, ...] = ("learned", "heatmap")
 PEAK_MODES: tuple[str, ...] = ("per_class", "per_cell", "class_agnostic")
 PEAK_SCORES: tuple[str, ...] = ("peak_class", "every_class")
+HEATMAP_UPSAMPLE_MODES: tuple[str, ...] = ("bev", "subpixel")
 
 
 def max_peaks(num_classes: int, bev_shape: Sequence[int], mode: str) -> int:
@@ -223,11 +224,12 @@ def velocity_from_track(
 
 def _check_query_options(
     *, query_init: str, nms_kernel: int, peak_mode: str, peak_score: str, num_aux_queries: int, aux_repeat: int,
-    aux_peak_mode: str, class_from_heatmap: bool, heatmap_upsample: int = 1,
+    aux_peak_mode: str, class_from_heatmap: bool, heatmap_upsample: int = 1, heatmap_upsample_mode: str = "bev",
 ) -> None:
     """The query-selection options of :class:`DETRDetHead`; a bad one is a ``ValueError`` naming it."""
     for name, value, choices in (("query_init", query_init, QUERY_INITS), ("peak_mode", peak_mode, PEAK_MODES),
-                                 ("peak_score", peak_score, PEAK_SCORES), ("aux_peak_mode", aux_peak_mode, PEAK_MODES)):
+                                 ("peak_score", peak_score, PEAK_SCORES), ("aux_peak_mode", aux_peak_mode, PEAK_MODES),
+                                 ("heatmap_upsample_mode", heatmap_upsample_mode, HEATMAP_UPSAMPLE_MODES)):
         if value not in choices:
             raise ValueError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
     if nms_kernel < 1 or nms_kernel % 2 == 0:
@@ -273,6 +275,15 @@ class DETRDetHead(DetHead):
         heatmap_upsample: u >= 1: the heatmap (and the queries' start cells and content) lives on the BEV
             upsampled u times (bilinear), so that with 2 m BEV cells and u = 2 two objects 2-3 m apart
             fall in cells that the NMS window does not merge; the targets follow the finer grid.
+        heatmap_upsample_mode: how the finer heatmap is made when u > 1. ``"bev"``: the heatmap conv
+            runs on the BEV interpolated u times (its 3x3 conv on u**2 times the cells), and the
+            queries' content is the interpolated BEV at their cells. ``"subpixel"`` (ESPCN's
+            sub-pixel convolution): the conv runs on the BEV's own cells and its last 1x1 layer gives
+            u**2 logits per class and cell, rearranged (``pixel_shuffle``) into the u x u finer cells;
+            the content is the BEV read bilinearly at the finer cell's centre, the same values as the
+            interpolated BEV's (:func:`~pipkit.models.bev.grid.sample_bev`). Unlike interpolated
+            logits, whose local maxima can only sit at coarse cells, each finer cell has its own
+            logit, so two objects in neighbouring coarse cells keep two peaks.
         peak_mode: how the peaks are NMS-ed: ``"per_class"``, ``"per_cell"`` or
             ``"class_agnostic"`` (:func:`heatmap_peaks`).
         peak_score: what ``det_query_scores`` holds for the post-processing to fuse with the class
@@ -354,6 +365,7 @@ class DETRDetHead(DetHead):
         query_init: str = "learned",
         nms_kernel: int = 3,
         heatmap_upsample: int = 1,
+        heatmap_upsample_mode: str = "bev",
         peak_mode: str = "per_class",
         class_from_heatmap: bool = False,
         peak_score: str = "peak_class",
@@ -379,8 +391,10 @@ class DETRDetHead(DetHead):
         super().__init__()
         _check_query_options(query_init=query_init, nms_kernel=nms_kernel, peak_mode=peak_mode, peak_score=peak_score,
                              num_aux_queries=num_aux_queries, aux_repeat=aux_repeat, aux_peak_mode=aux_peak_mode,
-                             class_from_heatmap=class_from_heatmap, heatmap_upsample=heatmap_upsample)
+                             class_from_heatmap=class_from_heatmap, heatmap_upsample=heatmap_upsample,
+                             heatmap_upsample_mode=heatmap_upsample_mode)
         self.heatmap_upsample = heatmap_upsample
+        self.subpixel = heatmap_upsample > 1 and heatmap_upsample_mode == "subpixel"
         self.peak_mode, self.peak_score = peak_mode, peak_score
         self.num_aux_queries, self.aux_repeat, self.aux_peak_mode = num_aux_queries, aux_repeat, aux_peak_mode
         self.class_from_heatmap = bool(class_from_heatmap)
@@ -408,7 +422,8 @@ class DETRDetHead(DetHead):
                 nn.Conv2d(embed_dims, embed_dims, 3, padding=1),
                 nn.GroupNorm(math.gcd(32, embed_dims), embed_dims),
                 nn.ReLU(inplace=True),
-                nn.Conv2d(embed_dims, num_classes, 1),
+                nn.Conv2d(embed_dims, num_classes * (heatmap_upsample ** 2 if self.subpixel else 1), 1),
+                *([nn.PixelShuffle(heatmap_upsample)] if self.subpixel else []),
             )
             self.class_embedding = nn.Embedding(num_classes, embed_dims)
         if dense_velocity and query_init != "heatmap":
@@ -464,7 +479,7 @@ class DETRDetHead(DetHead):
                 if self.num_aux_queries:
                     self.aux_reference_logits.copy_(inverse_sigmoid(torch.rand(self.num_aux_queries, 2)))
         else:
-            nn.init.constant_(self.heatmap_head[-1].bias, bias_for_prior(0.01))
+            nn.init.constant_(self.heatmap_logits_conv.bias, bias_for_prior(0.01))
         for branch in self.cls_branches:  # a residual on the heatmap's logits starts at 0
             nn.init.constant_(branch[-1].bias, 0.0 if self.class_from_heatmap else bias_for_prior(0.01))
         for branch in self.reg_branches:
@@ -565,6 +580,11 @@ class DETRDetHead(DetHead):
             boxes = heading_from_velocity(boxes, self.heading_from_velocity_mps)
         return boxes
 
+    @property
+    def heatmap_logits_conv(self) -> nn.Conv2d:
+        """The heatmap head's last 1x1 conv (before the ``pixel_shuffle`` in ``"subpixel"`` mode)."""
+        return self.heatmap_head[3]
+
     def check_bev_shape(self, bev_shape: tuple[int, int]) -> None:
         """Heatmap queries need ``num_queries`` (and ``num_aux_queries``) peaks: at most one per cell and
         class (``per_class``) or one per cell (``per_cell``, ``class_agnostic``)."""
@@ -599,17 +619,23 @@ class DETRDetHead(DetHead):
         ``class_from_heatmap`` every class's heatmap logit at each peak cell ``(B, Q, num_classes)``,
         else None; no gradient) from the BEV's heatmap peaks: Q = N_A peaks picked with ``peak_mode``,
         then with ``with_aux`` N_aux more picked with ``aux_peak_mode``. With ``heatmap_upsample`` u > 1
-        the heatmap, the cells and their features are those of the BEV upsampled u times."""
-        if self.heatmap_upsample > 1:
+        the heatmap, the cells and their features are those of the BEV upsampled u times (see
+        ``heatmap_upsample_mode`` for how)."""
+        if self.heatmap_upsample > 1 and not self.subpixel:
             bev = F.interpolate(bev, scale_factor=self.heatmap_upsample, mode="bilinear", align_corners=False)
-        b, c, h, w = bev.shape
         heatmap = self.heatmap_head(bev)
+        b, c = bev.shape[:2]
+        h, w = heatmap.shape[-2:]
         cells, classes = heatmap_peaks(heatmap, self.num_queries, self.nms_kernel, self.peak_mode)
         if with_aux:
             aux_cells, aux_classes = heatmap_peaks(heatmap, self.num_aux_queries, self.nms_kernel, self.aux_peak_mode)
             cells, classes = torch.cat([cells, aux_cells], dim=1), torch.cat([classes, aux_classes], dim=1)
-        feats = bev.flatten(2).transpose(1, 2)  # (B, H*W, C)
-        content = feats.gather(1, cells[..., None].expand(-1, -1, c)) + self.class_embedding(classes)
+        reference = cell_uv(cells, (h, w)).to(bev.dtype)
+        if self.subpixel:  # the coarse BEV read at the finer cells' centres: the interpolated BEV's values
+            content = sample_bev(bev, reference)
+        else:
+            content = bev.flatten(2).transpose(1, 2).gather(1, cells[..., None].expand(-1, -1, c))  # (B, Q, C)
+        content = content + self.class_embedding(classes)
         pos_embed = bev.new_zeros(b, cells.shape[1], c)  # position comes from the reference point alone
         index = cells[:, None, :].expand(-1, self.num_classes, -1)
         cell_logits = heatmap.detach().flatten(2).gather(2, index).transpose(1, 2)  # (B, Q, num_classes)
@@ -618,10 +644,10 @@ class DETRDetHead(DetHead):
         else:
             peak_scores = cell_logits.gather(2, classes[..., None]).squeeze(2).sigmoid()
         peak_logits = cell_logits if self.class_from_heatmap else None
-        return pos_embed, content, cell_uv(cells, (h, w)).to(bev.dtype), heatmap, peak_scores, peak_logits
+        return pos_embed, content, reference, heatmap, peak_scores, peak_logits
 
 
 __all__ = [
-    "BOX_CODE_SIZE", "PEAK_MODES", "PEAK_SCORES", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "group_attention_mask",
+    "BOX_CODE_SIZE", "HEATMAP_UPSAMPLE_MODES", "PEAK_MODES", "PEAK_SCORES", "QUERY_INITS", "DETRDetHead", "cell_uv", "decode_boxes", "group_attention_mask",
     "heatmap_peaks", "max_peaks",
 ]
