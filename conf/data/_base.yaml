@@ -11,6 +11,7 @@ bev_rotation:                   # train samples' ego frame turned about +z (pipk
   max_deg: 0.0                  #   by a yaw uniform in [-max_deg, max_deg] (0: off)
   share: 1.0                    #   for this share of the samples (the others unturned)
   warp_images: false            #   true: the cameras stay on the car, the images warped (a turned ego; pipkit.data.ego_turn)
+lidar_depth: false              # true: samples also hold their LIDAR_TOP points' pixels and depths (gt_depth_uvd), for loss.weights.bev_depth
 batch_size: 2
 num_workers: 2
 val_every_n: 1                  # the fit loop validates on every n-th val sample (eval and predict read all)

@@ -43,6 +43,7 @@ def build_datamodule(cfg: DictConfig, lightning: bool = True):
         num_workers=data["num_workers"],
         photometric_aug=data["photometric_aug"],
         bev_rotation=data.get("bev_rotation"),
+        lidar_depth=data.get("lidar_depth", False),
         synthetic=data.get("synthetic"),
         val_every_n=data.get("val_every_n", 1),
     )
@@ -427,6 +428,7 @@ def _fit(cfg: DictConfig) -> None:
     # import (15 s on a slow 2-core machine): the data options by the same class without Lightning.
     init_modules = _init_from_options(cfg)
     _check_picture_options(cfg)
+    _check_depth_options(cfg)
     build_datamodule(cfg, lightning=False)
 
     import lightning as L
@@ -499,6 +501,21 @@ def _check_picture_options(cfg: DictConfig) -> None:
         raise ConfigError(f"picture_samples must be one of {', '.join(PICTURE_SAMPLES)}, got {cfg.picture_samples}")
     if not (isinstance(cfg.num_pictures, int) and cfg.num_pictures >= 0):
         raise ConfigError(f"num_pictures must be an integer >= 0, got {cfg.num_pictures}")
+
+
+def _check_depth_options(cfg: DictConfig) -> None:
+    """A weighted ``bev_depth`` needs the batches' LIDAR_TOP points and an encoder that predicts depth: refused
+    before any work without them (the encoder is built alone to ask it)."""
+    weight = (cfg.get("loss") or {}).get("weights", {}).get("bev_depth", 0.0)
+    if not float(weight or 0.0) > 0:
+        return
+    if cfg.data.get("lidar_depth") is not True:
+        raise ConfigError(f"loss.weights.bev_depth={weight} needs data.lidar_depth=true (the LIDAR_TOP points "
+                          "it trains the depth on)")
+    from pipkit import registry
+    from pipkit.losses.multitask import depth_bins
+
+    depth_bins(registry.build("bev_encoder", _container(cfg.model.bev_encoder)), weighted=True)
 
 
 def _original_cwd() -> str | None:

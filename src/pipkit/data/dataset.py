@@ -19,6 +19,7 @@ from pipkit.bases import DatasetBase
 from pipkit.data.bev_rotation import BevRotation, rotate_boxes, rotate_cameras, rotate_xy, yaw_se3
 from pipkit.data.ego_turn import RigWarp, apply_rig_warp, rig_warp
 from pipkit.data.index import Index, MapFiles, load_index
+from pipkit.data.lidar_depth import points_in_images, read_lidar_points
 from pipkit.data.map_vectors import vectorize_map
 from pipkit.data.transforms import (
     PhotometricJitter,
@@ -74,6 +75,10 @@ class NuScenesDataset(DatasetBase):
             process. With ``warp_images`` the cameras are first yawed back on the car and their
             images warped, so the item is seen by an ego turned against the road. Seeded like the
             jitter.
+        lidar_depth: also read the current frame's LIDAR_TOP sweep and give ``gt_depth_uvd``, its points'
+            pixels and depths in every camera (:mod:`pipkit.data.lidar_depth`), in the item's final frame
+            and images (after the resize, the turn and the warp): the targets of an encoder's depth
+            supervision (``loss.weights.bev_depth``). An index without LIDAR_TOP sweeps is a ConfigError.
 
     Items are :class:`Sample`; ``meta`` holds ``sample_token``, ``scene_name``,
     ``timestamp_us``, ``instance_tokens`` [M], ``location``, ``frame_tokens`` [T_h],
@@ -92,6 +97,7 @@ class NuScenesDataset(DatasetBase):
         seed: int = 0,
         jitter: PhotometricJitter | dict[str, float] | None = None,
         bev_rotation: BevRotation | dict[str, float] | None = None,
+        lidar_depth: bool = False,
     ) -> None:
         super().__init__()
         self.index = index if isinstance(index, Index) else load_index(index)
@@ -105,6 +111,14 @@ class NuScenesDataset(DatasetBase):
         self._draws = 0
         self.bev_rotation = BevRotation.from_config(bev_rotation)
         self._maps = MapFiles(self.root)
+        if not isinstance(lidar_depth, bool):
+            raise ConfigError(f"data.lidar_depth must be true or false, got {lidar_depth!r}")
+        self.lidar_depth = lidar_depth
+        if lidar_depth:
+            missing = sum(rec.get("lidar_filename") is None for rec in self.records)
+            if missing:
+                raise ConfigError(f"data.lidar_depth=true but {missing} of the {len(self.records)} {split} samples of "
+                                  f"{self.root} have no LIDAR_TOP sweep")
 
     def __len__(self) -> int:
         return len(self.records)
@@ -176,6 +190,16 @@ class NuScenesDataset(DatasetBase):
             "global_from_ego": global_from_rotated,
         }
 
+    def _depth_points(self, rec: dict[str, Any], img_from_ego: np.ndarray, yaw_rad: float) -> torch.Tensor:
+        """``gt_depth_uvd (P, 4)`` of a record: its LIDAR_TOP points in the ego frame (turned by
+        ``yaw_rad``) projected with the current frame's ``img_from_ego (N_v, 4, 4)``."""
+        points = read_lidar_points(self.root / rec["lidar_filename"])[:, :3].astype(np.float64)
+        ego_from_lidar = rec["ego_from_lidar"].astype(np.float64)
+        if yaw_rad:
+            ego_from_lidar = yaw_se3(yaw_rad) @ ego_from_lidar
+        points_ego = points @ ego_from_lidar[:3, :3].T + ego_from_lidar[:3, 3]
+        return torch.from_numpy(points_in_images(points_ego, img_from_ego, self.image_size))
+
     def __getitem__(self, item: int) -> Sample:
         rec = self.records[item]
         rng = self._rng(item) if self.photometric_aug or self.bev_rotation.enabled else None
@@ -218,4 +242,5 @@ class NuScenesDataset(DatasetBase):
             gt_map_pts=torch.from_numpy(arrays["gt_map_pts"].astype(np.float32)),
             gt_map_labels=torch.from_numpy(arrays["gt_map_labels"].astype(np.int64)),
             meta=meta,
+            gt_depth_uvd=self._depth_points(rec, arrays["img_from_ego"][-1], yaw_rad) if self.lidar_depth else None,
         )

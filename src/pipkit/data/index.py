@@ -46,7 +46,7 @@ from pipkit.data.map_vectors import vectorize_map
 from pipkit.errors import ConfigError, DataError, DataFileError
 from pipkit.geometry import invert_se3, se3, transform_points, yaw_from_rotation
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Bump when the index layout or its semantics change; older caches are then rebuilt."""
 INDEX_MAGIC = "pipkit-index"
 TABLES: tuple[str, ...] = (
@@ -339,6 +339,17 @@ def _frame_pose(nusc, sample: dict) -> np.ndarray:
     raise DataError(f"sample {sample['token']} has neither of {', '.join(REF_CHANNELS)}")
 
 
+def _frame_lidar(nusc, sample: dict) -> tuple[str | None, np.ndarray | None]:
+    """The LIDAR_TOP sweep of a key frame: ``(filename relative to the root, ego_from_lidar (4, 4)
+    float32)``, or ``(None, None)`` for a root without LIDAR_TOP. The sweep's ego frame is the key
+    frame's (:func:`_frame_pose`), so ``ego_from_lidar`` is its calibrated sensor alone."""
+    if "LIDAR_TOP" not in sample["data"]:
+        return None, None
+    sd = nusc.get("sample_data", sample["data"]["LIDAR_TOP"])
+    cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    return sd["filename"], se3(cs["rotation"], cs["translation"]).astype(np.float32)
+
+
 def _frame_cameras(nusc, sample: dict, global_from_ego: np.ndarray, root: Path, check: _JpegCheck):
     """Camera files and calibrations of one key frame.
 
@@ -465,7 +476,8 @@ def _sample_record(
     ``intrinsics`` (T_h, N_v, 3, 3), ``cam_from_ego`` (T_h, N_v, 4, 4), ``global_from_ego``
     (T_h, 4, 4), ``gt_boxes`` (M, 9), ``gt_labels`` (M,), ``gt_future`` (M, T_f, 2),
     ``gt_future_valid`` (M, T_f), ``instance_tokens`` [M], ``gt_map_pts`` (K_m, N_P, 2),
-    ``gt_map_labels`` (K_m,).
+    ``gt_map_labels`` (K_m,), ``lidar_filename`` (the current frame's LIDAR_TOP sweep, relative to
+    the root; None without LIDAR_TOP) and ``ego_from_lidar`` (4, 4) (None likewise).
     """
     cfg = ctx.cfg
     frames, valid = _history(nusc, sample, cfg, ctx.root, ctx.check)
@@ -479,6 +491,7 @@ def _sample_record(
     map_pts, map_labels = vectorize_map(
         ctx.maps(location), global_from_ego, cfg.map_range_m, cfg.map_num_points
     )
+    lidar_filename, ego_from_lidar = _frame_lidar(nusc, sample)
     return {
         "sample_token": sample["token"],
         "scene_name": scene["name"],
@@ -497,6 +510,8 @@ def _sample_record(
         "instance_tokens": instances,
         "gt_map_pts": map_pts,
         "gt_map_labels": map_labels,
+        "lidar_filename": lidar_filename,
+        "ego_from_lidar": ego_from_lidar,
     }
 
 

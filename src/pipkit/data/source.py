@@ -48,6 +48,8 @@ class PIPData:
         photometric_aug: colour jitter on the training split only.
         bev_rotation: turn training samples' ego frame by a yaw (``max_deg``, ``share``:
             :class:`~pipkit.data.bev_rotation.BevRotation`; None: off); training split only.
+        lidar_depth: every split's samples also hold ``gt_depth_uvd``, their LIDAR_TOP points' pixels and
+            depths (:mod:`pipkit.data.lidar_depth`), for an encoder's depth supervision.
         synthetic: a ``SynthConfig`` mapping; the world is generated into
             ``cache_dir/synth-<key>`` on first use and used as the root.
         seed: base seed of the photometric jitter.
@@ -74,6 +76,7 @@ class PIPData:
         num_workers: int = 0,
         photometric_aug: bool = False,
         bev_rotation: Mapping[str, float] | BevRotation | None = None,
+        lidar_depth: bool = False,
         synthetic: Mapping[str, Any] | None = None,
         seed: int = 0,
         train_split: str = "train",
@@ -100,6 +103,9 @@ class PIPData:
         self.num_workers = int(num_workers)
         self.photometric_aug = bool(photometric_aug)
         self.bev_rotation = BevRotation.from_config(bev_rotation)
+        if not isinstance(lidar_depth, bool):
+            raise ConfigError(f"data.lidar_depth must be true or false, got {lidar_depth!r}")
+        self.lidar_depth = lidar_depth
         self.synthetic = dict(synthetic) if synthetic is not None else None
         self.seed = int(seed)
         self.train_split, self.val_split = train_split, val_split
@@ -184,6 +190,7 @@ class PIPData:
             photometric_aug=photometric_aug,
             bev_rotation=bev_rotation,
             seed=self.seed,
+            **({"lidar_depth": True} if self.lidar_depth else {}),
         )
 
     # ------------------------------------------------------------------ dataloaders

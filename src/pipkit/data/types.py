@@ -34,6 +34,9 @@ class Sample:
         gt_map_pts: ``(K_m, N_P, 2)`` float32 vectorized map elements.
         gt_map_labels: ``(K_m,)`` int64 map class (pipkit.data.classes.MAP_CLASSES).
         meta: ``sample_token``, ``scene_name``, ``timestamp_us`` and loader extras.
+        gt_depth_uvd: ``(P, 4)`` float32 rows (camera, u px, v px, depth m) of the current frame's
+            LIDAR_TOP points in its (resized) images (:mod:`pipkit.data.lidar_depth`), the targets of
+            an encoder's depth supervision; None unless the dataset reads them (``data.lidar_depth``).
     """
 
     imgs: torch.Tensor
@@ -46,6 +49,7 @@ class Sample:
     gt_map_pts: torch.Tensor
     gt_map_labels: torch.Tensor
     meta: dict[str, Any] = field(default_factory=dict)
+    gt_depth_uvd: torch.Tensor | None = None
 
 
 STACKED_FIELDS: tuple[str, ...] = ("imgs", "img_from_ego", "ego_from_past")
@@ -57,6 +61,8 @@ LIST_FIELDS: tuple[str, ...] = (
     "gt_map_pts",
     "gt_map_labels",
 )
+OPTIONAL_LIST_FIELDS: tuple[str, ...] = ("gt_depth_uvd",)
+"""Per-sample fields that a dataset may leave None; a batch lists them only when every sample has them."""
 
 
 @dataclass
@@ -70,6 +76,7 @@ class Batch:
         gt_boxes .. gt_map_labels: lists of length B with the per-sample shapes of
             :class:`Sample`.
         meta: list of B dicts.
+        gt_depth_uvd: list of B ``(P_b, 4)`` (see :class:`Sample`), or None when the samples have none.
     """
 
     imgs: torch.Tensor
@@ -82,6 +89,7 @@ class Batch:
     gt_map_pts: list[torch.Tensor]
     gt_map_labels: list[torch.Tensor]
     meta: list[dict[str, Any]]
+    gt_depth_uvd: list[torch.Tensor] | None = None
 
     def __len__(self) -> int:
         return int(self.imgs.shape[0])
@@ -93,7 +101,7 @@ class Batch:
             value = getattr(self, f.name)
             if isinstance(value, torch.Tensor):
                 moved[f.name] = value.to(device, non_blocking=non_blocking)
-            elif f.name in LIST_FIELDS:
+            elif f.name in LIST_FIELDS or (f.name in OPTIONAL_LIST_FIELDS and value is not None):
                 moved[f.name] = [t.to(device, non_blocking=non_blocking) for t in value]
             else:
                 moved[f.name] = value
@@ -106,6 +114,9 @@ def collate_samples(samples: list[Sample]) -> Batch:
         raise ValueError("collate_samples needs at least one sample")
     stacked = {name: torch.stack([getattr(s, name) for s in samples]) for name in STACKED_FIELDS}
     listed = {name: [getattr(s, name) for s in samples] for name in LIST_FIELDS}
+    for name in OPTIONAL_LIST_FIELDS:
+        values = [getattr(s, name) for s in samples]
+        listed[name] = values if all(v is not None for v in values) else None
     return Batch(**stacked, **listed, meta=[s.meta for s in samples])
 
 
@@ -113,4 +124,7 @@ def batch_item(batch: Batch, i: int) -> Sample:
     """Sample ``i`` of a collated batch (the inverse of :func:`collate_samples` for one item)."""
     stacked = {name: getattr(batch, name)[i] for name in STACKED_FIELDS}
     listed = {name: getattr(batch, name)[i] for name in LIST_FIELDS}
+    for name in OPTIONAL_LIST_FIELDS:
+        values = getattr(batch, name)
+        listed[name] = values[i] if values is not None else None
     return Sample(**stacked, **listed, meta=batch.meta[i])
