@@ -54,7 +54,7 @@ def collect(model, loader, samples: int) -> dict[str, torch.Tensor]:
         with torch.no_grad():
             for batch in loader:
                 seen.clear()
-                bev, history = model.encode_with_history(batch)
+                bev, history, _ = model.encode_with_history(batch)
                 layer = seen["layer"].transpose(1, 2).reshape(bev.shape)
                 prev = seen.get("prev")
                 prev = layer if prev is None else prev.transpose(1, 2).reshape(bev.shape)

@@ -424,6 +424,28 @@ def test_a_bad_bev_rotation_is_one_line_before_any_work(override: str, needle: s
     assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
 
 
+@pytest.mark.parametrize(
+    ("overrides", "needle"),
+    [
+        (["loss.weights.bev_depth=1.0"],
+         "loss.weights.bev_depth=1.0 needs data.lidar_depth=true (the LIDAR_TOP points it trains the depth on)"),
+        (["loss.weights.bev_depth=1.0", "data.lidar_depth=true"],
+         "loss.weights.bev_depth > 0 needs a bev_encoder that predicts depth (model/bev_encoder=lss "
+         "model.bev_encoder.depth_supervision=true)"),
+    ],
+    ids=["without-lidar-points", "encoder-without-depth"],
+)
+def test_a_bad_depth_setup_is_one_line_before_training(overrides: list[str], needle: str, tmp_path: Path,
+                                                       tiny_synth_root: Path, monkeypatch: pytest.MonkeyPatch,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    """A weighted bev_depth without the LIDAR_TOP points, or with an encoder that predicts no depth (the demo's
+    bevformer), is named in one line before a checkpoint is written."""
+    out = pipkit_in_process("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, *overrides,
+                            cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)
+    assert_one_line_error(out, needle)
+    assert not list((tmp_path / "outputs").rglob("*.ckpt"))
+
+
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it
 def test_train_fast_dev_run_predicts_and_draws(tmp_path: Path, tiny_synth_root: Path) -> None:
     """debug=fdr runs one batch through fit and predict and writes a prediction picture."""

@@ -11,6 +11,7 @@ weights:
   det_heatmap: 1.0 # BEV centre heatmap; used only with model.det_head.query_init=heatmap
   det_vel_map: 0.2 # dense BEV velocity at GT centres; used only with model.det_head.dense_velocity=true
   det_vel_shift: 1.0 # cross-entropy of the velocity shift logits at GT centres; used only with model.det_head.velocity_cost_volume=true
+  bev_depth: 0.0   # depth of the lifted image cells against the LIDAR_TOP points (BEVDepth); needs model.bev_encoder.depth_supervision=true (lss) and data.lidar_depth=true
 focal_alpha: 0.25
 focal_gamma: 2.0
 det:                 # options of the detection loss (pipkit.losses.det_map.DetLoss)

@@ -37,8 +37,12 @@ class BEVEncoder(nn.Module):
     of the grid covers ego x increasing with i, column j ego y increasing with j.
 
     :meth:`forward_with_history` also gives the previous frame's BEV aligned to the current ego
-    frame, for heads that compare the two frames.
+    frame, for heads that compare the two frames. An encoder whose ``predicts_depth`` is True (lss
+    with ``depth_supervision``) also has :meth:`forward_with_depth`, which gives the current frame's
+    per-pixel depth logits with its BEV, for the ``bev_depth`` loss term.
     """
+
+    predicts_depth: bool = False
 
     def forward_with_history(
         self,
@@ -48,19 +52,42 @@ class BEVEncoder(nn.Module):
         image_size_hw: Sequence[int],
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(bev, history_bev)``, both ``(B, C, H_bev, W_bev)``: the current frame's BEV and the
-        previous frame's, warped into the current ego frame. By default the previous frame's BEV
-        is this encoder's BEV of that frame alone (one more pass, without gradients); with T_h = 1
-        it is the current BEV. An encoder that already builds it (bevformer) returns its own."""
+        previous frame's, warped into the current ego frame (:meth:`previous_bev`). An encoder that
+        already builds the latter (bevformer) returns its own."""
+        bev = self(feats, img_from_ego, ego_from_past, image_size_hw)
+        return bev, self.previous_bev(feats, img_from_ego, ego_from_past, image_size_hw, current=bev)
+
+    def previous_bev(
+        self,
+        feats: list[torch.Tensor],
+        img_from_ego: torch.Tensor,
+        ego_from_past: torch.Tensor,
+        image_size_hw: Sequence[int],
+        current: torch.Tensor,
+    ) -> torch.Tensor:
+        """The previous frame's BEV alone (one more pass of this encoder, without gradients), warped
+        into the current ego frame, ``(B, C, H_bev, W_bev)``; with T_h = 1 it is ``current``, the
+        current frame's BEV."""
         from pipkit.models.bev.grid import warp_bev
 
-        bev = self(feats, img_from_ego, ego_from_past, image_size_hw)
         if feats[0].shape[1] == 1:
-            return bev, bev
+            return current
         with torch.no_grad():
             own_pose = torch.eye(4, dtype=ego_from_past.dtype, device=ego_from_past.device)
             prev = self([f[:, -2:-1] for f in feats], img_from_ego[:, -2:-1],
                         own_pose.expand(ego_from_past.shape[0], 1, 4, 4), image_size_hw)
-            return bev, warp_bev(prev, ego_from_past[:, -2], self.bev_range_m)
+            return warp_bev(prev, ego_from_past[:, -2], self.bev_range_m)
+
+    def forward_with_depth(
+        self,
+        feats: list[torch.Tensor],
+        img_from_ego: torch.Tensor,
+        ego_from_past: torch.Tensor,
+        image_size_hw: Sequence[int],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(bev, depth_logits (B, N_v, D, h, w))``: the BEV and the current frame's depth logits over
+        the encoder's ``depth_bins_m`` on the lifted feature level. Only where ``predicts_depth``."""
+        raise NotImplementedError(f"{type(self).__name__} predicts no depth (predicts_depth=False)")
 
 
 class DetHead(nn.Module):

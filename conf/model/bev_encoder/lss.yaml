@@ -10,3 +10,4 @@ num_layers: 2                              # conv3x3 + BatchNorm + ReLU blocks o
 dropout: 0.0                               # on the BEV conv's output
 temporal: true                             # fuse the history frames' BEVs, warped into the current ego frame
 history_grad: true                         # false: history frames lifted without gradients (cheaper)
+depth_supervision: false                   # true: the model also returns the current frame's depth logits, for loss.weights.bev_depth (with data.lidar_depth=true)

@@ -1,14 +1,16 @@
 """PIP's one multi-task loss.
 
     L = λ1 det_cls + λ2 det_reg + λ3 map_cls + λ4 map_reg + λ5 mot_reg + λ_m mode_cls (+ map_dir)
-        (+ λ_h det_heatmap) (+ map_seg, the map head's BEV segmentation)
+        (+ λ_h det_heatmap) (+ map_seg, the map head's BEV segmentation) (+ bev_depth)
 
 with the paper's defaults λ1..λ5 = 0.8, 0.1, 0.8, 0.4, 0.2 in ``loss.weights``. A trajectory
 decoder may add terms of its own (``TrajDecoder.loss_terms``, e.g. a goal decoder's goal
 classification); they belong to the motion task, take their weight from ``loss.weights`` or
 else the decoder's ``default_loss_weights``. ``det_heatmap``
 is produced only by detection heads that pick their queries from a BEV heatmap
-(``model.det_head.query_init=heatmap``); for other heads its weight has no effect. A task whose
+(``model.det_head.query_init=heatmap``); for other heads its weight has no effect. ``bev_depth``
+(:mod:`pipkit.losses.depth`) trains the depth of an encoder that predicts it, on the batch's LIDAR_TOP
+points; it belongs to no task (the encoder serves them all) and needs ``data.lidar_depth``. A task whose
 weights are all 0 is switched off: its terms are neither computed nor logged (the paper's
 multi-task ablation). A weighted task whose head the model lacks is a ConfigError at
 construction. The motion loss needs the detection matching, so detection is matched
@@ -27,7 +29,8 @@ import torch
 from torch import nn
 
 from pipkit.data.types import Batch
-from pipkit.errors import ConfigError
+from pipkit.errors import ConfigError, DataError
+from pipkit.losses.depth import depth_loss
 from pipkit.losses.det_map import DetLoss, MapLoss
 from pipkit.losses.map_raster import map_segmentation_loss
 from pipkit.losses.motion import ANCHOR_FRAMES, ASSIGNMENTS, check_mode_assignment, motion_loss
@@ -38,7 +41,9 @@ TASK_TERMS: dict[str, tuple[str, ...]] = {
     "map": ("map_cls", "map_reg", "map_dir", "map_seg"),
     "motion": ("mot_reg", "mode_cls"),
 }
-TERMS: tuple[str, ...] = tuple(t for terms in TASK_TERMS.values() for t in terms)
+ENCODER_TERMS: tuple[str, ...] = ("bev_depth",)
+"""Terms that train the BEV encoder alone: computed whenever weighted, whatever tasks are on."""
+TERMS: tuple[str, ...] = tuple(t for terms in TASK_TERMS.values() for t in terms) + ENCODER_TERMS
 AUXILIARY_TERMS: frozenset[str] = frozenset({"det_heatmap", "det_vel_map", "det_vel_shift", "map_seg"})
 """Terms that train a part of a task but do not switch the task on: with det_cls = det_reg = 0
 detection is off whatever the det_heatmap weight (the multi-task ablation needs no extra key)."""
@@ -113,6 +118,7 @@ class MultiTaskLoss(nn.Module):
             self.map_loss = MapLoss(model.map_range_m, **focal, **map_args) if self.active["map"] else None
         self.focal = focal
         self.seg_bev_range_m = _map_segmentation_range(model.map_head, self.weights["map_seg"] > 0 and self.active["map"])
+        self.depth_bins_m = depth_bins(getattr(model, "bev_encoder", None), self.weights["bev_depth"] > 0)
         self.mode_assignment, anchors = check_motion_options(dict(motion or {}), int(getattr(model, "num_modes", 0)))
         self.anchor_frame = _anchor_frame(dict(motion or {}), getattr(model, "traj_decoder", None))
         self.register_buffer("anchors_m", anchors, persistent=False)
@@ -135,11 +141,24 @@ class MultiTaskLoss(nn.Module):
             if self.seg_bev_range_m is not None:
                 terms["map_seg"] = map_segmentation_loss(out.map_bev_seg, batch.gt_map_pts, batch.gt_map_labels,
                                                          self.seg_bev_range_m, **self.focal)
+        if self.depth_bins_m is not None:
+            terms.update(self._depth_terms(out, batch))
         if self.active["motion"]:
             terms.update(motion_loss(out.traj, out.mode_logits, assignment, batch, decoder=self._decoder_box[0],
                                      extras=out.extras, mode_assignment=self.mode_assignment,
                                      anchors_m=self.anchors_m, anchor_frame=self.anchor_frame))
         return self.combine(terms)
+
+    def _depth_terms(self, out: PIPOutput, batch: Batch) -> dict[str, torch.Tensor]:
+        """``{"bev_depth": ...}``; a training batch without depth points is a DataError, an evaluation
+        batch without them (``pipkit eval`` without ``data.lidar_depth``) gives no term."""
+        if batch.gt_depth_uvd is None:
+            if self.training:
+                raise DataError("loss.weights.bev_depth > 0 but the batch has no LIDAR_TOP depth points "
+                                "(gt_depth_uvd); set data.lidar_depth=true")
+            return {}
+        return {"bev_depth": depth_loss(out.bev_depth_logits, batch.gt_depth_uvd, tuple(batch.imgs.shape[-2:]),
+                                        self.depth_bins_m)}
 
     def combine(self, terms: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Raw terms -> logged dict with the weighted terms and the total."""
@@ -168,6 +187,17 @@ def _map_segmentation_range(map_head: nn.Module | None, weighted: bool) -> tuple
         raise ConfigError("loss.weights.map_seg > 0 needs a map head with bev_segmentation=true "
                           "(model.map_head.bev_segmentation=true)")
     return tuple(float(v) for v in map_head.bev_range_m)
+
+
+def depth_bins(bev_encoder: nn.Module | None, weighted: bool) -> tuple[float, ...] | None:
+    """The encoder's ``depth_bins_m`` that ``bev_depth`` bins the LIDAR_TOP depths into, or None where the
+    term is off; a weighted ``bev_depth`` with an encoder that predicts no depth is a ConfigError."""
+    if not weighted:
+        return None
+    if not getattr(bev_encoder, "predicts_depth", False):
+        raise ConfigError("loss.weights.bev_depth > 0 needs a bev_encoder that predicts depth "
+                          "(model/bev_encoder=lss model.bev_encoder.depth_supervision=true)")
+    return tuple(float(v) for v in bev_encoder.depth_bins_m)
 
 
 def _velocity_shift(det_head: nn.Module | None) -> dict[str, float] | None:

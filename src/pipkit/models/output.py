@@ -40,6 +40,8 @@ class PIPOutput:
         map_pts_aux: ``(L_map, B, N_aux, N_P, 2)`` their points; None otherwise.
         map_bev_seg: ``(B, 3, H_bev, W_bev)`` BEV segmentation logits of a map head with
             ``bev_segmentation`` (the GT polylines drawn into the BEV grid, term ``map_seg``); None otherwise.
+        bev_depth_logits: ``(B, N_v, D, h, w)`` the current frame's depth logits of an encoder that
+            predicts depth (``lss`` with ``depth_supervision``; term ``bev_depth``); None otherwise.
         traj: ``(B, N_A, K, T_f, 2)`` per-step offsets (metres) of each mode; cumulated and
             started at the predicted box centre at inference.
         mode_logits: ``(B, N_A, K)``.
@@ -62,6 +64,7 @@ class PIPOutput:
     map_logits_aux: torch.Tensor | None = None
     map_pts_aux: torch.Tensor | None = None
     map_bev_seg: torch.Tensor | None = None
+    bev_depth_logits: torch.Tensor | None = None
     traj: torch.Tensor | None = None
     mode_logits: torch.Tensor | None = None
     motion_map_attn: torch.Tensor | None = None

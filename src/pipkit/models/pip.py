@@ -143,9 +143,15 @@ class PIP(nn.Module):
             if got != tuple(shape):
                 raise DataError(f"batch field {name} has shape {got}, expected {tuple(shape)}")
 
-    def encode_with_history(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor | None]:
+    @property
+    def wants_depth(self) -> bool:
+        """Whether the BEV encoder returns depth logits for the ``bev_depth`` term."""
+        return bool(getattr(self.bev_encoder, "predicts_depth", False))
+
+    def encode_with_history(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Images -> (the current frame's BEV (B, C, H_bev, W_bev), the aligned previous-frame BEV
-        when the det head needs it, else None)."""
+        when the det head needs it, else None, the current frame's depth logits (B, N_v, D, h, w)
+        when the encoder predicts depth, else None)."""
         b, t, v = batch.imgs.shape[:3]
         if t > 1 and not getattr(self.bev_encoder, "history_grad", True):
             # History frames feed only the (gradient-free) history BEVs: skip their backward.
@@ -157,12 +163,19 @@ class PIP(nn.Module):
             feats = self._features(batch.imgs)
         return self.bev_from_features(feats, batch)
 
-    def bev_from_features(self, feats: list[torch.Tensor], batch: Batch) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Backbone levels -> (BEV, aligned history BEV or None), see :meth:`encode_with_history`."""
+    def bev_from_features(
+        self, feats: list[torch.Tensor], batch: Batch
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """Backbone levels -> (BEV, aligned history BEV or None, depth logits or None), see
+        :meth:`encode_with_history`."""
         args = (feats, batch.img_from_ego, batch.ego_from_past, tuple(batch.imgs.shape[-2:]))
+        if self.wants_depth:
+            bev, depth_logits = self.bev_encoder.forward_with_depth(*args)
+            history = self.bev_encoder.previous_bev(*args, current=bev) if self.wants_history_bev else None
+            return bev, history, depth_logits
         if self.wants_history_bev:
-            return self.bev_encoder.forward_with_history(*args)
-        return self.bev_encoder(*args), None
+            return (*self.bev_encoder.forward_with_history(*args), None)
+        return self.bev_encoder(*args), None, None
 
     def run_det_head(self, bev: torch.Tensor, history_bev: torch.Tensor | None) -> dict | None:
         """The det head's outputs (None without one), given the history BEV when it needs it."""
@@ -178,8 +191,8 @@ class PIP(nn.Module):
 
     def forward(self, batch: Batch) -> PIPOutput:
         self.check_batch(batch)
-        bev, history_bev = self.encode_with_history(batch)
-        out = PIPOutput()
+        bev, history_bev, depth_logits = self.encode_with_history(batch)
+        out = PIPOutput(bev_depth_logits=depth_logits)
         det = self.run_det_head(bev, history_bev)
         maps = self.map_head(bev) if self.map_head is not None else None
         if det is not None:

@@ -165,18 +165,54 @@ class LiftedBEVEncoder(BEVEncoder):
         rest are the history frames' lifted BEVs warped into the current ego frame and averaged
         (zeros when T_h = 1). Arguments as in :meth:`forward`.
         """
+        return self._lift_frames(feats, img_from_ego, ego_from_past, image_size_hw, with_depth=False)[0]
+
+    def _lift_frames(
+        self,
+        feats: list[torch.Tensor],
+        img_from_ego: torch.Tensor,
+        ego_from_past: torch.Tensor,
+        image_size_hw: Sequence[int],
+        with_depth: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """:meth:`lift_frames`' output and, with ``with_depth``, the current frame's depth logits
+        (:meth:`lift_with_depth`), else None."""
         f = self._check_inputs(feats, img_from_ego, ego_from_past)
         b, t_h = f.shape[:2]
-        current = self.lift(f[:, -1], img_from_ego[:, -1], image_size_hw)
+        if with_depth:
+            current, depth_logits = self.lift_with_depth(f[:, -1], img_from_ego[:, -1], image_size_hw)
+        else:
+            current, depth_logits = self.lift(f[:, -1], img_from_ego[:, -1], image_size_hw), None
         if not self.temporal:
-            return current
+            return current, depth_logits
         if t_h == 1:
-            return torch.cat([current, torch.zeros_like(current)], dim=1)
+            return torch.cat([current, torch.zeros_like(current)], dim=1), depth_logits
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.history_grad):
             past = self.lift(f[:, :-1].flatten(0, 1), img_from_ego[:, :-1].flatten(0, 1), image_size_hw)
             aligned = warp_bev(past, ego_from_past[:, :-1].flatten(0, 1), self.bev_range_m)
             history = aligned.view(b, t_h - 1, *aligned.shape[1:]).mean(1)
-        return torch.cat([current, history], dim=1)
+        return torch.cat([current, history], dim=1), depth_logits
+
+    def lift_with_depth(
+        self, feats: torch.Tensor, img_from_ego: torch.Tensor, image_size_hw: Sequence[int]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`lift` and the depth logits ``(N, N_v, D, h, w)`` behind it; only for an encoder whose
+        ``predicts_depth`` is True."""
+        raise NotImplementedError(f"{type(self).__name__} predicts no depth")
+
+    def forward_with_depth(
+        self,
+        feats: list[torch.Tensor],
+        img_from_ego: torch.Tensor,
+        ego_from_past: torch.Tensor,
+        image_size_hw: Sequence[int],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(bev, depth_logits (B, N_v, D, h, w))``: :meth:`forward` and the current frame's depth
+        logits (see :meth:`pipkit.bases.BEVEncoder.forward_with_depth`)."""
+        if not self.predicts_depth:
+            return super().forward_with_depth(feats, img_from_ego, ego_from_past, image_size_hw)
+        x, depth_logits = self._lift_frames(feats, img_from_ego, ego_from_past, image_size_hw, with_depth=True)
+        return self.dropout(self.bev_conv(x)), depth_logits
 
     def forward(
         self,
@@ -258,6 +294,10 @@ class LSSEncoder(LiftedBEVEncoder):
         temporal: fuse the history frames' aligned BEVs (see the module docstring).
         history_grad: backpropagate through the history frames' lifts (True) or lift them
             without gradients (False: cheaper; the history images then get no gradient).
+        depth_supervision: the model also returns the current frame's depth logits
+            (``bev_depth_logits``, :meth:`forward_with_depth`) for the ``bev_depth`` loss term, which
+            trains them on the LIDAR_TOP points (BEVDepth's explicit depth supervision, training
+            only: the model still reads cameras alone).
     """
 
     owner = "lss"
@@ -275,6 +315,7 @@ class LSSEncoder(LiftedBEVEncoder):
         dropout: float = 0.0,
         temporal: bool = True,
         history_grad: bool = True,
+        depth_supervision: bool = False,
     ) -> None:
         bins = tuple(float(v) for v in depth_bins_m)
         if len(bins) != 3 or not (0.0 < bins[0] < bins[1] and bins[2] > 0.0):
@@ -304,11 +345,15 @@ class LSSEncoder(LiftedBEVEncoder):
         self.register_buffer("depths_m", depth_bin_centers(bins).float(), persistent=False)
         self.num_depth_bins = int(self.depths_m.numel())
         self.depth_head = nn.Conv2d(self.embed_dims, self.num_depth_bins + self.lift_channels, 1)
+        if not isinstance(depth_supervision, bool):
+            raise ValueError(f"lss: depth_supervision must be true or false, got {depth_supervision!r}")
+        self.predicts_depth = depth_supervision
 
     def depth_and_context(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(M, C, h, w)`` -> depth probabilities ``(M, D, h, w)`` and context ``(M, C_ctx, h, w)``."""
+        """``(M, C, h, w)`` -> depth logits ``(M, D, h, w)`` (softmax over D: the depth distribution)
+        and context ``(M, C_ctx, h, w)``."""
         out = self.depth_head(x)
-        return out[:, : self.num_depth_bins].softmax(dim=1), out[:, self.num_depth_bins :]
+        return out[:, : self.num_depth_bins], out[:, self.num_depth_bins :]
 
     def splat_index(
         self, img_from_ego: torch.Tensor, feat_hw: Sequence[int], image_size_hw: Sequence[int]
@@ -334,17 +379,25 @@ class LSSEncoder(LiftedBEVEncoder):
     ) -> torch.Tensor:
         """Lift-splat of N frames: ``feats (N, N_v, C, h, w)``, ``img_from_ego (N, N_v, 4, 4)`` ->
         ``(N, context_channels, H_bev, W_bev)`` sum-pooled frustum features, in each frame's ego."""
+        return self.lift_with_depth(feats, img_from_ego, image_size_hw)[0]
+
+    def lift_with_depth(
+        self, feats: torch.Tensor, img_from_ego: torch.Tensor, image_size_hw: Sequence[int]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`lift` and its depth logits ``(N, N_v, D, h, w)`` over :attr:`depths_m`."""
         n, n_v, c, h, w = feats.shape
         h_bev, w_bev = self.bev_shape
-        depth, context = self.depth_and_context(feats.reshape(n * n_v, c, h, w))
+        depth_logits, context = self.depth_and_context(feats.reshape(n * n_v, c, h, w))
         index, keep = self.splat_index(img_from_ego, (h, w), image_size_hw)
         acc = torch.promote_types(feats.dtype, torch.float32)
-        depth = depth.reshape(n, n_v, self.num_depth_bins, h, w).to(acc) * keep.to(acc)
+        depth_logits = depth_logits.reshape(n, n_v, self.num_depth_bins, h, w)
+        depth = depth_logits.to(acc).softmax(dim=2) * keep.to(acc)
         context = context.reshape(n, n_v, 1, self.lift_channels, h, w).to(acc)
         frustum = depth.unsqueeze(-1) * context.permute(0, 1, 2, 4, 5, 3)  # (N, N_v, D, h, w, C_ctx)
         bev = frustum.new_zeros(n * h_bev * w_bev, self.lift_channels)
         bev = bev.index_add(0, index.flatten(), frustum.reshape(-1, self.lift_channels))
-        return bev.view(n, h_bev, w_bev, self.lift_channels).permute(0, 3, 1, 2).contiguous().to(feats.dtype)
+        bev = bev.view(n, h_bev, w_bev, self.lift_channels).permute(0, 3, 1, 2).contiguous().to(feats.dtype)
+        return bev, depth_logits
 
 
 __all__ = ["LSSEncoder", "LiftedBEVEncoder", "bev_conv", "depth_bin_centers", "frustum_points_ego"]
