@@ -507,7 +507,11 @@ def _check_depth_options(cfg: DictConfig) -> None:
     """A weighted ``bev_depth`` needs the batches' LIDAR_TOP points and an encoder that predicts depth: refused
     before any work without them (the encoder is built alone to ask it)."""
     weight = (cfg.get("loss") or {}).get("weights", {}).get("bev_depth", 0.0)
-    if not float(weight or 0.0) > 0:
+    try:
+        weighted = float(weight or 0.0) > 0
+    except (TypeError, ValueError):
+        return  # not a number: the loss names it when it is built
+    if not weighted:
         return
     if cfg.data.get("lidar_depth") is not True:
         raise ConfigError(f"loss.weights.bev_depth={weight} needs data.lidar_depth=true (the LIDAR_TOP points "
