@@ -283,7 +283,10 @@ class DETRDetHead(DetHead):
             the content is the BEV read bilinearly at the finer cell's centre, the same values as the
             interpolated BEV's (:func:`~pipkit.models.bev.grid.sample_bev`). Unlike interpolated
             logits, whose local maxima can only sit at coarse cells, each finer cell has its own
-            logit, so two objects in neighbouring coarse cells keep two peaks.
+            logit, so two objects in neighbouring coarse cells keep two peaks. On the demo it costs the
+            head what u = 1 does, but neighbouring fine cells of one object peak together and split its
+            score: det mAP 0.064 against 0.112 after 1,200 steps (docs/experiments.md, "Depth from the
+            LIDAR_TOP points for LSS").
         peak_mode: how the peaks are NMS-ed: ``"per_class"``, ``"per_cell"`` or
             ``"class_agnostic"`` (:func:`heatmap_peaks`).
         peak_score: what ``det_query_scores`` holds for the post-processing to fuse with the class
