@@ -446,6 +446,18 @@ def test_a_bad_depth_setup_is_one_line_before_training(overrides: list[str], nee
     assert not list((tmp_path / "outputs").rglob("*.ckpt"))
 
 
+def test_train_with_depth_supervised_lss(tmp_path: Path, tiny_synth_root: Path, monkeypatch: pytest.MonkeyPatch,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """`pipkit train` as a user types the README's depth supervision: LSS with depth_supervision, the LIDAR_TOP
+    points read by the data module, bev_depth weighted; one train and one val batch log its term."""
+    out = pipkit_in_process("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "debug=fdr",
+                            "predict_after_fit=false", "model/bev_encoder=lss", "model.bev_encoder.depth_supervision=true",
+                            "data.lidar_depth=true", "loss.weights.bev_depth=1.0", cwd=tmp_path, monkeypatch=monkeypatch,
+                            capsys=capsys)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "loss/bev_depth_epoch" in out.stdout and "val/loss/bev_depth" in out.stdout
+
+
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it
 def test_train_fast_dev_run_predicts_and_draws(tmp_path: Path, tiny_synth_root: Path) -> None:
     """debug=fdr runs one batch through fit and predict and writes a prediction picture."""
