@@ -19,7 +19,7 @@ from pipkit.bases import DatasetBase
 from pipkit.data.bev_rotation import BevRotation, rotate_boxes, rotate_cameras, rotate_xy, yaw_se3
 from pipkit.data.ego_turn import RigWarp, apply_rig_warp, rig_warp
 from pipkit.data.index import Index, MapFiles, load_index
-from pipkit.data.lidar_depth import points_in_images, read_lidar_points
+from pipkit.data.lidar_depth import check_lidar_depth, points_in_images, read_lidar_points
 from pipkit.data.map_vectors import vectorize_map
 from pipkit.data.transforms import (
     PhotometricJitter,
@@ -111,9 +111,7 @@ class NuScenesDataset(DatasetBase):
         self._draws = 0
         self.bev_rotation = BevRotation.from_config(bev_rotation)
         self._maps = MapFiles(self.root)
-        if not isinstance(lidar_depth, bool):
-            raise ConfigError(f"data.lidar_depth must be true or false, got {lidar_depth!r}")
-        self.lidar_depth = lidar_depth
+        self.lidar_depth = check_lidar_depth(lidar_depth)
         if lidar_depth:
             missing = sum(rec.get("lidar_filename") is None for rec in self.records)
             if missing:

@@ -21,12 +21,19 @@ from pathlib import Path
 
 import numpy as np
 
-from pipkit.errors import DataFileError
+from pipkit.errors import ConfigError, DataFileError
 
 LIDAR_POINT_FIELDS = 5
 """Floats per point of a nuScenes LIDAR_TOP ``.pcd.bin``: x, y, z, intensity, ring."""
 DEPTH_UVD_COLUMNS: tuple[str, ...] = ("camera", "u_px", "v_px", "depth_m")
 """Columns of :func:`points_in_images`' rows (and of ``Sample.gt_depth_uvd``)."""
+
+
+def check_lidar_depth(value: object) -> bool:
+    """``data.lidar_depth`` checked: a bool, else a ConfigError naming the key."""
+    if not isinstance(value, bool):
+        raise ConfigError(f"data.lidar_depth must be true or false, got {value!r}")
+    return value
 
 
 def read_lidar_points(path: str | Path) -> np.ndarray:
@@ -69,4 +76,4 @@ def points_in_images(
     return np.stack([cam, u[cam, idx], v[cam, idx], depth[cam, idx]], axis=1).astype(np.float32).reshape(-1, 4)
 
 
-__all__ = ["DEPTH_UVD_COLUMNS", "LIDAR_POINT_FIELDS", "points_in_images", "read_lidar_points"]
+__all__ = ["DEPTH_UVD_COLUMNS", "LIDAR_POINT_FIELDS", "check_lidar_depth", "points_in_images", "read_lidar_points"]

@@ -21,6 +21,7 @@ from torch.utils.data import DataLoader, Subset
 from pipkit import registry
 from pipkit.data.bev_rotation import BevRotation
 from pipkit.data.index import Index, IndexConfig, Progress, build_index, index_path, load_index
+from pipkit.data.lidar_depth import check_lidar_depth
 from pipkit.data.types import collate_samples
 from pipkit.errors import ConfigError, DataError
 
@@ -103,9 +104,7 @@ class PIPData:
         self.num_workers = int(num_workers)
         self.photometric_aug = bool(photometric_aug)
         self.bev_rotation = BevRotation.from_config(bev_rotation)
-        if not isinstance(lidar_depth, bool):
-            raise ConfigError(f"data.lidar_depth must be true or false, got {lidar_depth!r}")
-        self.lidar_depth = lidar_depth
+        self.lidar_depth = check_lidar_depth(lidar_depth)
         self.synthetic = dict(synthetic) if synthetic is not None else None
         self.seed = int(seed)
         self.train_split, self.val_split = train_split, val_split

@@ -20,6 +20,8 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
+from pipkit.models.bev.lss import depth_bin_centers
+
 
 def depth_bin_targets(
     depth_uvd: Sequence[torch.Tensor],
@@ -41,8 +43,8 @@ def depth_bin_targets(
         ``target (B, N_v, h, w)`` long, the bin of the cell's nearest point (0 where not scored), and
         ``valid (B, N_v, h, w)`` bool, the cells that are scored.
     """
-    d_min, d_max, step = (float(v) for v in depth_bins_m)
-    num_bins = math.ceil((d_max - d_min) / step - 1e-9)
+    d_min, _, step = (float(v) for v in depth_bins_m)
+    num_bins = len(depth_bin_centers(depth_bins_m))
     h, w = int(feat_hw[0]), int(feat_hw[1])
     img_h, img_w = float(image_size_hw[0]), float(image_size_hw[1])
     b = len(depth_uvd)
@@ -72,8 +74,7 @@ def depth_loss(
     """Mean cross-entropy of ``depth_logits (B, N_v, D, h, w)`` against :func:`depth_bin_targets` over
     the scored cells; a scalar (0 with a gradient path when no cell is scored)."""
     b, n_v, num_bins, h, w = depth_logits.shape
-    d_min, d_max, step = (float(v) for v in depth_bins_m)
-    expected = math.ceil((d_max - d_min) / step - 1e-9)
+    expected = len(depth_bin_centers(depth_bins_m))
     if num_bins != expected:
         raise ValueError(f"bev_depth: the depth logits have {num_bins} bins, depth_bins_m {list(depth_bins_m)} "
                          f"gives {expected}")
