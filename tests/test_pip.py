@@ -14,7 +14,7 @@ from pipkit.geometry import rig_img_from_ego
 from pipkit.losses.multitask import MultiTaskLoss
 from pipkit.models.postprocess import postprocess
 from pipkit.tasks import build_module
-from pipkit.training.module import NonFiniteLossError
+from pipkit.training.module import NonFiniteLossError, PIPModule
 
 H, W, T_H, N_V, T_F = 64, 112, 2, 6, 12
 TINY = [
@@ -329,3 +329,50 @@ def test_velocity_history_hands_the_aligned_previous_bev_to_the_det_head(encoder
     head = module.model.det_head.velocity_map_head
     trained = [head.log_inv_temperature, *head.correction[-1].parameters()] if cost_volume else list(head.parameters())
     assert all(p.grad is not None and p.grad.any() for p in trained)
+
+
+class _LoggedByLightning(PIPModule):
+    """The reference: every training term through Lightning's own ``log(on_step=True, on_epoch=True)``."""
+
+    def on_train_batch_end(self, outputs, batch, batch_idx) -> None:
+        logged = {**outputs["losses"], "train/loss": outputs["losses"]["loss/total"]}
+        self.log_dict(logged, batch_size=len(batch), on_step=True, on_epoch=True)
+
+    def on_train_epoch_end(self) -> None:
+        pass
+
+
+def _csv_rows(module: PIPModule, tmp_path, log_every_n_steps: int) -> list[dict[str, float]]:
+    """Train 2 epochs of batches of 2, 2 and 1 samples; the rows of metrics.csv (empty cells left out)."""
+    import csv
+
+    from lightning.pytorch.loggers import CSVLogger
+
+    loader = DataLoader(_Samples([sample(20 + i) for i in range(5)]), batch_size=2, collate_fn=collate_samples)
+    logger = CSVLogger(tmp_path, name="csv")
+    trainer = L.Trainer(max_epochs=2, logger=logger, log_every_n_steps=log_every_n_steps, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False, accelerator="cpu")
+    trainer.fit(module, train_dataloaders=loader)
+    with open(f"{logger.log_dir}/metrics.csv") as f:
+        return [{k: float(v) for k, v in row.items() if v != ""} for row in csv.DictReader(f)]
+
+
+@pytest.mark.parametrize("log_every_n_steps", [1, 2], ids=["every-step", "every-2nd-step"])
+def test_training_losses_log_as_lightning_would(tmp_path, log_every_n_steps: int) -> None:
+    """PIPModule sums the training terms itself and hands Lightning only the steps its loggers write
+    (bench/bench_logging.py: Lightning's log costs ~0.45 ms a key). The CSV rows (keys ``<term>_step``
+    / ``<term>_epoch``, steps, values, the batch-size-weighted epoch means over batches of 2, 2, 1)
+    equal those of the same training logged by Lightning's own ``on_step=True, on_epoch=True``."""
+    rows = {}
+    for name, cls in (("pipkit", PIPModule), ("lightning", _LoggedByLightning)):
+        torch.manual_seed(3)
+        module = cls(**{k: v for k, v in build_module(compose("train", TINY)).hparams.items()})
+        rows[name] = _csv_rows(module, tmp_path / name, log_every_n_steps)
+    assert [sorted(r) for r in rows["pipkit"]] == [sorted(r) for r in rows["lightning"]]
+    for mine, theirs in zip(rows["pipkit"], rows["lightning"], strict=True):
+        assert mine == pytest.approx(theirs, rel=1e-6, abs=1e-9)
+    step_rows = [r for r in rows["pipkit"] if "loss/total_step" in r]
+    epoch_rows = [r for r in rows["pipkit"] if "loss/total_epoch" in r]
+    assert [int(r["step"]) for r in step_rows] == list(range(log_every_n_steps - 1, 6, log_every_n_steps))
+    assert len(epoch_rows) == 2 and {"loss/det_cls_epoch", "loss_weighted/mot_reg_epoch", "train/loss_epoch"} <= set(
+        epoch_rows[0])

@@ -70,6 +70,8 @@ class PIPModule(L.LightningModule):
                        "score_threshold": None, **dict(metrics or {})}
         self.val_metrics = self._stage_metrics(metrics_cfg) if metrics_cfg["enabled"] else None
         self.test_metrics = self._stage_metrics(metrics_cfg) if metrics_cfg["enabled"] else None
+        # this epoch's training losses: key -> (sum of value x batch size, sum of batch sizes)
+        self._train_sums: dict[str, tuple[torch.Tensor, int]] = {}
 
     def _stage_metrics(self, cfg: Mapping[str, Any]):
         from pipkit.metrics.evaluator import StageMetrics
@@ -106,8 +108,9 @@ class PIPModule(L.LightningModule):
         return self.model(batch)
 
     # ------------------------------------------------------------------ steps
-    def _step(self, batch: Batch, stage: str, metrics=None) -> tuple[torch.Tensor, list[Predictions] | None]:
-        """Losses (logged) and, when ``metrics`` is given, the batch's predictions (scored)."""
+    def _step(self, batch: Batch, stage: str, metrics=None) -> tuple[dict[str, torch.Tensor], list[Predictions] | None]:
+        """Losses and, when ``metrics`` is given, the batch's predictions (scored); val / test losses are
+        logged here, training losses by :meth:`on_train_batch_end`."""
         out = self.model(batch)
         losses = self.criterion(out, batch)
         preds = None
@@ -115,15 +118,55 @@ class PIPModule(L.LightningModule):
             preds = postprocess(out, batch.meta, **self.post_cfg)
             metrics.update(preds, batch)
         self._check_finite(losses)
-        logged = {f"{stage}/{k}" if stage != "train" else k: v.detach() for k, v in losses.items()}
-        self.log_dict(logged, batch_size=len(batch), on_step=stage == "train", on_epoch=True,
-                      prog_bar=False, sync_dist=stage != "train")
-        self.log(f"{stage}/loss", losses["loss/total"].detach(), batch_size=len(batch), prog_bar=True,
-                 on_step=stage == "train", on_epoch=True, sync_dist=stage != "train")
-        return losses["loss/total"], preds
+        if stage != "train":
+            logged = {f"{stage}/{k}": v.detach() for k, v in losses.items()}
+            self.log_dict(logged, batch_size=len(batch), on_step=False, on_epoch=True, sync_dist=True)
+            self.log(f"{stage}/loss", losses["loss/total"].detach(), batch_size=len(batch), prog_bar=True,
+                     on_step=False, on_epoch=True, sync_dist=True)
+        return losses, preds
 
-    def training_step(self, batch: Batch, batch_idx: int) -> torch.Tensor:
-        return self._step(batch, "train")[0]
+    def training_step(self, batch: Batch, batch_idx: int) -> dict[str, Any]:
+        """``{"loss": the total to step on, "losses": every term, detached (for the logging)}``."""
+        losses = self._step(batch, "train")[0]
+        return {"loss": losses["loss/total"], "losses": {k: v.detach() for k, v in losses.items()}}
+
+    def on_train_batch_end(self, outputs: Mapping[str, Any], batch: Batch, batch_idx: int) -> None:
+        """Log the training losses: the keys and values Lightning's ``on_step=True, on_epoch=True`` gives
+        (``<key>_step`` on the steps the loggers write, ``<key>_epoch`` = the batch-size-weighted
+        epoch mean, and ``train/loss_step`` / ``train/loss_epoch``), at a fraction of its cost.
+
+        Lightning's ``log`` costs about 0.45 ms a key whether or not the step is written
+        (``bench/bench_logging.py``, a 2-core CPU): ~25 keys every step were a tenth of a demo step.
+        So only ``train/loss_step`` (the progress bar) goes through it every step; the other keys are
+        summed here and handed to Lightning on the steps its loggers write (``trainer.log_every_n_steps``,
+        the rule its own LearningRateMonitor reads) and at the epoch's end. Not synced over ranks.
+        """
+        losses, batch_size = outputs["losses"], len(batch)
+        for key, value in losses.items():  # a plugin's loss may give a term on some batches only
+            total, count = self._train_sums.get(key, (0.0, 0))
+            self._train_sums[key] = (total + value * batch_size, count + batch_size)
+        self.log("train/loss_step", losses["loss/total"], prog_bar=True, batch_size=batch_size,
+                 on_step=True, on_epoch=False)
+        if self._loggers_write_this_step():
+            self.log_dict({f"{k}_step": v for k, v in losses.items()}, batch_size=batch_size,
+                          on_step=True, on_epoch=False)
+
+    def _loggers_write_this_step(self) -> bool:
+        """Whether Lightning writes step metrics to the loggers after this training step; True where a
+        trainer without that rule runs the module."""
+        connector = getattr(self.trainer, "_logger_connector", None)
+        return bool(getattr(connector, "should_update_logs", True) or self.trainer.fast_dev_run)
+
+    def on_train_epoch_start(self) -> None:
+        self._train_sums.clear()
+
+    def on_train_epoch_end(self) -> None:
+        """Log this epoch's means as ``<key>_epoch`` (and ``train/loss_epoch``)."""
+        means = {f"{k}_epoch": total / count for k, (total, count) in self._train_sums.items()}
+        self._train_sums.clear()
+        if means:
+            means["train/loss_epoch"] = means["loss/total_epoch"]
+            self.log_dict(means, on_step=False, on_epoch=True)
 
     def validation_step(self, batch: Batch, batch_idx: int) -> list[Predictions] | None:
         """Scores the batch; returns its predictions (for callbacks such as the validation pictures)."""
@@ -152,6 +195,8 @@ class PIPModule(L.LightningModule):
         return postprocess(self.model(batch), batch.meta, **self.post_cfg)
 
     def _check_finite(self, losses: Mapping[str, torch.Tensor]) -> None:
+        if torch.isfinite(torch.stack([v.detach().float().sum() for v in losses.values()])).all():
+            return  # one check for all the terms (a sum is finite iff every element is, barring overflow)
         for name, value in losses.items():
             if not torch.isfinite(value).all():
                 raise NonFiniteLossError(
