@@ -44,6 +44,22 @@ def test_values_are_cosines_and_zero_outside_the_grid() -> None:
     assert corr[0, shifts.index([0, 0]), 0, 0].item() == 0.0
 
 
+@pytest.mark.parametrize("radius", [0, 1, 3], ids=["r0", "r1", "r3"])
+def test_random_grids_equal_the_cosine_cell_by_cell(radius: int) -> None:
+    """On random (2, 5, 7, 9) grids every channel at every cell is the cosine of the two feature vectors
+    (a loop over shifts and cells), and 0 where the shifted cell leaves the grid."""
+    torch.manual_seed(1)
+    current, previous = torch.randn(2, 5, 7, 9), torch.randn(2, 5, 7, 9)
+    corr = local_correlation(current, previous, radius)
+    expected = torch.zeros_like(corr)
+    for k, (dy, dx) in enumerate(correlation_shifts(radius).tolist()):
+        for i in range(7):
+            for j in range(9):
+                if 0 <= i + dy < 7 and 0 <= j + dx < 9:
+                    expected[:, k, i, j] = torch.cosine_similarity(current[:, :, i, j], previous[:, :, i + dy, j + dx])
+    assert torch.allclose(corr, expected, atol=1e-6)
+
+
 def test_gradient_reaches_both_grids() -> None:
     current = torch.randn(2, 4, 6, 6, requires_grad=True)
     previous = torch.randn(2, 4, 6, 6, requires_grad=True)

@@ -40,12 +40,21 @@ def local_correlation(current: torch.Tensor, previous: torch.Tensor, radius: int
             f"local_correlation needs two (B, C, H, W) grids of one shape, got {tuple(current.shape)} "
             f"and {tuple(previous.shape)}"
         )
-    k = len(correlation_shifts(radius))
+    if radius < 0:
+        raise ValueError(f"correlation radius must be >= 0, got {radius}")
+    n = 2 * radius + 1
     b, c, h, w = current.shape
-    cur = F.normalize(current, dim=1)
-    prev = F.normalize(previous, dim=1)
-    windows = F.unfold(prev, kernel_size=2 * radius + 1, padding=radius).view(b, c, k, h, w)
-    return (cur.unsqueeze(2) * windows).sum(dim=1)
+    cur = F.normalize(current, dim=1).unsqueeze(-1)  # (B, C, H, W, 1)
+    padded = F.pad(F.normalize(previous, dim=1), (radius,) * 4)  # zeros outside: cosine 0 there
+    out = cur.new_empty(b, n, n, h, w)
+    # One window row (dy) at a time, its n column shifts as a strided view of the padded rows: the
+    # (B, C, n, H, W) products are a 1/n slice that stays in cache. F.unfold of all n^2 shifts at once
+    # was 8.2 -> 3.2 ms at the demo's (1, 64, 32, 32), radius 4, and 52 -> 5.3 ms at batch 2 on a
+    # 2-core CPU (bench/bench_correlation.py).
+    for row in range(n):
+        window = padded[:, :, row:row + h, :].unfold(3, n, 1)  # (B, C, H, W, n): dx = -r .. r
+        out[:, row] = (cur * window).sum(dim=1).permute(0, 3, 1, 2)
+    return out.view(b, n * n, h, w)
 
 
 __all__ = ["correlation_shifts", "local_correlation"]
