@@ -135,8 +135,9 @@ class PIPModule(L.LightningModule):
         (``<key>_step`` on the steps the loggers write, ``<key>_epoch`` = the batch-size-weighted
         epoch mean, and ``train/loss_step`` / ``train/loss_epoch``), at a fraction of its cost.
 
-        Lightning's ``log`` costs about 0.45 ms a key whether or not the step is written
-        (``bench/bench_logging.py``, a 2-core CPU): ~25 keys every step were a tenth of a demo step.
+        Lightning's ``log`` costs about 0.5 ms a key whether or not the step is written
+        (``bench/bench_logging.py``, a 2-core CPU): the demo's 22 keys every step were ~10 ms of a
+        ~230 ms step.
         So only ``train/loss_step`` (the progress bar) goes through it every step; the other keys are
         summed here and handed to Lightning on the steps its loggers write (``trainer.log_every_n_steps``,
         the rule its own LearningRateMonitor reads) and at the epoch's end. Not synced over ranks.

@@ -47,10 +47,10 @@ def local_correlation(current: torch.Tensor, previous: torch.Tensor, radius: int
     cur = F.normalize(current, dim=1).unsqueeze(-1)  # (B, C, H, W, 1)
     padded = F.pad(F.normalize(previous, dim=1), (radius,) * 4)  # zeros outside: cosine 0 there
     out = cur.new_empty(b, n, n, h, w)
-    # One window row (dy) at a time, its n column shifts as a strided view of the padded rows: the
-    # (B, C, n, H, W) products are a 1/n slice that stays in cache. F.unfold of all n^2 shifts at once
-    # was 8.2 -> 3.2 ms at the demo's (1, 64, 32, 32), radius 4, and 52 -> 5.3 ms at batch 2 on a
-    # 2-core CPU (bench/bench_correlation.py).
+    # One window row (dy) at a time, its n column shifts a strided view of the padded rows: each
+    # (B, C, H, W, n) product is 1/n of what one F.unfold of all n^2 shifts made, and stays in cache.
+    # At the demo's (1, 64, 32, 32), radius 4, on a 2-core CPU: 24.8 -> 3.8 ms, and 55.4 -> 7.1 ms at
+    # batch 2 (bench/bench_correlation.py, the two ways alternating).
     for row in range(n):
         window = padded[:, :, row:row + h, :].unfold(3, n, 1)  # (B, C, H, W, n): dx = -r .. r
         out[:, row] = (cur * window).sum(dim=1).permute(0, 3, 1, 2)
