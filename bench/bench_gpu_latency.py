@@ -1,0 +1,104 @@
+"""Paper-config inference latency on a GPU (the paper reports 220 ms on an RTX 3090); a table naming the card.
+
+    python bench/bench_gpu_latency.py                          # cuda, fp32 and fp16 autocast, 4 and 1 frames
+    python bench/bench_gpu_latency.py --precision bf16 --repeats 50
+    python bench/bench_gpu_latency.py --device cpu --image-size 112 200 --history-frames 1 --precision fp32 \
+        --repeats 1 --warmup 0 --override model.bev_encoder.bev_shape=[50,50]   # the same code on a CPU, smaller
+
+The model is ``experiment=paper_r50`` (ResNet-50, BEV 200x200, 300 agent and 100 map queries,
+6 modes) on random images of ``data.image_size`` (448x800 unless ``--image-size``), batch 1,
+``model.eval()`` under ``torch.no_grad()``, postprocessing included: what ``pipkit predict`` runs per
+sample. Each forward is timed between ``torch.cuda.synchronize()`` calls, after ``--warmup`` forwards.
+
+Two frame counts bound a deployed model's latency: with 4 frames pipkit computes the backbone and
+the BEV of every history frame again in each forward (the model has no cache of past BEVs), and
+with 1 frame (``data.num_history_frames=1``) only the current frame is computed, about what a
+streaming model that keeps its previous BEVs would spend.
+
+On the device machine of this workplace (its Python has torch, lightning, torchmetrics and scipy but
+neither hydra-core nor omegaconf), carry these as wheels. Once, here, in the repository root::
+
+    echo /.whl/ >> .git/info/exclude
+    python3 -m pip download --no-deps -d .whl hydra-core==1.3.2 omegaconf==2.3.0
+    python3 -m pip wheel --no-deps -w .whl antlr4-python3-runtime==4.9.3
+
+and there (the ``run`` tool, ``carry=[".whl"]``)::
+
+    python3 -m pip install -q --no-index --no-deps --target /tmp/site .whl/*.whl && \\
+      PYTHONPATH=/tmp/site:src python3 bench/bench_gpu_latency.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from contextlib import nullcontext
+
+import torch
+from bench_model import build, fake_batch
+
+from pipkit.models.postprocess import postprocess
+
+PRECISIONS = {"fp32": None, "fp16": torch.float16, "bf16": torch.bfloat16}
+
+
+def time_forward_ms(overrides: list[str], device: str, precision: str, repeats: int, warmup: int) -> dict:
+    """Median, p10 and p90 ms of one sample's forward + postprocess, and the peak GPU memory (GiB)."""
+    model, data = build(overrides, device)
+    batch = fake_batch(data, device)
+    dtype = PRECISIONS[precision]
+    autocast = torch.autocast(device_type=device, dtype=dtype) if dtype is not None else nullcontext()
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    if device == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    times = []
+    with torch.no_grad(), autocast:
+        for i in range(warmup + repeats):
+            sync()
+            start = time.perf_counter()
+            postprocess(model(batch), batch.meta)
+            sync()
+            if i >= warmup:
+                times.append(1e3 * (time.perf_counter() - start))
+    deciles = statistics.quantiles(times, n=10) if len(times) > 1 else [times[0]] * 9
+    peak = torch.cuda.max_memory_allocated() / 2**30 if device == "cuda" else float("nan")
+    del model, batch
+    if device == "cuda":
+        torch.cuda.empty_cache()
+    return {"median": statistics.median(times), "p10": deciles[0], "p90": deciles[-1], "peak_gib": peak}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--device", default="cuda", choices=("cuda", "cpu"))
+    parser.add_argument("--precision", nargs="+", default=["fp32", "fp16"], choices=tuple(PRECISIONS))
+    parser.add_argument("--history-frames", nargs="+", type=int, default=[4, 1])
+    parser.add_argument("--image-size", nargs=2, type=int, default=None, metavar=("H", "W"))
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
+    args = parser.parse_args()
+    if args.device == "cuda" and not torch.cuda.is_available():
+        sys.exit("bench_gpu_latency: no CUDA device here; --device cpu runs the same code on the CPU")
+    if args.repeats < 1 or args.warmup < 0 or min(args.history_frames) < 1:
+        sys.exit("bench_gpu_latency: --repeats must be >= 1, --warmup >= 0 and --history-frames >= 1")
+    size = ["data.image_size=[{},{}]".format(*args.image_size)] if args.image_size else []
+    card = torch.cuda.get_device_name() if args.device == "cuda" else f"CPU, {torch.get_num_threads()} threads"
+    extra = f", overrides {' '.join(args.override)}" if args.override else ""
+    print(f"experiment=paper_r50 on {card}, torch {torch.__version__}, batch 1, "
+          f"{args.repeats} forwards after {args.warmup} warm-up{extra}")
+    print("| frames | precision | image | median (ms) | p10–p90 (ms) | peak GPU memory (GiB) |")
+    print("|---|---|---|---|---|---|")
+    for frames in args.history_frames:
+        overrides = ["experiment=paper_r50", f"data.num_history_frames={frames}", *size, *args.override]
+        for precision in args.precision:
+            r = time_forward_ms(overrides, args.device, precision, args.repeats, args.warmup)
+            image = "x".join(map(str, args.image_size)) if args.image_size else "448x800"
+            print(f"| {frames} | {precision} | {image} | {r['median']:.1f} | {r['p10']:.1f}–{r['p90']:.1f} | "
+                  f"{r['peak_gib']:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
