@@ -242,6 +242,27 @@ def _check_query_options(
         raise ValueError("class_from_heatmap needs query_init='heatmap' (the class logits start from its peaks)")
 
 
+def _check_velocity_options(
+    *, query_init: str, dense_velocity: bool, velocity_history: bool, velocity_from_map: bool,
+    velocity_correlation_radius: int, heading_along_velocity_mps: float | None, heading_from_velocity_mps: float | None,
+) -> None:
+    """The velocity and heading options of :class:`DETRDetHead`; a bad one is a ``ValueError`` naming it."""
+    if dense_velocity and query_init != "heatmap":
+        raise ValueError("dense_velocity needs query_init='heatmap' (it is trained at the heatmap's GT centres)")
+    for name, on in (("velocity_history", velocity_history), ("velocity_from_map", velocity_from_map)):
+        if on and not dense_velocity:
+            raise ValueError(f"{name} needs dense_velocity=true")
+    if heading_along_velocity_mps is not None and not heading_along_velocity_mps >= 0:
+        raise ValueError(f"heading_along_velocity_mps must be >= 0 or null, got {heading_along_velocity_mps}")
+    if heading_from_velocity_mps is not None and not heading_from_velocity_mps > 0:
+        raise ValueError(f"heading_from_velocity_mps must be > 0 or null, got {heading_from_velocity_mps}")
+    if velocity_correlation_radius < 0 or (velocity_correlation_radius and not velocity_history):
+        raise ValueError(
+            "velocity_correlation_radius must be >= 0 and needs velocity_history=true, got "
+            f"{velocity_correlation_radius} with velocity_history={velocity_history}"
+        )
+
+
 def _check_track_options(
     track_velocity: bool, velocity_history: bool, gate_m: float, min_score: float, min_speed_mps: float
 ) -> None:
@@ -396,6 +417,12 @@ class DETRDetHead(DetHead):
                              num_aux_queries=num_aux_queries, aux_repeat=aux_repeat, aux_peak_mode=aux_peak_mode,
                              class_from_heatmap=class_from_heatmap, heatmap_upsample=heatmap_upsample,
                              heatmap_upsample_mode=heatmap_upsample_mode)
+        _check_velocity_options(
+            query_init=query_init, dense_velocity=dense_velocity, velocity_history=velocity_history,
+            velocity_from_map=velocity_from_map, velocity_correlation_radius=velocity_correlation_radius,
+            heading_along_velocity_mps=heading_along_velocity_mps, heading_from_velocity_mps=heading_from_velocity_mps,
+        )
+        _check_track_options(track_velocity, velocity_history, track_gate_m, track_min_score, track_min_speed_mps)
         self.heatmap_upsample = heatmap_upsample
         self.subpixel = heatmap_upsample > 1 and heatmap_upsample_mode == "subpixel"
         self.peak_mode, self.peak_score = peak_mode, peak_score
@@ -414,56 +441,20 @@ class DETRDetHead(DetHead):
         if not velocity_scale_mps > 0:
             raise ValueError(f"velocity_scale_mps must be positive, got {velocity_scale_mps}")
         self.velocity_scale_mps = float(velocity_scale_mps)
-        if query_init == "learned":
-            self.query_embedding = nn.Embedding(num_queries, 2 * embed_dims)  # (positional, content)
-            self.reference_logits = nn.Parameter(torch.empty(num_queries, 2))
-            if num_aux_queries:
-                self.aux_query_embedding = nn.Embedding(num_aux_queries, 2 * embed_dims)
-                self.aux_reference_logits = nn.Parameter(torch.empty(num_aux_queries, 2))
-        else:
-            self.heatmap_head = nn.Sequential(
-                nn.Conv2d(embed_dims, embed_dims, 3, padding=1),
-                nn.GroupNorm(math.gcd(32, embed_dims), embed_dims),
-                nn.ReLU(inplace=True),
-                nn.Conv2d(embed_dims, num_classes * (heatmap_upsample ** 2 if self.subpixel else 1), 1),
-                *([nn.PixelShuffle(heatmap_upsample)] if self.subpixel else []),
-            )
-            self.class_embedding = nn.Embedding(num_classes, embed_dims)
-        if dense_velocity and query_init != "heatmap":
-            raise ValueError("dense_velocity needs query_init='heatmap' (it is trained at the heatmap's GT centres)")
-        for name, on in (("velocity_history", velocity_history), ("velocity_from_map", velocity_from_map)):
-            if on and not dense_velocity:
-                raise ValueError(f"{name} needs dense_velocity=true")
+        self._build_query_init(num_aux_queries)
         self.needs_history_bev = bool(velocity_history)
         self.velocity_from_map = bool(velocity_from_map)
-        if heading_along_velocity_mps is not None and not heading_along_velocity_mps >= 0:
-            raise ValueError(f"heading_along_velocity_mps must be >= 0 or null, got {heading_along_velocity_mps}")
         self.heading_along_velocity_mps = heading_along_velocity_mps
-        if heading_from_velocity_mps is not None and not heading_from_velocity_mps > 0:
-            raise ValueError(f"heading_from_velocity_mps must be > 0 or null, got {heading_from_velocity_mps}")
         self.heading_from_velocity_mps = heading_from_velocity_mps
-        _check_track_options(track_velocity, velocity_history, track_gate_m, track_min_score, track_min_speed_mps)
         self.track_velocity = bool(track_velocity)
         self.track = {"gate_m": float(track_gate_m), "min_score": float(track_min_score),
                       "min_speed_mps": float(track_min_speed_mps)}
         self.frame_interval_s = float(frame_interval_s)
-        if velocity_correlation_radius < 0 or (velocity_correlation_radius and not velocity_history):
-            raise ValueError(
-                "velocity_correlation_radius must be >= 0 and needs velocity_history=true, got "
-                f"{velocity_correlation_radius} with velocity_history={velocity_history}"
-            )
         self.velocity_correlation_radius = int(velocity_correlation_radius)
         self.velocity_cost_volume = bool(velocity_cost_volume)
-        num_shifts = len(correlation_shifts(self.velocity_correlation_radius)) if velocity_correlation_radius else 0
-        if velocity_cost_volume:
-            self.velocity_map_head = CostVolumeVelocity(
-                embed_dims, self.velocity_correlation_radius, frame_interval_s, self.bev_range_m,
-                correction=velocity_correction, readout=velocity_readout,
-            )
-        elif velocity_history:
-            self.velocity_map_head = dilated_conv_head(2 * embed_dims + num_shifts, embed_dims, 3, 2)
-        else:
-            self.velocity_map_head = dilated_conv_head(embed_dims, embed_dims, 1, 2) if dense_velocity else None
+        self.velocity_map_head = self._velocity_map_head(
+            dense_velocity, velocity_correction=velocity_correction, velocity_readout=velocity_readout
+        )
         self.ref_pos_mlp = mlp(embed_dims, embed_dims, embed_dims, 2)
         self.layers = nn.ModuleList(
             DecoderLayer(embed_dims, num_heads, num_points, 2 * embed_dims, dropout) for _ in range(num_layers)
@@ -473,6 +464,37 @@ class DETRDetHead(DetHead):
         )
         self.reg_branches = nn.ModuleList(mlp(embed_dims, embed_dims, BOX_CODE_SIZE, 3) for _ in range(num_layers))
         self.reset_parameters()
+
+    def _build_query_init(self, num_aux_queries: int) -> None:
+        """The modules that start the queries: learned embeddings and reference points, or the heatmap."""
+        embed_dims, num_classes, u = self.embed_dims, self.num_classes, self.heatmap_upsample
+        if self.query_init == "learned":
+            self.query_embedding = nn.Embedding(self.num_queries, 2 * embed_dims)  # (positional, content)
+            self.reference_logits = nn.Parameter(torch.empty(self.num_queries, 2))
+            if num_aux_queries:
+                self.aux_query_embedding = nn.Embedding(num_aux_queries, 2 * embed_dims)
+                self.aux_reference_logits = nn.Parameter(torch.empty(num_aux_queries, 2))
+            return
+        self.heatmap_head = nn.Sequential(
+            nn.Conv2d(embed_dims, embed_dims, 3, padding=1),
+            nn.GroupNorm(math.gcd(32, embed_dims), embed_dims),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(embed_dims, num_classes * (u ** 2 if self.subpixel else 1), 1),
+            *([nn.PixelShuffle(u)] if self.subpixel else []),
+        )
+        self.class_embedding = nn.Embedding(num_classes, embed_dims)
+
+    def _velocity_map_head(self, dense_velocity: bool, *, velocity_correction: str,
+                           velocity_readout: str) -> nn.Module | None:
+        """The dense velocity head the options ask for (cost volume, conv over two BEVs, or over one), or None."""
+        embed_dims, radius = self.embed_dims, self.velocity_correlation_radius
+        if self.velocity_cost_volume:
+            return CostVolumeVelocity(embed_dims, radius, self.frame_interval_s, self.bev_range_m,
+                                      correction=velocity_correction, readout=velocity_readout)
+        if self.needs_history_bev:
+            num_shifts = len(correlation_shifts(radius)) if radius else 0
+            return dilated_conv_head(2 * embed_dims + num_shifts, embed_dims, 3, 2)
+        return dilated_conv_head(embed_dims, embed_dims, 1, 2) if dense_velocity else None
 
     def reset_parameters(self) -> None:
         """Reference points uniform over the BEV; class biases for a 0.01 prior; zero box bias."""
