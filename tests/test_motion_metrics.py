@@ -294,6 +294,13 @@ def test_keys_per_protocol() -> None:
     assert all(isinstance(v, float) for v in score("vad", preds, targets).values())
 
 
+def test_every_listed_protocol_has_rules_and_no_other() -> None:
+    """PROTOCOLS (what errors and docs list) and the rules table that resolves them name the same protocols."""
+    from pipkit.metrics.functional.motion import _RULES, PROTOCOLS
+
+    assert tuple(_RULES) == PROTOCOLS
+
+
 def test_defaults() -> None:
     """Defaults: protocol pip, 12 steps (vad 6), thresholds 2.0 / 2.0 m, penalty 0.5, score 0.6 for vad only."""
     pip, vad = MotionMetrics().protocol, MotionMetrics(protocol="vad").protocol

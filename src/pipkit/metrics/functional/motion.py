@@ -511,6 +511,38 @@ SampleStatsFn = Callable[..., np.ndarray]
 
 
 @dataclass(frozen=True)
+class ProtocolRules:
+    """What sets one protocol apart, beside its thresholds.
+
+    Attributes:
+        sample_fn: the per-sample stats function.
+        needs_labels: predictions and targets carry class labels (matching is per class).
+        groups: the row names of its stats array; ``("",)`` for a single unnamed group.
+        num_future_steps: the default T_f.
+        score_threshold: the default score threshold; None: scores unused.
+        epa_floor: EPA is clipped from below at this value (ViP3D's ``max(EPA, 0)``); None: not clipped.
+        headline_group: the group whose metrics the plain keys (``EPA``, ...) repeat; None for one group.
+    """
+
+    sample_fn: SampleStatsFn
+    needs_labels: bool
+    groups: tuple[str, ...]
+    num_future_steps: int
+    score_threshold: float | None
+    epa_floor: float | None = None
+    headline_group: str | None = None
+
+
+_RULES: dict[str, ProtocolRules] = {
+    "pip": ProtocolRules(pip_sample_stats, needs_labels=True, groups=("",), num_future_steps=12, score_threshold=None),
+    "vip3d": ProtocolRules(vip3d_sample_stats, needs_labels=False, groups=("",), num_future_steps=12,
+                           score_threshold=None, epa_floor=0.0),
+    "vad": ProtocolRules(vad_sample_stats, needs_labels=True, groups=VAD_GROUPS, num_future_steps=6,
+                         score_threshold=0.6, headline_group="car"),
+}
+
+
+@dataclass(frozen=True)
 class MotionProtocol:
     """A protocol with its thresholds resolved.
 
@@ -533,19 +565,16 @@ class MotionProtocol:
     score_threshold: float | None
 
     @property
+    def rules(self) -> ProtocolRules:
+        return _RULES[self.name]
+
+    @property
     def needs_labels(self) -> bool:
-        return self.name in ("pip", "vad")
+        return self.rules.needs_labels
 
     @property
     def sample_fn(self) -> SampleStatsFn:
-        return {"pip": pip_sample_stats, "vip3d": vip3d_sample_stats, "vad": vad_sample_stats}[self.name]
-
-
-_DEFAULTS: dict[str, dict[str, Any]] = {
-    "pip": dict(groups=("",), num_future_steps=12, score_threshold=None),
-    "vip3d": dict(groups=("",), num_future_steps=12, score_threshold=None),
-    "vad": dict(groups=VAD_GROUPS, num_future_steps=6, score_threshold=0.6),
-}
+        return self.rules.sample_fn
 
 
 def resolve_protocol(
@@ -561,10 +590,10 @@ def resolve_protocol(
     2.0 m, 2.0 m, 0.5; score threshold 0.6 for ``"vad"``, none otherwise). An unknown protocol
     or a non-positive size raises ConfigError. Pass ``score_threshold=-math.inf`` to keep
     every prediction under ``"vad"``."""
-    if protocol not in _DEFAULTS:
+    if protocol not in _RULES:
         raise ConfigError(f"unknown motion-metric protocol {protocol!r}; known: {', '.join(PROTOCOLS)}")
-    d = _DEFAULTS[protocol]
-    t_f = d["num_future_steps"] if num_future_steps is None else num_future_steps
+    d = _RULES[protocol]
+    t_f = d.num_future_steps if num_future_steps is None else num_future_steps
     for name, value in (("num_modes", num_modes), ("num_future_steps", t_f)):
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise ConfigError(f"motion metrics: {name} must be a positive int, got {value!r}")
@@ -576,8 +605,8 @@ def resolve_protocol(
     for name, value in resolved.items():
         if not value >= 0.0:
             raise ConfigError(f"motion metrics: {name} must be >= 0, got {value!r}")
-    score = d["score_threshold"] if score_threshold is None else float(score_threshold)
-    return MotionProtocol(protocol, d["groups"], num_modes, t_f, score_threshold=score, **resolved)
+    score = d.score_threshold if score_threshold is None else float(score_threshold)
+    return MotionProtocol(protocol, d.groups, num_modes, t_f, score_threshold=score, **resolved)
 
 
 # ----------------------------------------------------------------------------- batch and totals
@@ -607,18 +636,19 @@ def finalize(stats: np.ndarray, protocol: MotionProtocol) -> dict[str, float]:
     (for ``"vad"`` each also per group, ``EPA_car`` ..., the plain keys being the car group's).
     A zero denominator gives NaN."""
     out: dict[str, float] = {}
+    rules = protocol.rules
     for group, row in zip(protocol.groups, np.asarray(stats, dtype=np.float64), strict=True):
         epa = _ratio(row[N_HIT] - protocol.fp_penalty * row[N_FP], row[N_GT])
-        if protocol.name == "vip3d" and not math.isnan(epa):
-            epa = max(epa, 0.0)
+        if rules.epa_floor is not None and not math.isnan(epa):
+            epa = max(epa, rules.epa_floor)
         suffix = f"_{group}" if group else ""
         out[f"EPA{suffix}"] = epa
         out[f"minADE{suffix}"] = _ratio(row[SUM_ADE], row[N_ADE])
         out[f"minFDE{suffix}"] = _ratio(row[SUM_FDE], row[N_FDE])
         out[f"MR{suffix}"] = _ratio(row[N_FDE] - row[N_HIT], row[N_FDE])
-    if protocol.name == "vad":
+    if rules.headline_group is not None:
         for key in ("EPA", "minADE", "minFDE", "MR"):
-            out[key] = out[f"{key}_car"]
+            out[key] = out[f"{key}_{rules.headline_group}"]
     return out
 
 
