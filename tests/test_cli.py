@@ -88,8 +88,11 @@ def test_unknown_command_suggests(tmp_path: Path) -> None:
         (["synth", "seed=three"], "config key 'seed' expects an integer, got 'three'"),
         (["prepare", "data=nuscene"], "unknown option 'nuscene' for config group 'data'"),
         (["synth", "data.synthetic.image_width=-5"], "image_width"),
+        (["prepare", "data.root=/data/nuscenes"], "data.root=/data/nuscenes would be ignored: data.synthetic "
+                                                  "generates the world it reads; for a nuScenes-format root write "
+                                                  "data=nuscenes data.root=..."),
     ],
-    ids=["unknown-key", "wrong-type", "unknown-group-option", "bad-world-value"],
+    ids=["unknown-key", "wrong-type", "unknown-group-option", "bad-world-value", "root-beside-synthetic"],
 )
 def test_bad_config_fails_before_any_work(tmp_path: Path, args: list[str], needle: str) -> None:
     """A bad key, type, option or value is one line naming it, and nothing is written."""

@@ -40,7 +40,7 @@ class PIPData:
     Args:
         dataset: registry name of the dataset (``nuscenes``), or a mapping with ``name`` and
             extra dataset arguments.
-        root: nuScenes-format root (ignored when ``synthetic`` is given).
+        root: nuScenes-format root; must be empty when ``synthetic`` is given.
         version, num_history_frames, history_stride, num_future_steps, map_range_m, map_num_points: the
             :class:`~pipkit.data.index.IndexConfig` fields.
         cache_dir: where index caches (and synthetic worlds) are written.
@@ -88,6 +88,11 @@ class PIPData:
         super().__init__()
         if synthetic is None and not root:
             raise ConfigError("data.root is required (or data.synthetic for a generated world)")
+        if synthetic is not None and root:
+            raise ConfigError(
+                f"data.root={root} would be ignored: data.synthetic generates the world it reads; for a "
+                "nuScenes-format root write data=nuscenes data.root=..., for the generated world leave data.root null"
+            )
         self.dataset_cfg = {"name": dataset} if isinstance(dataset, str) else dict(dataset)
         self.root = root
         self.version = version
