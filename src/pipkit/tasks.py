@@ -379,14 +379,36 @@ def build_module(cfg: DictConfig):
 
 def build_trainer(cfg: DictConfig, **overrides: Any):
     """lightning.Trainer from ``cfg.trainer`` with the configured loggers and callbacks."""
+    from hydra.errors import InstantiationException
     from hydra.utils import instantiate
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
 
     kwargs: dict[str, Any] = {}
     if "logger" not in overrides:
         kwargs["logger"] = [instantiate(node) for node in (cfg.get("logger") or {}).values()] or False
     if "callbacks" not in overrides:
         kwargs["callbacks"] = [instantiate(node) for node in (cfg.get("callbacks") or {}).values()]
-    return instantiate(cfg.trainer, **kwargs, **overrides)
+    try:
+        return instantiate(cfg.trainer, **kwargs, **overrides)
+    except InstantiationException as exc:
+        cause = exc.__cause__ or exc
+        if not isinstance(cause, (MisconfigurationException, ValueError)):
+            raise
+        import torch
+
+        t = cfg.trainer
+        no_gpu = str(t.get("accelerator")) in ("gpu", "cuda") and not torch.cuda.is_available()
+        hint = "; this machine has no GPU: use trainer=cpu, or trainer=ddp_sim for 2 CPU processes" if no_gpu else ""
+        raise ConfigError(
+            f"trainer (accelerator={t.get('accelerator')}, devices={t.get('devices')}, strategy="
+            f"{_target_name(t.get('strategy'))}): {cause}{hint}"
+        ) from None
+
+
+def _target_name(node: Any) -> Any:
+    """A strategy node's class name (``DDPStrategy``), or the node itself when it is a string."""
+    target = node.get("_target_") if isinstance(node, DictConfig) else None
+    return str(target).rsplit(".", 1)[-1] if target else node
 
 
 def resolve_ckpt(ckpt_path: str | None, cfg: DictConfig) -> str | None:
@@ -437,17 +459,19 @@ def _fit(cfg: DictConfig) -> None:
     from pipkit.training.loggers import log_run_info, remember_run_id
 
     dm = build_datamodule(cfg)  # it draws nothing: the seed's log line comes after it
+    ckpt = resolve_ckpt(cfg.ckpt_path, cfg)
+    with open_dict(cfg):
+        cfg.ckpt_path = ckpt  # the loggers see the resolved path (W&B resumes that run)
+    # Before the seed, so that trainer settings Lightning refuses are the only line printed; the seed
+    # resets every generator after it, so the model's initialization does not depend on this order.
+    trainer = build_trainer(cfg)
     L.seed_everything(int(cfg.seed), workers=True)
     module = build_module(cfg)
-    ckpt = resolve_ckpt(cfg.ckpt_path, cfg)
     started = None
     if cfg.get("init_from"):
         from pipkit.training.warm_start import warm_start
 
         started = warm_start(module.model, str(cfg.init_from), init_modules)
-    with open_dict(cfg):
-        cfg.ckpt_path = ckpt  # the loggers see the resolved path (W&B resumes that run)
-    trainer = build_trainer(cfg)
     if started is not None and trainer.global_rank == 0:
         print(started.summary(str(cfg.init_from)))
     failed = True
