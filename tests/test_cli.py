@@ -113,8 +113,11 @@ def test_bad_config_fails_before_any_work(tmp_path: Path, args: list[str], needl
                                          "(a 16x16 BEV upsampled 2x) with peak_mode='class_agnostic' (at most 1024)"),
         ("model.det_head.heatmap_upsample_mode=nearest",
          "det_head 'detr': heatmap_upsample_mode must be one of bev, subpixel, got 'nearest'"),
+        ("model.num_modes=0", "model.num_modes must be a positive integer, got 0"),
+        ("model.num_future_steps=0", "model.num_future_steps must be a positive integer, got 0"),
     ],
-    ids=["component-value", "bev-shape", "resolver-value", "queries-over-cells", "upsample-mode"],
+    ids=["component-value", "bev-shape", "resolver-value", "queries-over-cells", "upsample-mode", "zero-modes",
+         "zero-future-steps"],
 )
 def test_a_bad_model_value_is_one_line_before_any_work(tmp_path: Path, override: str, needle: str,
                                                        monkeypatch: pytest.MonkeyPatch,

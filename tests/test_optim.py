@@ -73,6 +73,32 @@ def test_the_train_config_takes_lr_mult_and_a_wrong_key_fails_when_the_module_is
         build_module(bad)
 
 
+@pytest.mark.parametrize(
+    ("key", "value", "needle"),
+    [
+        ("lr", -1, "optim.lr must be a positive number, got -1"),
+        ("lr", float("nan"), "optim.lr must be a positive number, got nan"),
+        ("weight_decay", -0.01, "optim.weight_decay must be a number >= 0, got -0.01"),
+        ("warmup_steps", 2.5, "optim.warmup_steps must be an integer >= 0, got 2.5"),
+        ("min_lr_ratio", 1.5, "optim.min_lr_ratio must be a number in [0, 1], got 1.5"),
+        ("time_budget_s", 0, "optim.time_budget_s must be null or a positive number of seconds, got 0"),
+        ("fused", "yes", "optim.fused must be null (auto), true or false, got 'yes'"),
+    ],
+    ids=["negative-lr", "nan-lr", "negative-decay", "fractional-warmup", "ratio-past-1", "zero-budget", "fused-str"],
+)
+def test_a_bad_scalar_optim_option_is_named_when_the_module_is_built(key: str, value, needle: str) -> None:
+    """Each scalar optim option out of its range is a ConfigError naming it and its value, raised when the module
+    is built (before any data is read), not by AdamW or the schedule at the first step."""
+    from pipkit.training.module import check_optim_options
+
+    good = {"lr": 2e-4, "weight_decay": 0.01, "warmup_steps": 100, "min_lr_ratio": 0.01, "time_budget_s": None,
+            "fused": None}
+    check_optim_options(good)
+    with pytest.raises(ConfigError) as info:
+        check_optim_options({**good, key: value})
+    assert str(info.value) == needle
+
+
 def test_the_schedule_keeps_each_group_s_factor() -> None:
     """LambdaLR scales every group's own initial lr, so a 5x group stays 5x through warm-up and decay."""
     from pipkit.training.module import warmup_cosine

@@ -76,6 +76,11 @@ class PIP(nn.Module):
         super().__init__()
         if map_source not in MAP_SOURCES:
             raise ConfigError(f"model.map_source must be one of {', '.join(MAP_SOURCES)}, got '{map_source}'")
+        for name, value in (("num_cameras", num_cameras), ("num_history_frames", num_history_frames),
+                            ("history_stride", history_stride), ("num_modes", num_modes),
+                            ("num_future_steps", num_future_steps)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ConfigError(f"model.{name} must be a positive integer, got {value!r}")
         self.num_cameras = int(num_cameras)
         self.num_history_frames = int(num_history_frames)
         self.history_stride = int(history_stride)

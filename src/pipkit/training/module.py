@@ -62,8 +62,7 @@ class PIPModule(L.LightningModule):
         self.criterion = MultiTaskLoss(model=self.model, **dict(loss))
         self.optim_cfg = {"lr": 2e-4, "weight_decay": 0.01, "warmup_steps": 100, "min_lr_ratio": 0.01,
                           "time_budget_s": None, "lr_mult": {}, "fused": None, **dict(optim or {})}
-        if self.optim_cfg["fused"] not in (None, True, False):
-            raise ConfigError(f"optim.fused must be null (auto), true or false, got {self.optim_cfg['fused']!r}")
+        check_optim_options(self.optim_cfg)
         self._param_groups()  # a bad optim.lr_mult fails here, before any data is read
         self.post_cfg = postprocess_options(postprocess)
         metrics_cfg = {"protocol": "pip", "cv_baseline": True, "enabled": True, "min_score": 0.3,
@@ -215,6 +214,26 @@ class PIPModule(L.LightningModule):
         schedule = warmup_cosine(total, warmup, float(cfg["min_lr_ratio"]), float(budget) if budget else None)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+
+def check_optim_options(cfg: Mapping[str, Any]) -> None:
+    """The scalar ``optim`` options; a bad one is one ConfigError naming it (``optim.lr_mult`` is checked
+    by :func:`optimizer_param_groups`)."""
+
+    def number(value: Any) -> bool:
+        return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+    rules = (
+        ("lr", lambda v: number(v) and v > 0, "a positive number"),
+        ("weight_decay", lambda v: number(v) and v >= 0, "a number >= 0"),
+        ("warmup_steps", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "an integer >= 0"),
+        ("min_lr_ratio", lambda v: number(v) and 0 <= v <= 1, "a number in [0, 1]"),
+        ("time_budget_s", lambda v: v is None or (number(v) and v > 0), "null or a positive number of seconds"),
+        ("fused", lambda v: v is None or isinstance(v, bool), "null (auto), true or false"),
+    )
+    for key, ok, what in rules:
+        if not ok(cfg[key]):
+            raise ConfigError(f"optim.{key} must be {what}, got {cfg[key]!r}")
 
 
 def flat_keys(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
