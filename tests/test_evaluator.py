@@ -104,3 +104,15 @@ def test_vad_scores_its_own_3_s_horizon() -> None:
         results[protocol] = m.compute()
     assert results["vad"]["minFDE"] == pytest.approx(0.0, abs=1e-6) and results["vad"]["EPA"] == pytest.approx(1.0)
     assert results["pip"]["minFDE"] == pytest.approx(10.0) and results["pip"]["MR"] == 1.0
+
+
+@pytest.mark.parametrize("bad", [2, -0.1, "high", True], ids=["over-1", "negative", "str", "bool"])
+def test_a_min_score_outside_0_1_is_named(bad) -> None:
+    """metrics.min_score is a detection score: outside [0, 1] it would keep every box or none, so it is refused
+    with a ConfigError naming it; 0 and 1 themselves are allowed."""
+    from pipkit.errors import ConfigError
+
+    for ok in (0, 1.0):
+        assert StageMetrics(num_modes=K, num_future_steps=T_F, min_score=ok).min_score == float(ok)
+    with pytest.raises(ConfigError, match=r"metrics\.min_score must be a score in \[0, 1\], got"):
+        StageMetrics(num_modes=K, num_future_steps=T_F, min_score=bad)

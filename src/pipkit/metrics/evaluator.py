@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from pipkit.data.types import Batch
+from pipkit.errors import ConfigError
 from pipkit.metrics.detection import DetectionAP
 from pipkit.metrics.functional.motion import resolve_protocol
 from pipkit.metrics.map_ap import MapAP
@@ -105,6 +106,8 @@ class StageMetrics(nn.Module):
         default = resolve_protocol(protocol, num_modes, None, None, None, None, None)  # ConfigError if unknown
         horizon = min(num_future_steps, default.num_future_steps)
         self.protocol, self.num_future_steps, self.future_step_s = protocol, horizon, future_step_s
+        if isinstance(min_score, bool) or not isinstance(min_score, int | float) or not 0.0 <= min_score <= 1.0:
+            raise ConfigError(f"metrics.min_score must be a score in [0, 1], got {min_score!r}")
         self.min_score = float(min_score)
         common = {"protocol": protocol, "num_future_steps": horizon, "score_threshold": score_threshold}
         self.motion = MotionMetrics(num_modes=num_modes, **common) if with_motion else None
