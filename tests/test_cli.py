@@ -242,6 +242,42 @@ def test_viz_index_out_of_range(tmp_path: Path, tiny_synth_root: Path) -> None:
     assert not (tmp_path / "x.png").exists()
 
 
+@pytest.mark.parametrize(
+    ("command", "option"),
+    [(["bench", "experiment=demo", "device=cpu"], "out"), (["viz", "sample"], "out"), (["synth"], "root")],
+    ids=["bench-out", "viz-out", "synth-root"],
+)
+def test_an_output_path_under_a_file_is_one_line_before_any_work(command: list[str], option: str, tmp_path: Path,
+                                                                tiny_synth_root: Path,
+                                                                monkeypatch: pytest.MonkeyPatch,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    """An output path whose parent is a file is named (the option, the path and the file in the way) before a
+    model is built or a world generated, and nothing is written beside it."""
+    blocker = tmp_path / "afile"
+    blocker.write_text("not a directory")
+    data = ["data=nuscenes", f"data.root={tiny_synth_root}"] if command[0] == "viz" else []
+    target = blocker / "sub" / "out.x"
+    out = pipkit_in_process(*command, *data, f"{option}={target}", cwd=tmp_path, monkeypatch=monkeypatch,
+                            capsys=capsys)
+    assert_one_line_error(out, f"{option}={target}: {blocker} is a file, not a directory")
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "outputs") == ["afile"]  # no cache, no world
+    written = [p for p in (tmp_path / "outputs").rglob("*")
+               if p.is_file() and ".hydra" not in p.parts and not p.name.endswith(".log")]
+    assert not written, written  # only Hydra's records of the run: its config and its log
+
+
+def test_a_path_the_system_refuses_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """An OSError on a path that no early check foresees (here a directory under /proc, which the kernel
+    refuses) is one line naming the path, not a traceback."""
+    if not Path("/proc/self").is_dir():
+        pytest.skip("needs Linux /proc")
+    target = Path("/proc") / f"pipkit-test-{os.getpid()}" / "world"
+    out = pipkit_in_process("synth", f"root={target}", *TINY_DATA, cwd=tmp_path, monkeypatch=monkeypatch,
+                            capsys=capsys)
+    assert_one_line_error(out, f"{target.parent}: No such file or directory")
+
+
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it
 def test_list_shows_builtins_and_a_plugin_with_its_config(tmp_path: Path) -> None:
     """An installed plugin shows in `pipkit list` and its Hydra file is selectable by override."""

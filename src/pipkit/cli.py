@@ -159,6 +159,10 @@ def _guarded(task: Callable) -> Callable:
             if cause is None:
                 raise
             _fail(cause)
+        except OSError as exc:  # a path the task could not read or write: named in one line
+            if exc.filename is None:
+                raise
+            _fail(PipkitError(f"{exc.filename}: {exc.strerror or exc}"))
 
     guarded.__name__ = task.__name__
     guarded.__module__ = task.__module__

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import difflib
 import json
+import os
 import time
 import zipfile
 from pathlib import Path
@@ -49,6 +50,21 @@ def build_datamodule(cfg: DictConfig, lightning: bool = True):
     )
 
 
+def check_output_path(path: str | Path, option: str) -> Path:
+    """``path`` where a task will write a file or directory: refused early, naming ``option``, when it is
+    an existing directory's place taken by a file or its nearest existing ancestor is not a writable
+    directory. Nothing is created here. Returns the expanded path."""
+    out = Path(path).expanduser()
+    ancestor = out.absolute().parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise ConfigError(f"{option}={path}: {ancestor} is a file, not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ConfigError(f"{option}={path}: {ancestor} is not writable")
+    return out
+
+
 def synth(cfg: DictConfig) -> None:
     """``pipkit synth``: write a synthetic world to ``root`` (default: data=synthetic's cache dir)."""
     from rich.console import Console
@@ -59,7 +75,7 @@ def synth(cfg: DictConfig) -> None:
     params = dict(_container(cfg.data.synthetic) or {})
     params["seed"] = cfg.seed
     synth_cfg = SynthConfig.from_dict(params)
-    root = Path(cfg.root).expanduser() if cfg.root else synth_cfg.cache_root(cfg.paths.cache_dir)
+    root = check_output_path(cfg.root, "root") if cfg.root else synth_cfg.cache_root(cfg.paths.cache_dir)
     console = Console(stderr=True)
     start = time.perf_counter()
     with _progress(console, "synth: scenes") as advance:
@@ -110,6 +126,8 @@ def _viz_sample(cfg: DictConfig) -> None:
         if cfg.out and "%d" not in str(cfg.out):
             raise ConfigError(f"out={cfg.out}: with indices=[...], out must hold %d for the index, "
                               "e.g. out=pics/gt_%d.png")
+    if cfg.out:
+        check_output_path(cfg.out, "out")
     dataset = _viz_dataset(cfg)  # an unknown split is named there
     wanted = [None] if indices is None else list(indices)
     items = [_sample_position(dataset, cfg, index) for index in wanted]  # every index checked before a file
@@ -174,7 +192,7 @@ def _predict_sample(predictor, sample):
 
 
 def _viz_out(cfg: DictConfig, default_name: str) -> Path:
-    return Path(cfg.out) if cfg.out else Path("viz") / default_name
+    return check_output_path(cfg.out, "out") if cfg.out else Path("viz") / default_name
 
 
 def _viz_pred(cfg: DictConfig) -> None:
@@ -621,6 +639,7 @@ def predict(cfg: DictConfig) -> None:
 
     ckpt = resolve_ckpt(cfg.ckpt_path, cfg)  # a bad path fails before the heavy imports
     postprocess_overrides({}, cfg)  # and so does a bad postprocess value
+    out = check_output_path(cfg.out, "out")  # and an out that cannot be written
     from pipkit.training.module import PIPModule
 
     dm = build_datamodule(cfg)
@@ -628,10 +647,9 @@ def predict(cfg: DictConfig) -> None:
     module = _load_module(PIPModule, ckpt)
     module.post_cfg = postprocess_overrides(module.post_cfg, cfg)
     check_history_stride(module.model, cfg, ckpt)
+    loader = dm.dataloader(cfg.split, shuffle=False)  # an unknown split is named before Lightning speaks
     trainer = build_trainer(cfg, logger=False, callbacks=[])
-    loader = dm.dataloader(cfg.split, shuffle=False)
     preds = [p.to_numpy() for batch in trainer.predict(module, dataloaders=loader) for p in batch]
-    out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(out.suffix + ".tmp")
     with open(tmp, "wb") as fh:
@@ -696,6 +714,7 @@ def bench(cfg: DictConfig) -> None:
     from pipkit import bench as B
     from pipkit.models.pip import PIP
 
+    out = check_output_path(cfg.out, "out")
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     torch.manual_seed(int(cfg.seed))
@@ -716,7 +735,6 @@ def bench(cfg: DictConfig) -> None:
     result.info = {"overrides": overrides, "ckpt_path": ckpt, "repeats": int(cfg.repeats),
                    "warmup": int(cfg.warmup), **B.environment(model, batch, device)}
     Console(width=140).print(B.rich_table(result, title=f"pipkit bench {' '.join(overrides)}".strip()))
-    out = Path(cfg.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_suffix(out.suffix + ".tmp")
     tmp.write_text(json.dumps(result.to_dict(), indent=1) + "\n")
