@@ -51,9 +51,9 @@ def build_datamodule(cfg: DictConfig, lightning: bool = True):
 
 
 def check_output_path(path: str | Path, option: str) -> Path:
-    """``path`` where a task will write a file or directory: refused early, naming ``option``, when it is
-    an existing directory's place taken by a file or its nearest existing ancestor is not a writable
-    directory. Nothing is created here. Returns the expanded path."""
+    """``path``, where a task will write a file or a directory, checked before the task's work: a
+    ConfigError naming ``option`` when a file stands where one of its directories must be, or when its
+    nearest existing ancestor is not writable. Nothing is created here. Returns the expanded path."""
     out = Path(path).expanduser()
     ancestor = out.absolute().parent
     while not ancestor.exists() and ancestor != ancestor.parent:
