@@ -31,14 +31,14 @@ def multi_scale_deformable_attention(
     if len(values) != num_levels:
         raise ValueError(f"{len(values)} value levels but sampling locations for {num_levels}")
     grids = 2.0 * sampling_locations - 1.0
-    per_level = []
+    weights = attention_weights.permute(0, 2, 1, 3, 4)  # (N, M, Q, L, P)
+    out = None
     for level, value in enumerate(values):
         d = value.shape[2]
         v = value.flatten(0, 1)  # (N*M, D, H, W)
         g = grids[:, :, :, level].permute(0, 2, 1, 3, 4).flatten(0, 1)  # (N*M, Q, P, 2)
         sampled = F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False)
-        per_level.append(sampled.view(n, m, d, q, num_points))  # (N, M, D, Q, P)
-    stacked = torch.stack(per_level, dim=-2)  # (N, M, D, Q, L, P)
-    weights = attention_weights.permute(0, 2, 1, 3, 4).unsqueeze(2)  # (N, M, 1, Q, L, P)
-    out = (stacked * weights).sum(dim=(-1, -2))  # (N, M, D, Q)
+        # the level's weighted sum over its points, added up level by level: no (N, M, D, Q, L, P) stack
+        part = (sampled.view(n, m, d, q, num_points) * weights[:, :, None, :, level]).sum(dim=-1)  # (N, M, D, Q)
+        out = part if out is None else out + part
     return out.permute(0, 3, 1, 2).reshape(n, q, m * d)
