@@ -454,37 +454,20 @@ def test_picture_options_are_checked_before_training(tmp_path: Path, tiny_synth_
         ("data.bev_rotation.max_deg=200", "data.bev_rotation.max_deg must be a number in [0, 180], got 200"),
         ("data.bev_rotation.warp_images=sometimes",
          "config key 'data.bev_rotation.warp_images' expects true or false, got 'sometimes'"),
-    ],
-    ids=["max-deg-past-180", "warp-images-not-a-bool"],
-)
-def test_a_bad_bev_rotation_is_one_line_before_any_work(override: str, needle: str, tmp_path: Path, tiny_synth_root: Path,
-                                                        monkeypatch: pytest.MonkeyPatch,
-                                                        capsys: pytest.CaptureFixture[str]) -> None:
-    """A bad data.bev_rotation field is named in one line before the index is built."""
-    out = pipkit_in_process("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL,
-                            override, cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)
-    assert_one_line_error(out, needle)
-    assert not (tmp_path / "cache").exists() and not list((tmp_path / "outputs").rglob("*.ckpt"))
-
-
-@pytest.mark.parametrize(
-    ("override", "needle"),
-    [
         ("trainer.devices=0", "trainer (accelerator=cpu, devices=0, strategy=auto): `Trainer(devices=0)` value is "
                               "not a valid input using cpu accelerator"),
         pytest.param("trainer=ddp", "trainer (accelerator=gpu, devices=8, strategy=DDPStrategy): No supported gpu "
                                     "backend found!; this machine has no GPU: use trainer=cpu, or trainer=ddp_sim",
                      marks=pytest.mark.skipif(torch.cuda.is_available(), reason="the machine has a GPU")),
     ],
-    ids=["zero-cpu-devices", "ddp-without-gpus"],
+    ids=["max-deg-past-180", "warp-images-not-a-bool", "zero-cpu-devices", "ddp-without-gpus"],
 )
-def test_a_trainer_lightning_refuses_is_one_line_before_any_work(override: str, needle: str, tmp_path: Path,
-                                                                 tiny_synth_root: Path,
-                                                                 monkeypatch: pytest.MonkeyPatch,
-                                                                 capsys: pytest.CaptureFixture[str]) -> None:
-    """Trainer settings Lightning refuses (no devices; the 8-GPU preset on a machine without one) are one line
-    naming the trainer's accelerator, devices and strategy, not Hydra's instantiate traceback, and no index or
-    checkpoint is written."""
+def test_a_bad_train_option_is_one_line_before_any_work(override: str, needle: str, tmp_path: Path,
+                                                        tiny_synth_root: Path, monkeypatch: pytest.MonkeyPatch,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """A bad data.bev_rotation field, or trainer settings Lightning refuses (no devices; the 8-GPU preset on a
+    machine without one, named by accelerator, devices and strategy instead of Hydra's instantiate traceback),
+    is one line before the index is built or a checkpoint written."""
     out = pipkit_in_process("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL,
                             override, cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)
     assert_one_line_error(out, needle)
