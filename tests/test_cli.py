@@ -562,6 +562,12 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
                               f"out={tmp_path / 'other.pkl'}", **in_process)
     assert_one_line_error(other, "was trained with data.history_stride=2", "add data.history_stride=2")
     assert not (tmp_path / "other.pkl").exists()
+    # the model and loss come from the checkpoint: TINY_MODEL's model.* overrides above repeat its values and
+    # pass, one that differs would be ignored and is refused
+    differs = pipkit_in_process("predict", *data, f"ckpt_path={ckpt}", "loss.weights.map_reg=9.0",
+                                f"out={tmp_path / 'differs.pkl'}", **in_process)
+    assert_one_line_error(differs, "loss.weights.map_reg=9.0: ckpt_path=", "was trained with loss.weights.map_reg=2.0")
+    assert not (tmp_path / "differs.pkl").exists()
     # postprocess.nms_radius_m replaces the checkpoint's 0 (off): a 40 m circle NMS keeps fewer agents
     nms_target = tmp_path / "nms.pkl"
     nms = pipkit_in_process("predict", *data, f"ckpt_path={ckpt}", "postprocess.nms_radius_m=40",

@@ -10,7 +10,7 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
 from pipkit.errors import ConfigError, PipkitError
 
@@ -165,6 +165,45 @@ def check_history_stride(model, cfg: DictConfig, ckpt: str) -> None:
             f"ckpt_path={ckpt} was trained with data.history_stride={trained} but the data has "
             f"data.history_stride={cfg.data.history_stride}; add data.history_stride={trained}"
         )
+
+
+_ABSENT = object()
+
+
+def check_overrides_match_checkpoint(hparams: Any, cfg: DictConfig, ckpt: str) -> None:
+    """ConfigError for a ``model.*`` / ``loss.*`` command-line override whose value is not the one the
+    checkpoint was trained with: ``eval`` and ``predict`` run the checkpoint's model and loss as saved,
+    so such an override would be silently ignored. Overrides that repeat the trained value (a train
+    command's overrides copied over) pass."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return
+    trained = {root: (hparams.get(root) or {}) for root in ("model", "loss")}
+    for text in HydraConfig.get().overrides.task:
+        key = text.lstrip("+~").partition("=")[0]
+        root, dot, path = key.partition(".")
+        if root not in trained or not dot:
+            continue
+        given = _plain(OmegaConf.select(cfg, key, default=None))
+        theirs: Any = trained[root]
+        for part in path.split("."):
+            theirs = theirs.get(part, _ABSENT) if isinstance(theirs, dict) else _ABSENT
+        if theirs is _ABSENT or given != _plain(theirs):
+            was = "without it" if theirs is _ABSENT else f"with {key}={_plain(theirs)}"
+            raise ConfigError(f"{key}={given}: ckpt_path={ckpt} was trained {was}, and its model and loss are "
+                              "used as saved; drop the override")
+
+
+def _plain(value: Any) -> Any:
+    """OmegaConf nodes and tuples as plain lists and dicts, for comparing a config value with a saved one."""
+    if isinstance(value, DictConfig | ListConfig):
+        value = OmegaConf.to_container(value, resolve=True)
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
 
 
 def _viz_dataset(cfg: DictConfig):
@@ -647,6 +686,7 @@ def predict(cfg: DictConfig) -> None:
     module = _load_module(PIPModule, ckpt)
     module.post_cfg = postprocess_overrides(module.post_cfg, cfg)
     check_history_stride(module.model, cfg, ckpt)
+    check_overrides_match_checkpoint(module.hparams, cfg, ckpt)
     loader = dm.dataloader(cfg.split, shuffle=False)  # an unknown split is named before Lightning speaks
     trainer = build_trainer(cfg, logger=False, callbacks=[])
     preds = [p.to_numpy() for batch in trainer.predict(module, dataloaders=loader) for p in batch]
@@ -677,6 +717,7 @@ def evaluate(cfg: DictConfig) -> None:
     module = _load_module(PIPModule, ckpt, metrics=_container(cfg.metrics))
     module.post_cfg = postprocess_overrides(module.post_cfg, cfg)
     check_history_stride(module.model, cfg, ckpt)
+    check_overrides_match_checkpoint(module.hparams, cfg, ckpt)
     collector = DevkitResultsCollector()
     trainer = build_trainer(cfg, callbacks=[collector])
     logged = trainer.test(module, dataloaders=dm.dataloader(cfg.split, shuffle=False), verbose=False)[0]
