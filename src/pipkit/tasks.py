@@ -146,7 +146,9 @@ def _viz_predictor(cfg: DictConfig, needs_motion: str | None = None):
     ``needs_motion`` names a command that refuses a model without a motion head."""
     if not cfg.get("ckpt_path"):
         return None
-    model, post_cfg, _ = load_checkpoint_model(resolve_ckpt(cfg.ckpt_path, cfg))
+    ckpt = resolve_ckpt(cfg.ckpt_path, cfg)
+    model, post_cfg, hparams = load_checkpoint_model(ckpt)
+    check_overrides_match_checkpoint(hparams, cfg, ckpt)
     post_cfg = postprocess_overrides(post_cfg, cfg)
     if needs_motion and not model.has_motion:
         raise PipkitError(f"{needs_motion}: the checkpoint's model has no motion head")
@@ -172,7 +174,8 @@ _ABSENT = object()
 
 def check_overrides_match_checkpoint(hparams: Any, cfg: DictConfig, ckpt: str) -> None:
     """ConfigError for a ``model.*`` / ``loss.*`` command-line override whose value is not the one the
-    checkpoint was trained with: ``eval`` and ``predict`` run the checkpoint's model and loss as saved,
+    checkpoint was trained with: ``eval``, ``predict``, ``viz`` and ``bench`` run the checkpoint's model
+    (and loss) as saved,
     so such an override would be silently ignored. Overrides that repeat the trained value (a train
     command's overrides copied over) pass."""
     from hydra.core.hydra_config import HydraConfig
@@ -762,7 +765,8 @@ def bench(cfg: DictConfig) -> None:
     device = B.resolve_device(str(cfg.device))
     ckpt = resolve_ckpt(cfg.ckpt_path, cfg)
     if ckpt:
-        model, post_cfg, _ = load_checkpoint_model(ckpt)
+        model, post_cfg, hparams = load_checkpoint_model(ckpt)
+        check_overrides_match_checkpoint(hparams, cfg, ckpt)
     else:
         model = PIP(**_container(cfg.model)).eval()
         post_cfg = postprocess_overrides({}, cfg)
