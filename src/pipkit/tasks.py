@@ -16,7 +16,7 @@ from pipkit.errors import ConfigError, PipkitError
 
 
 def _container(node: Any) -> Any:
-    return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
+    return OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig | ListConfig) else node
 
 
 def build_datamodule(cfg: DictConfig, lightning: bool = True):
@@ -146,9 +146,7 @@ def _viz_predictor(cfg: DictConfig, needs_motion: str | None = None):
     ``needs_motion`` names a command that refuses a model without a motion head."""
     if not cfg.get("ckpt_path"):
         return None
-    ckpt = resolve_ckpt(cfg.ckpt_path, cfg)
-    model, post_cfg, hparams = load_checkpoint_model(ckpt)
-    check_overrides_match_checkpoint(hparams, cfg, ckpt)
+    model, post_cfg, _ = load_checkpoint_model(resolve_ckpt(cfg.ckpt_path, cfg))
     post_cfg = postprocess_overrides(post_cfg, cfg)
     if needs_motion and not model.has_motion:
         raise PipkitError(f"{needs_motion}: the checkpoint's model has no motion head")
@@ -174,10 +172,9 @@ _ABSENT = object()
 
 def check_overrides_match_checkpoint(hparams: Any, cfg: DictConfig, ckpt: str) -> None:
     """ConfigError for a ``model.*`` / ``loss.*`` command-line override whose value is not the one the
-    checkpoint was trained with: ``eval``, ``predict``, ``viz`` and ``bench`` run the checkpoint's model
-    (and loss) as saved,
-    so such an override would be silently ignored. Overrides that repeat the trained value (a train
-    command's overrides copied over) pass."""
+    checkpoint was trained with: ``eval``, ``predict`` and ``bench`` run the checkpoint's model (and
+    loss) as saved, so such an override would be silently ignored. Overrides that repeat the trained
+    value (a train command's overrides copied over) pass. (``viz`` has no ``model`` config to override.)"""
     from hydra.core.hydra_config import HydraConfig
 
     if not HydraConfig.initialized():
@@ -200,8 +197,7 @@ def check_overrides_match_checkpoint(hparams: Any, cfg: DictConfig, ckpt: str) -
 
 def _plain(value: Any) -> Any:
     """OmegaConf nodes and tuples as plain lists and dicts, for comparing a config value with a saved one."""
-    if isinstance(value, DictConfig | ListConfig):
-        value = OmegaConf.to_container(value, resolve=True)
+    value = _container(value)
     if isinstance(value, list | tuple):
         return [_plain(v) for v in value]
     if isinstance(value, dict):

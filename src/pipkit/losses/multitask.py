@@ -253,8 +253,6 @@ def check_motion_options(motion: dict[str, Any], num_modes: int) -> tuple[str, t
     raw = motion.get("anchors_m")
     if mode != "anchor":
         return mode, None
-    if isinstance(num_modes, bool) or not isinstance(num_modes, int) or num_modes < 1:
-        raise ConfigError(f"model.num_modes must be a positive integer, got {num_modes!r}")
     try:
         anchors = torch.as_tensor(raw, dtype=torch.float32)
         check_mode_assignment(mode, anchors, num_modes)

@@ -25,6 +25,18 @@ from pipkit.models.output import MotionContext, PIPOutput
 MAP_SOURCES = ("predicted", "gt")
 
 
+MODEL_SIZES = ("num_cameras", "num_history_frames", "history_stride", "num_modes", "num_future_steps")
+
+
+def check_model_sizes(model: Mapping[str, Any]) -> None:
+    """ConfigError naming the first of :data:`MODEL_SIZES` in ``model`` that is not a positive integer
+    (the others are left to :class:`PIP`'s defaults)."""
+    for name in MODEL_SIZES:
+        value = model.get(name, 1)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ConfigError(f"model.{name} must be a positive integer, got {value!r}")
+
+
 class PIP(nn.Module):
     """The whole model; see the module docstring.
 
@@ -76,11 +88,9 @@ class PIP(nn.Module):
         super().__init__()
         if map_source not in MAP_SOURCES:
             raise ConfigError(f"model.map_source must be one of {', '.join(MAP_SOURCES)}, got '{map_source}'")
-        for name, value in (("num_cameras", num_cameras), ("num_history_frames", num_history_frames),
-                            ("history_stride", history_stride), ("num_modes", num_modes),
-                            ("num_future_steps", num_future_steps)):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ConfigError(f"model.{name} must be a positive integer, got {value!r}")
+        check_model_sizes({"num_cameras": num_cameras, "num_history_frames": num_history_frames,
+                           "history_stride": history_stride, "num_modes": num_modes,
+                           "num_future_steps": num_future_steps})
         self.num_cameras = int(num_cameras)
         self.num_history_frames = int(num_history_frames)
         self.history_stride = int(history_stride)

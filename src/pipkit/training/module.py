@@ -14,7 +14,7 @@ from torch import nn
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError, PipkitError
 from pipkit.losses.multitask import MultiTaskLoss, check_motion_options
-from pipkit.models.pip import PIP
+from pipkit.models.pip import PIP, check_model_sizes
 from pipkit.models.postprocess import Predictions, postprocess, postprocess_options
 
 
@@ -56,7 +56,9 @@ class PIPModule(L.LightningModule):
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
-        # the loss's own options first: regression_cv's anchors_m comes from loss.motion.anchors_m
+        # the model's sizes, then the loss's own options: regression_cv's anchors_m comes from
+        # loss.motion.anchors_m, one per mode
+        check_model_sizes(dict(model))
         check_motion_options(dict(dict(loss).get("motion") or {}), int(dict(model).get("num_modes", 0)))
         self.model = PIP(**dict(model))
         self.criterion = MultiTaskLoss(model=self.model, **dict(loss))
