@@ -165,11 +165,9 @@ def test_a_second_plugin_taking_the_name_is_skipped_with_a_warning(plugin_site: 
 @pytest.fixture(scope="module")
 def plugin_pkg() -> ModuleType:
     """The plugin package imported from its source tree (``plugins/pipkit-lane-decoder/src``)."""
-    sys.path.insert(0, str(PLUGIN_DIR / "src"))
-    try:
+    with pytest.MonkeyPatch.context() as mp:  # the source tree is on sys.path only for the import
+        mp.syspath_prepend(PLUGIN_DIR / "src")
         return importlib.import_module("pipkit_lane_decoder")
-    finally:
-        sys.path.remove(str(PLUGIN_DIR / "src"))
 
 
 def _decoder(plugin_pkg: ModuleType, **kwargs):
