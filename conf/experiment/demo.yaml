@@ -49,6 +49,8 @@ data:
   # Fast agents' best-scored mode 18.5-19.7 -> 14.5-16.6 m from the GT in three runs, map mAP
   # 0.088-0.108 -> 0.063-0.073; the best of 6 and the slow agents' paths lose a little. share 1.0
   # gains on every motion column but leaves map mAP at 0.03 (runs R30h, R30, S10 in docs/experiments.md)
+  # Over 14,741 steps share 0.8 against 0.5: turned roads' map mAP 0.098 -> 0.109, straight 0.344 -> 0.258,
+  # minFDE 5.97 -> 5.35 m (docs/experiments.md, "More turned samples over a long run")
   bev_rotation:
     max_deg: 30.0
     share: 0.5

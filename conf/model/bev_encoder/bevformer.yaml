@@ -3,6 +3,8 @@ embed_dims: ${model.embed_dims}            # = backbone out_channels
 bev_shape: [200, 200]                      # H_Q x W_Q BEV queries (rows: ego x, columns: ego y)
 bev_range_m: [-51.2, 51.2, -51.2, 51.2]    # x_min, x_max, y_min, y_max, ego frame
 pillar_heights_m: [-1.0, 0.5, 2.0, 3.5]    # ego z of the pillar points each cell is lifted to
+# (none at the ground, z = 0, where the markings lie; [0, 1, 2, 3] gave the demo the same map after 2,000
+# steps, mAP 0.095 against 0.093, turned roads 0.002 against 0.005: docs/experiments.md, "A ground pillar point")
 num_layers: 6
 num_points: 2            # sampling points per head, level and reference point (TSA: per frame, SCA: per height)
 num_heads: ${model.num_heads}
