@@ -15,7 +15,7 @@ demo's do; and, for the predicted dividers scored at least ``--min-score`` (the 
 turn between consecutive segments in degrees: a straight GT lane turns by 0, a jagged prediction by
 tens of degrees at most of its points. With ``--turned-deg D`` the AP is also given apart for the
 samples whose GT dividers lie less and at least D degrees off the ego's axes
-(:func:`road_angles.off_axis_deg`): where the ego turns, a map drawn along the ego's own axes
+(:func:`pipkit.data.sampling.road_off_axis_deg`): where the ego turns, a map drawn along the ego's own axes
 scores on the straight samples only. ``--turn-deg A`` shows every sample from an ego frame turned by
 A degrees (``data.bev_rotation``'s turn, fixed): the same places with their roads off the axes, which
 tells a map that fails on the angle from one that fails on the places where the ego turns; with
@@ -44,10 +44,10 @@ from collections.abc import Sequence
 
 import torch
 from diagnose_agents import checkpoint_and_data
-from road_angles import off_axis_deg
 
 from pipkit.data.bev_rotation import BevRotation
 from pipkit.data.classes import MAP_CLASSES
+from pipkit.data.sampling import road_off_axis_deg
 from pipkit.data.types import Batch
 from pipkit.errors import PipkitError
 from pipkit.losses.map_raster import map_segmentation_targets
@@ -179,7 +179,7 @@ def main() -> None:
             lenient.update(maps, targets)
             seg_gt = seg_targets(out, batch, seg_range_m)
             for b, (m, t) in enumerate(zip(maps, targets, strict=True)):
-                deg = off_axis_deg(t["pts"].numpy(), t["labels"].numpy())
+                deg = road_off_axis_deg(t["pts"].numpy(), t["labels"].numpy())
                 group = "turned" if args.turned_deg is not None and deg >= args.turned_deg else "straight"
                 if args.turned_deg is not None:  # NaN (no divider): straight
                     for metric in by_angle[group]:

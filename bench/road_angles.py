@@ -5,9 +5,10 @@
     python bench/road_angles.py --per-scene                    # also each scene's count of turned frames
 
 For each key frame: the length-weighted mean, over its GT divider segments, of each segment's
-angle to the nearest ego axis (0 deg: along x or y; 45 deg: diagonal); a frame without a divider
-counts as unknown. Prints, per split, the quantiles of that angle and the share of frames past 10
-and 20 deg: what ``data.bev_rotation`` is for where val turns more than train. With
+angle to the nearest ego axis (0 deg: along x or y; 45 deg: diagonal;
+:func:`pipkit.data.sampling.road_off_axis_deg`); a frame without a divider counts as unknown.
+Prints, per split, the quantiles of that angle and the share of frames past 10 and 20 deg: what
+``data.bev_rotation`` and ``data.turned_sampling`` are for where val turns more than train. With
 ``--per-scene`` it also prints, per split, each scene's number of key frames whose ego heading is
 more than 20 deg off the map's axes: whether a split's share comes from all its scenes or a few.
 Nothing is trained or written.
@@ -22,24 +23,9 @@ from collections import Counter
 import numpy as np
 
 from pipkit.config import compose
-from pipkit.data.classes import MAP_CLASS_INDEX
+from pipkit.data.sampling import road_off_axis_deg
 from pipkit.geometry import yaw_from_rotation
 from pipkit.tasks import build_datamodule
-
-
-def off_axis_deg(map_pts: np.ndarray, map_labels: np.ndarray) -> float:
-    """Length-weighted mean angle (deg, in [0, 45]) of the dividers' segments to the nearest ego
-    axis, or NaN without a divider. ``map_pts (K_m, N_P, 2)``, ``map_labels (K_m,)``."""
-    lines = map_pts[map_labels == MAP_CLASS_INDEX["divider"]]
-    if len(lines) == 0:
-        return float("nan")
-    seg = np.diff(lines, axis=1).reshape(-1, 2)
-    length = np.linalg.norm(seg, axis=1)
-    if length.sum() <= 0:
-        return float("nan")
-    angle = np.mod(np.arctan2(seg[:, 1], seg[:, 0]), math.pi / 2)
-    angle = np.minimum(angle, math.pi / 2 - angle)
-    return math.degrees(float((angle * length).sum() / length.sum()))
 
 
 def axis_offset_deg(yaw_rad: float) -> float:
@@ -62,7 +48,7 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|")
     for split in sorted(dm.index.splits):
         records = dm.index.split(split)
-        deg = np.array([off_axis_deg(r["gt_map_pts"], r["gt_map_labels"]) for r in records])
+        deg = np.array([road_off_axis_deg(r["gt_map_pts"], r["gt_map_labels"]) for r in records])
         known = deg[np.isfinite(deg)]
         ego = np.mean([axis_offset_deg(yaw_from_rotation(r["global_from_ego"][-1])) > 20 for r in records])
         if len(known) == 0:

@@ -11,6 +11,9 @@ bev_rotation:                   # train samples' ego frame turned about +z (pipk
   max_deg: 0.0                  #   by a yaw uniform in [-max_deg, max_deg] (0: off)
   share: 1.0                    #   for this share of the samples (the others unturned)
   warp_images: false            #   true: the cameras stay on the car, the images warped (a turned ego; pipkit.data.ego_turn)
+turned_sampling:                # train frames on turned roads drawn more often (pipkit.data.sampling)
+  min_deg: 20.0                 #   a frame's GT dividers at least this far off the ego's axes (mean, deg)
+  weight: 1.0                   #   is drawn weight times as often as the others (1: off, the usual shuffle)
 lidar_depth: false              # true: samples also hold their LIDAR_TOP points' pixels and depths (gt_depth_uvd), for loss.weights.bev_depth
 batch_size: 2
 num_workers: 2

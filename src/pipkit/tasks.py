@@ -44,9 +44,11 @@ def build_datamodule(cfg: DictConfig, lightning: bool = True):
         num_workers=data["num_workers"],
         photometric_aug=data["photometric_aug"],
         bev_rotation=data.get("bev_rotation"),
+        turned_sampling=data.get("turned_sampling"),
         lidar_depth=data.get("lidar_depth", False),
         synthetic=data.get("synthetic"),
         val_every_n=data.get("val_every_n", 1),
+        seed=int(cfg.get("seed", 0)),
     )
 
 

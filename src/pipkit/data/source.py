@@ -22,6 +22,7 @@ from pipkit import registry
 from pipkit.data.bev_rotation import BevRotation
 from pipkit.data.index import Index, IndexConfig, Progress, build_index, index_path, load_index
 from pipkit.data.lidar_depth import check_lidar_depth
+from pipkit.data.sampling import TurnedSampling, WeightedDistributedSampler
 from pipkit.data.types import collate_samples
 from pipkit.errors import ConfigError, DataError
 
@@ -49,11 +50,13 @@ class PIPData:
         photometric_aug: colour jitter on the training split only.
         bev_rotation: turn training samples' ego frame by a yaw (``max_deg``, ``share``:
             :class:`~pipkit.data.bev_rotation.BevRotation`; None: off); training split only.
+        turned_sampling: draw training frames on turned roads more often (``min_deg``, ``weight``:
+            :class:`~pipkit.data.sampling.TurnedSampling`; None or weight 1: the usual shuffle).
         lidar_depth: every split's samples also hold ``gt_depth_uvd``, their LIDAR_TOP points' pixels and
             depths (:mod:`pipkit.data.lidar_depth`), for an encoder's depth supervision.
         synthetic: a ``SynthConfig`` mapping; the world is generated into
             ``cache_dir/synth-<key>`` on first use and used as the root.
-        seed: base seed of the photometric jitter.
+        seed: base seed of the photometric jitter and of ``turned_sampling``'s draws.
         train_split, val_split: split names in the index.
         pin_memory: DataLoader ``pin_memory``.
         val_every_n: ``val_dataloader`` (the fit loop's validation) reads every n-th val sample
@@ -77,6 +80,7 @@ class PIPData:
         num_workers: int = 0,
         photometric_aug: bool = False,
         bev_rotation: Mapping[str, float] | BevRotation | None = None,
+        turned_sampling: Mapping[str, float] | TurnedSampling | None = None,
         lidar_depth: bool = False,
         synthetic: Mapping[str, Any] | None = None,
         seed: int = 0,
@@ -109,6 +113,7 @@ class PIPData:
         self.num_workers = int(num_workers)
         self.photometric_aug = bool(photometric_aug)
         self.bev_rotation = BevRotation.from_config(bev_rotation)
+        self.turned_sampling = TurnedSampling.from_config(turned_sampling)
         self.lidar_depth = check_lidar_depth(lidar_depth)
         self.synthetic = dict(synthetic) if synthetic is not None else None
         self.seed = int(seed)
@@ -198,8 +203,11 @@ class PIPData:
         )
 
     # ------------------------------------------------------------------ dataloaders
-    def dataloader(self, split: str, shuffle: bool, every_n: int = 1) -> DataLoader:
-        """A DataLoader of Batches over ``split`` (set up first), or over its samples 0, n, 2n, ..."""
+    def dataloader(
+        self, split: str, shuffle: bool, every_n: int = 1, sampler: WeightedDistributedSampler | None = None
+    ) -> DataLoader:
+        """A DataLoader of Batches over ``split`` (set up first), or over its samples 0, n, 2n, ...;
+        ``sampler`` (over the whole split) replaces the shuffle."""
         if split not in self.datasets:
             if self.index is None:
                 raise RuntimeError("call setup() before asking for a dataloader")
@@ -211,7 +219,8 @@ class PIPData:
         return DataLoader(
             dataset,
             batch_size=self.batch_size,
-            shuffle=shuffle,
+            shuffle=shuffle if sampler is None else None,
+            sampler=sampler,
             num_workers=workers,
             collate_fn=collate_samples,
             persistent_workers=workers > 0,
@@ -219,8 +228,18 @@ class PIPData:
             pin_memory=self.pin_memory,
         )
 
+    def train_sampler(self) -> WeightedDistributedSampler | None:
+        """The train split's weighted sampler when ``turned_sampling`` is on (set up first), else None.
+        Built when asked, so under DDP it reads the process group's world size and rank."""
+        if not self.turned_sampling.enabled:
+            return None
+        if self.index is None:
+            raise RuntimeError("call setup() before asking for a sampler")
+        weights = self.turned_sampling.frame_weights(self.index.split(self.train_split))
+        return WeightedDistributedSampler(self.datasets[self.train_split], weights, seed=self.seed)
+
     def train_dataloader(self) -> DataLoader:
-        return self.dataloader(self.train_split, shuffle=True)
+        return self.dataloader(self.train_split, shuffle=True, sampler=self.train_sampler())
 
     def val_dataloader(self) -> DataLoader:
         return self.dataloader(self.val_split, shuffle=False, every_n=self.val_every_n)
