@@ -3,6 +3,7 @@
     python bench/road_angles.py                                # experiment=demo's data
     python bench/road_angles.py --override data.synthetic.seed=1
     python bench/road_angles.py --per-scene                    # also each scene's count of turned frames
+    python bench/road_angles.py --override data.turned_sampling.weight=4   # ... and the share of draws turned
 
 For each key frame: the length-weighted mean, over its GT divider segments, of each segment's
 angle to the nearest ego axis (0 deg: along x or y; 45 deg: diagonal;
@@ -11,6 +12,8 @@ Prints, per split, the quantiles of that angle and the share of frames past 10 a
 ``data.bev_rotation`` and ``data.turned_sampling`` are for where val turns more than train. With
 ``--per-scene`` it also prints, per split, each scene's number of key frames whose ego heading is
 more than 20 deg off the map's axes: whether a split's share comes from all its scenes or a few.
+With ``data.turned_sampling`` on, it also prints the share of the train draws that fall on its
+turned frames.
 Nothing is trained or written.
 """
 
@@ -57,6 +60,12 @@ def main() -> None:
         q50, q90 = np.percentile(known, [50, 90])
         print(f"| {split} | {len(records)} | {len(known)} | {q50:.1f} | {q90:.1f} | {np.mean(known > 10):.3f} | "
               f"{np.mean(known > 20):.3f} | {ego:.3f} |")
+    rule = dm.turned_sampling
+    if rule.enabled:
+        weights = rule.frame_weights(dm.index.split(dm.train_split))
+        turned = weights != 1.0
+        print(f"data.turned_sampling (min_deg {rule.min_deg:g}, weight {rule.weight:g}): {int(turned.sum())} of "
+              f"{len(weights)} {dm.train_split} frames turned, {weights[turned].sum() / weights.sum():.3f} of the draws")
     if args.per_scene:
         for split in sorted(dm.index.splits):
             print(f"{split}: " + ", ".join(f"{scene} {turned}/{frames}" for scene, (turned, frames)
