@@ -54,6 +54,9 @@ data:
   bev_rotation:
     max_deg: 30.0
     share: 0.5
+  # turned_sampling stays off (weight 1): over 14,741 steps weight 4 took the turned roads' map mAP
+  # 0.098 -> 0.155 but the ped crossings' AP 0.163 -> 0.052 (one seed); at the demo's ~2,000 steps the
+  # turned roads are near AP 0 however drawn (docs/experiments.md, "Turned frames drawn more often")
 
 model:
   embed_dims: 64
