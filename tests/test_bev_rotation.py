@@ -157,7 +157,7 @@ def test_share_of_turned_samples(share: float, turned: int | None) -> None:
         ({"max_deg": 10.0, "share": 1.5}, r"data.bev_rotation.share must be a number in \[0, 1\], got 1.5"),
         ({"max_deg": True}, r"data.bev_rotation.max_deg must be a number in \[0, 180\], got True"),
         ({"max_degree": 10.0}, r"data.bev_rotation has unknown keys \['max_degree'\]"),
-        (30.0, r"data.bev_rotation must be a mapping with max_deg and share, got 30.0"),
+        (30.0, r"data.bev_rotation must be a mapping with keys max_deg, share, warp_images, got 30.0"),
     ],
     ids=["negative", "past-180", "text", "share-past-1", "bool", "unknown-key", "not-a-mapping"],
 )

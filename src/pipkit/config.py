@@ -12,8 +12,9 @@ exist (unless added with ``+``), every value must have the type of its default, 
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -222,3 +223,21 @@ def _suggest_key(base: DictConfig, key: str) -> str:
 def _one_line(exc: BaseException) -> str:
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
     return "; ".join(lines[:3]) if lines else type(exc).__name__
+
+
+def dataclass_from_node(cls: type, value: Any, node: str) -> Any:
+    """An instance of the dataclass ``cls`` from the config node at ``node`` (``data.bev_rotation``):
+    from a mapping of its fields, an instance (returned as it is) or None (the defaults). Anything
+    else, or a mapping with a key that is not a field, is a ConfigError naming ``node``; the fields'
+    own checks are the dataclass's."""
+    if value is None:
+        return cls()
+    if isinstance(value, cls):
+        return value
+    names = [f.name for f in dataclasses.fields(cls)]
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{node} must be a mapping with keys {', '.join(names)}, got {value!r}")
+    unknown = sorted(set(value) - set(names))
+    if unknown:
+        raise ConfigError(f"{node} has unknown keys {unknown} (known: {', '.join(names)})")
+    return cls(**dict(value))

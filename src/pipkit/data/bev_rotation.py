@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from pipkit.config import dataclass_from_node
 from pipkit.errors import ConfigError
 from pipkit.geometry import wrap_angle
 
@@ -102,14 +103,7 @@ class BevRotation:
     @classmethod
     def from_config(cls, value: BevRotation | Mapping[str, Any] | None) -> BevRotation:
         """From a mapping of the fields (the ``data.bev_rotation`` node), an instance or None (off)."""
-        if value is None or isinstance(value, BevRotation):
-            return value or cls()
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"data.bev_rotation must be a mapping with max_deg and share, got {value!r}")
-        unknown = sorted(set(value) - {"max_deg", "share", "warp_images"})
-        if unknown:
-            raise ConfigError(f"data.bev_rotation has unknown keys {unknown} (known: max_deg, share, warp_images)")
-        return cls(**dict(value))
+        return dataclass_from_node(cls, value, "data.bev_rotation")
 
     @property
     def enabled(self) -> bool:

@@ -27,6 +27,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DistributedSampler
 
+from pipkit.config import dataclass_from_node
 from pipkit.data.classes import MAP_CLASS_INDEX
 from pipkit.errors import ConfigError
 
@@ -74,14 +75,7 @@ class TurnedSampling:
     @classmethod
     def from_config(cls, value: TurnedSampling | Mapping[str, Any] | None) -> TurnedSampling:
         """From a mapping of the fields (the ``data.turned_sampling`` node), an instance or None (off)."""
-        if value is None or isinstance(value, TurnedSampling):
-            return value or cls()
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"data.turned_sampling must be a mapping with min_deg and weight, got {value!r}")
-        unknown = sorted(set(value) - {"min_deg", "weight"})
-        if unknown:
-            raise ConfigError(f"data.turned_sampling has unknown keys {unknown} (known: min_deg, weight)")
-        return cls(**dict(value))
+        return dataclass_from_node(cls, value, "data.turned_sampling")
 
     @property
     def enabled(self) -> bool:
