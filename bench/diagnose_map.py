@@ -13,10 +13,10 @@ under MapTR's chamfer thresholds (0.5, 1.0, 1.5 m, the in-loop ``val/map_mAP``) 
 ones (1, 2, 3 m), which still separate checkpoints whose polylines lie a metre or two off, as the
 demo's do; and, for the predicted dividers scored at least ``--min-score`` (the pictures' 0.3), the
 turn between consecutive segments in degrees: a straight GT lane turns by 0, a jagged prediction by
-tens of degrees at most of its points. With ``--turned-deg D`` the AP is also given apart for the
-samples whose GT dividers lie less and at least D degrees off the ego's axes
-(:func:`pipkit.data.sampling.road_off_axis_deg`): where the ego turns, a map drawn along the ego's own axes
-scores on the straight samples only. ``--turn-deg A`` shows every sample from an ego frame turned by
+tens of degrees at most of its points. With ``--turned-deg D`` the AP, and each class's, is also
+given apart for the samples whose GT dividers lie less and at least D degrees off the ego's axes
+(:func:`pipkit.data.sampling.road_off_axis_deg`): where the ego turns, a map drawn along the ego's
+own axes scores on the straight samples only. ``--turn-deg A`` shows every sample from an ego frame turned by
 A degrees (``data.bev_rotation``'s turn, fixed): the same places with their roads off the axes, which
 tells a map that fails on the angle from one that fails on the places where the ego turns; with
 ``--turn-ego`` the cameras keep their place on the car and the images are warped to them
@@ -135,6 +135,12 @@ def blinded(batch: Batch) -> Batch:
     return dataclasses.replace(batch, imgs=batch.imgs.mean(dim=(-2, -1), keepdim=True).expand_as(batch.imgs))
 
 
+def per_class_ap(values: dict[str, torch.Tensor]) -> str:
+    """``"divider 0.420, ped_crossing 0.052, boundary 0.330"`` from a MapAP result."""
+    return ", ".join(f"{k.removeprefix('map_AP_')} {float(v):.3f}" for k, v in values.items()
+                     if k.startswith("map_AP_") and "@" not in k)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("ckpt")
@@ -201,16 +207,15 @@ def main() -> None:
     print(f"map of {args.ckpt}, {args.split}, {seen} samples{turned_by}{blind}")
     for name, metric in (("MapTR thresholds 0.5 / 1 / 1.5 m", strict), ("lenient thresholds 1 / 2 / 3 m", lenient)):
         values = metric.compute()
-        per_class = ", ".join(f"{k.removeprefix('map_AP_')} {v:.3f}" for k, v in values.items()
-                              if k.startswith("map_AP_") and "@" not in k)
-        print(f"{name}: mAP {values['map_mAP']:.3f} ({per_class})")
+        print(f"{name}: mAP {values['map_mAP']:.3f} ({per_class_ap(values)})")
     if args.turned_deg is not None:
         for group, (g_strict, g_lenient) in by_angle.items():
             if counts[group] == 0:
                 print(f"{group} roads (< / >= {args.turned_deg:g} deg off the ego axes): no sample")
                 continue
+            values = g_strict.compute()
             print(f"{group} roads (< / >= {args.turned_deg:g} deg off the ego axes), {counts[group]} samples: "
-                  f"mAP {g_strict.compute()['map_mAP']:.3f}, lenient {g_lenient.compute()['map_mAP']:.3f}")
+                  f"mAP {values['map_mAP']:.3f} ({per_class_ap(values)}), lenient {g_lenient.compute()['map_mAP']:.3f}")
     if seg_range_m is not None and seg_iou["all"].counts.sum() > 0:
         for group, metric in seg_iou.items():
             if metric.counts.sum() > 0:
