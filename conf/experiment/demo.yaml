@@ -55,8 +55,9 @@ data:
     max_deg: 30.0
     share: 0.5
   # turned_sampling stays off (weight 1): over 14,741 steps weight 4 took the turned roads' map mAP
-  # 0.098 -> 0.155 but the ped crossings' AP 0.163 -> 0.052 (one seed); at the demo's ~2,000 steps the
-  # turned roads are near AP 0 however drawn (docs/experiments.md, "Turned frames drawn more often")
+  # 0.098 -> 0.155 but the ped crossings' AP 0.163 -> 0.052 (one seed); over the demo's 2,000 steps it
+  # moves the turned roads 0.005 -> 0.008 and costs the straight ones 0.126 -> 0.093
+  # (docs/experiments.md, "Turned frames drawn more often")
 
 model:
   embed_dims: 64
