@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -223,6 +224,11 @@ def _suggest_key(base: DictConfig, key: str) -> str:
 def _one_line(exc: BaseException) -> str:
     lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
     return "; ".join(lines[:3]) if lines else type(exc).__name__
+
+
+def is_finite_number(value: Any) -> bool:
+    """An int or float (not a bool), neither inf nor NaN: a config value that may be compared."""
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def dataclass_from_node(cls: type, value: Any, node: str) -> Any:

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from pipkit.config import dataclass_from_node
+from pipkit.config import dataclass_from_node, is_finite_number
 from pipkit.errors import ConfigError
 from pipkit.geometry import wrap_angle
 
@@ -93,7 +93,7 @@ class BevRotation:
 
     def __post_init__(self) -> None:
         for name, value, high in (("max_deg", self.max_deg, 180.0), ("share", self.share, 1.0)):
-            ok = isinstance(value, int | float) and not isinstance(value, bool) and 0.0 <= float(value) <= high
+            ok = is_finite_number(value) and 0.0 <= float(value) <= high
             if not ok:
                 raise ConfigError(f"data.bev_rotation.{name} must be a number in [0, {high:g}], got {value!r}")
             object.__setattr__(self, name, float(value))

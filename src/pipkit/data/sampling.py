@@ -27,7 +27,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DistributedSampler
 
-from pipkit.config import dataclass_from_node
+from pipkit.config import dataclass_from_node, is_finite_number
 from pipkit.data.classes import MAP_CLASS_INDEX
 from pipkit.errors import ConfigError
 
@@ -62,12 +62,9 @@ class TurnedSampling:
     weight: float = 1.0
 
     def __post_init__(self) -> None:
-        def number(value: Any) -> bool:
-            return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-
-        if not (number(self.min_deg) and 0.0 <= self.min_deg <= 45.0):
+        if not (is_finite_number(self.min_deg) and 0.0 <= self.min_deg <= 45.0):
             raise ConfigError(f"data.turned_sampling.min_deg must be a number in [0, 45], got {self.min_deg!r}")
-        if not (number(self.weight) and self.weight > 0.0):
+        if not (is_finite_number(self.weight) and self.weight > 0.0):
             raise ConfigError(f"data.turned_sampling.weight must be a finite number > 0, got {self.weight!r}")
         object.__setattr__(self, "min_deg", float(self.min_deg))
         object.__setattr__(self, "weight", float(self.weight))

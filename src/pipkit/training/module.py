@@ -11,6 +11,7 @@ import lightning as L
 import torch
 from torch import nn
 
+from pipkit.config import is_finite_number
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError, PipkitError
 from pipkit.losses.multitask import MultiTaskLoss, check_motion_options
@@ -221,16 +222,12 @@ class PIPModule(L.LightningModule):
 def check_optim_options(cfg: Mapping[str, Any]) -> None:
     """The scalar ``optim`` options; a bad one is one ConfigError naming it (``optim.lr_mult`` is checked
     by :func:`optimizer_param_groups`)."""
-
-    def number(value: Any) -> bool:
-        return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
-
     rules = (
-        ("lr", lambda v: number(v) and v > 0, "a positive number"),
-        ("weight_decay", lambda v: number(v) and v >= 0, "a number >= 0"),
+        ("lr", lambda v: is_finite_number(v) and v > 0, "a positive number"),
+        ("weight_decay", lambda v: is_finite_number(v) and v >= 0, "a number >= 0"),
         ("warmup_steps", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "an integer >= 0"),
-        ("min_lr_ratio", lambda v: number(v) and 0 <= v <= 1, "a number in [0, 1]"),
-        ("time_budget_s", lambda v: v is None or (number(v) and v > 0), "null or a positive number of seconds"),
+        ("min_lr_ratio", lambda v: is_finite_number(v) and 0 <= v <= 1, "a number in [0, 1]"),
+        ("time_budget_s", lambda v: v is None or (is_finite_number(v) and v > 0), "null or a positive number of seconds"),
         ("fused", lambda v: v is None or isinstance(v, bool), "null (auto), true or false"),
     )
     for key, ok, what in rules:
@@ -263,7 +260,7 @@ def optimizer_param_groups(
     """
     lr_mult = dict(lr_mult or {})
     for key, factor in lr_mult.items():
-        if isinstance(factor, bool) or not isinstance(factor, int | float) or not (0 < float(factor) < math.inf):
+        if not (is_finite_number(factor) and factor > 0):
             raise ConfigError(f"optim.lr_mult.{key}: the factor must be a positive number, got {factor!r}")
     prefixes = sorted(lr_mult, key=len, reverse=True)
     used: set[str] = set()
