@@ -525,8 +525,8 @@ def test_train_ddp_sim_runs_two_gloo_processes(tmp_path: Path, tiny_synth_root: 
     """trainer=ddp_sim trains and validates with 2 CPU processes on gloo; one summary, one run directory.
     The train frames are drawn by turned_sampling's weighted sampler, which each rank builds in its group."""
     out = pipkit("train", "data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "trainer=ddp_sim",
-                 "data.turned_sampling.weight=4", "trainer.max_steps=2", "trainer.val_check_interval=2", "predict_after_fit=false", cwd=tmp_path,
-                 timeout=600)
+                 "data.turned_sampling.weight=4", "trainer.max_steps=2", "trainer.val_check_interval=2",
+                 "predict_after_fit=false", cwd=tmp_path, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]
     assert "[rank0]" in out.stderr and "[rank1]" in out.stderr  # torch's DDP reducer names both ranks
     assert out.stdout.count("pipkit train") == 1  # rank 0 prints the summary, rank 1 does not

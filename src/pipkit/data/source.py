@@ -16,7 +16,7 @@ from typing import Any
 
 import cv2
 import torch
-from torch.utils.data import DataLoader, Subset
+from torch.utils.data import DataLoader, Sampler, Subset
 
 from pipkit import registry
 from pipkit.data.bev_rotation import BevRotation
@@ -204,10 +204,10 @@ class PIPData:
 
     # ------------------------------------------------------------------ dataloaders
     def dataloader(
-        self, split: str, shuffle: bool, every_n: int = 1, sampler: WeightedDistributedSampler | None = None
+        self, split: str, shuffle: bool, every_n: int = 1, sampler: Sampler | None = None
     ) -> DataLoader:
         """A DataLoader of Batches over ``split`` (set up first), or over its samples 0, n, 2n, ...;
-        ``sampler`` (over the whole split) replaces the shuffle."""
+        ``sampler`` (over the whole split; then ``shuffle`` must be False) draws the items instead."""
         if split not in self.datasets:
             if self.index is None:
                 raise RuntimeError("call setup() before asking for a dataloader")
@@ -219,7 +219,7 @@ class PIPData:
         return DataLoader(
             dataset,
             batch_size=self.batch_size,
-            shuffle=shuffle if sampler is None else None,
+            shuffle=shuffle,
             sampler=sampler,
             num_workers=workers,
             collate_fn=collate_samples,
@@ -239,7 +239,8 @@ class PIPData:
         return WeightedDistributedSampler(self.datasets[self.train_split], weights, seed=self.seed)
 
     def train_dataloader(self) -> DataLoader:
-        return self.dataloader(self.train_split, shuffle=True, sampler=self.train_sampler())
+        sampler = self.train_sampler()
+        return self.dataloader(self.train_split, shuffle=sampler is None, sampler=sampler)
 
     def val_dataloader(self) -> DataLoader:
         return self.dataloader(self.val_split, shuffle=False, every_n=self.val_every_n)
