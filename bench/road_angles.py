@@ -13,7 +13,8 @@ Prints, per split, the quantiles of that angle and the share of frames past 10 a
 ``--per-scene`` it also prints, per split, each scene's number of key frames whose ego heading is
 more than 20 deg off the map's axes: whether a split's share comes from all its scenes or a few.
 With ``data.turned_sampling`` on, it also prints the share of the train draws that fall on its
-turned frames.
+turned frames, and each map class's GT instances per train frame, plain and per draw, beside val's:
+whether the sampler starves a class.
 Nothing is trained or written.
 """
 
@@ -26,7 +27,9 @@ from collections import Counter
 import numpy as np
 
 from pipkit.config import compose
+from pipkit.data.classes import MAP_CLASSES
 from pipkit.data.sampling import road_off_axis_deg
+from pipkit.data.source import PIPData
 from pipkit.geometry import yaw_from_rotation
 from pipkit.tasks import build_datamodule
 
@@ -66,10 +69,27 @@ def main() -> None:
         turned = weights != 1.0
         print(f"data.turned_sampling (min_deg {rule.min_deg:g}, weight {rule.weight:g}): {int(turned.sum())} of "
               f"{len(weights)} {dm.train_split} frames turned, {weights[turned].sum() / weights.sum():.3f} of the draws")
+        print(class_counts_table(dm, weights))
     if args.per_scene:
         for split in sorted(dm.index.splits):
             print(f"{split}: " + ", ".join(f"{scene} {turned}/{frames}" for scene, (turned, frames)
                                           in scene_turns(dm.index.split(split)).items()))
+
+
+def class_counts_table(dm: PIPData, weights: np.ndarray) -> str:
+    """Markdown: per map class, the GT instances per train frame (plain, and weighted by the sampler's
+    ``weights``, shape (N_train,)) and per val frame."""
+    def counts(records: list[dict]) -> np.ndarray:  # (N, C) instances of each class per frame
+        return np.array([np.bincount(np.asarray(r["gt_map_labels"], dtype=np.int64), minlength=len(MAP_CLASSES))
+                         [: len(MAP_CLASSES)] for r in records], dtype=np.float64).reshape(-1, len(MAP_CLASSES))
+    train = counts(dm.index.split(dm.train_split))
+    val = counts(dm.index.split(dm.val_split)) if dm.val_split in dm.index.splits else None
+    rows = [f"| map class | GT per {dm.train_split} frame | per draw | GT per {dm.val_split} frame |", "|---|---|---|---|"]
+    for c, name in enumerate(MAP_CLASSES):
+        drawn = (train[:, c] * weights).sum() / weights.sum()
+        val_c = f"{val[:, c].mean():.3f}" if val is not None and len(val) else "–"
+        rows.append(f"| {name} | {train[:, c].mean():.3f} | {drawn:.3f} | {val_c} |")
+    return "\n".join(rows)
 
 
 def scene_turns(records: list[dict]) -> dict[str, tuple[int, int]]:
