@@ -55,9 +55,10 @@ data:
     max_deg: 30.0
     share: 0.5
   # turned_sampling stays off (weight 1): over 14,741 steps weight 4 took the turned roads' map mAP
-  # 0.098 -> 0.155 but the ped crossings' AP 0.163 -> 0.052 (one seed); over the demo's 2,000 steps it
-  # moves the turned roads 0.005 -> 0.008 and costs the straight ones 0.126 -> 0.093
-  # (docs/experiments.md, "Turned frames drawn more often")
+  # 0.098 -> 0.155 and 0.115 -> 0.145 (seeds 42 and 1) at a cost to the straight ones (0.344 -> 0.308,
+  # 0.322 -> 0.302); over the demo's 2,000 steps it moves the turned roads 0.005 -> 0.008 and costs the
+  # straight ones 0.126 -> 0.093 (docs/experiments.md, "Turned frames drawn more often", "A second
+  # seed for the sampler")
 
 model:
   embed_dims: 64
