@@ -79,17 +79,22 @@ def main() -> None:
 def class_counts_table(dm: PIPData, weights: np.ndarray) -> str:
     """Markdown: per map class, the GT instances per train frame (plain, and weighted by the sampler's
     ``weights``, shape (N_train,)) and per val frame."""
-    def counts(records: list[dict]) -> np.ndarray:  # (N, C) instances of each class per frame
-        return np.array([np.bincount(np.asarray(r["gt_map_labels"], dtype=np.int64), minlength=len(MAP_CLASSES))
-                         [: len(MAP_CLASSES)] for r in records], dtype=np.float64).reshape(-1, len(MAP_CLASSES))
-    train = counts(dm.index.split(dm.train_split))
-    val = counts(dm.index.split(dm.val_split)) if dm.val_split in dm.index.splits else None
+    train, val = dm.index.split(dm.train_split), dm.index.split(dm.val_split)
     rows = [f"| map class | GT per {dm.train_split} frame | per draw | GT per {dm.val_split} frame |", "|---|---|---|---|"]
-    for c, name in enumerate(MAP_CLASSES):
-        drawn = (train[:, c] * weights).sum() / weights.sum()
-        val_c = f"{val[:, c].mean():.3f}" if val is not None and len(val) else "–"
-        rows.append(f"| {name} | {train[:, c].mean():.3f} | {drawn:.3f} | {val_c} |")
+    columns = np.stack([instances_per_frame(train), instances_per_frame(train, weights), instances_per_frame(val)], 1)
+    for name, (plain, drawn, in_val) in zip(MAP_CLASSES, columns, strict=True):
+        rows.append(f"| {name} | {plain:.3f} | {drawn:.3f} | {in_val:.3f} |")
     return "\n".join(rows)
+
+
+def instances_per_frame(records: list[dict], weights: np.ndarray | None = None) -> np.ndarray:
+    """(C,) GT map instances of each class per frame, the frames weighted by ``weights`` (N,) if given."""
+    weights = np.ones(len(records)) if weights is None else np.asarray(weights, dtype=np.float64)
+    labels = [np.asarray(r["gt_map_labels"], dtype=np.int64).reshape(-1) for r in records]
+    per_instance = np.repeat(weights, [len(x) for x in labels])
+    total = np.bincount(np.concatenate([*labels, np.zeros(0, np.int64)]), weights=per_instance,
+                        minlength=len(MAP_CLASSES))[: len(MAP_CLASSES)]
+    return total / max(weights.sum(), 1e-12)
 
 
 def scene_turns(records: list[dict]) -> dict[str, tuple[int, int]]:
