@@ -50,7 +50,9 @@ data:
   # 0.088-0.108 -> 0.063-0.073; the best of 6 and the slow agents' paths lose a little. share 1.0
   # gains on every motion column but leaves map mAP at 0.03 (runs R30h, R30, S10 in docs/experiments.md)
   # Over 14,741 steps share 0.8 against 0.5: turned roads' map mAP 0.098 -> 0.109, straight 0.344 -> 0.258,
-  # minFDE 5.97 -> 5.35 m (docs/experiments.md, "More turned samples over a long run")
+  # minFDE 5.97 -> 5.35 m (docs/experiments.md, "More turned samples over a long run"); with
+  # turned_sampling.weight=4 as well, turned 0.155 -> 0.132 and 0.145 -> 0.129 (seeds 42 and 1), straight
+  # 0.308 -> 0.260 and 0.302 -> 0.241 ("The sampler with more turned samples")
   bev_rotation:
     max_deg: 30.0
     share: 0.5
