@@ -13,3 +13,9 @@ dropout: 0.1
 bev_segmentation: false  # also a BEV segmentation of the map (logits map_bev_seg, loss term map_seg)
 road_frame: false        # decode in the road frame the segmentation gives (needs bev_segmentation; README)
 road_frame_min_coherence: 0.3  # below this segmentation coherence in [0, 1] a sample stays in the ego frame
+# where the queries start: learned points (MapTR), or segmentation: each instance on a line of the
+# head's own BEV segmentation, along it (needs bev_segmentation, not with road_frame; README)
+query_init: learned
+seg_peak_kernel: 5          # odd NMS window (BEV cells) between two instances' start cells
+seg_structure_window: 5     # odd neighbourhood (BEV cells) a start line's direction is read over
+seg_half_length_m: 8.0      # a start line reaches this far on either side of its cell

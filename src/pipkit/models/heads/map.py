@@ -17,6 +17,14 @@ angle (zero at the start), and the points are turned back into the ego frame (an
 ``map_range_m``). Where the segmentation reads a turned road, the learned queries then meet it
 along their axes. On the demo's checkpoints it does not read them yet (its angle is 20-26 deg off
 there), so the option changes nothing there (docs/experiments.md, "A road frame for the map head").
+
+With ``query_init="segmentation"`` (needs ``bev_segmentation``) the queries do not start from learned
+points: each instance starts on a line of the head's own segmentation
+(:mod:`pipkit.models.heads.map_seg_init`). Its N_P reference points lie evenly along the line's
+local direction through one of the segmentation's N_I strongest cells (class-agnostic NMS inside
+``map_range_m``). Point j's content is the BEV feature at its start point plus the learned content of
+point index j and an embedding of the cell's class; its positional embedding is the learned one of
+point index j plus an MLP of the start point's sinusoidal embedding. There is no instance embedding then.
 """
 
 from __future__ import annotations
@@ -36,9 +44,14 @@ from pipkit.models.heads.common import (
     metres_to_normalized,
     mlp,
     normalized_to_metres,
+    sine_embedding,
 )
+from pipkit.models.heads.map_seg_init import line_directions, line_peaks, line_references, sample_bev
 from pipkit.models.heads.road_frame import resample_to_road_frame, road_angle_rad, road_to_ego
 from pipkit.registry import register
+
+QUERY_INITS: tuple[str, ...] = ("learned", "segmentation")
+"""Where the map queries start (``query_init``)."""
 
 
 class MapDecoderLayer(DecoderLayer):
@@ -79,6 +92,11 @@ class MapTRHead(MapHead):
         road_frame_min_coherence: a sample whose segmentation has a lower coherence
             (:func:`~pipkit.models.heads.road_frame.road_angle_rad`, in [0, 1]) is decoded in the
             ego frame.
+        query_init: ``"learned"`` (MapTR) or ``"segmentation"`` (module docstring; needs
+            ``bev_segmentation``, not with ``road_frame``, and ``embed_dims`` divisible by 4).
+        seg_peak_kernel: odd NMS window, in BEV cells, between two instances' start cells.
+        seg_structure_window: odd side, in BEV cells, of the neighbourhood a start line's direction is read over.
+        seg_half_length_m: a start line reaches this far on either side of its cell.
     """
 
     layer_cls: type[MapDecoderLayer] = MapDecoderLayer
@@ -100,6 +118,10 @@ class MapTRHead(MapHead):
         bev_segmentation: bool = False,
         road_frame: bool = False,
         road_frame_min_coherence: float = 0.3,
+        query_init: str = "learned",
+        seg_peak_kernel: int = 5,
+        seg_structure_window: int = 5,
+        seg_half_length_m: float = 8.0,
     ) -> None:
         super().__init__()
         init_map_head(self, embed_dims, num_instances, num_points, num_layers, num_heads, num_cross_points,
@@ -112,15 +134,42 @@ class MapTRHead(MapHead):
             raise ValueError(f"road_frame_min_coherence must be in [0, 1], got {road_frame_min_coherence}")
         self.road_frame, self.road_frame_min_coherence = bool(road_frame), float(road_frame_min_coherence)
         self.road_angle_embed = nn.Linear(2, embed_dims) if self.road_frame else None
-        self.instance_embedding = nn.Embedding(num_instances, 2 * embed_dims)
-        self.point_embedding = nn.Embedding(num_points, 2 * embed_dims)
-        self.reference_points = nn.Linear(embed_dims, 2)
+        self._build_query_init(query_init, seg_peak_kernel, seg_structure_window, seg_half_length_m)
         self.layers = nn.ModuleList(self.make_layer() for _ in range(num_layers))
         self.cls_branches = nn.ModuleList(
             mlp(embed_dims, embed_dims, num_classes, 3, layer_norm=True) for _ in range(num_layers)
         )
         self.reg_branches = nn.ModuleList(mlp(embed_dims, embed_dims, 2, 3) for _ in range(num_layers))
         self.reset_parameters()
+
+    def _build_query_init(self, query_init: str, peak_kernel: int, window: int, half_length_m: float) -> None:
+        """Check the query-start options and build what they need: the instance embedding and reference
+        projection (``"learned"``), or the class embedding and start-point MLP (``"segmentation"``)."""
+        if query_init not in QUERY_INITS:
+            raise ValueError(f"map_head.query_init must be one of {', '.join(QUERY_INITS)}, got {query_init!r}")
+        self.query_init = query_init
+        self.point_embedding = nn.Embedding(self.num_points, 2 * self.embed_dims)
+        if query_init == "learned":
+            self.instance_embedding = nn.Embedding(self.num_instances, 2 * self.embed_dims)
+            self.reference_points = nn.Linear(self.embed_dims, 2)
+            return
+        if not self.bev_segmentation:
+            raise ValueError("map_head.query_init='segmentation' starts the queries on the BEV segmentation: "
+                             "it needs bev_segmentation=true")
+        if self.road_frame:
+            raise ValueError("map_head.query_init='segmentation' and road_frame=true do not combine: "
+                             "the start lines are read in the ego frame")
+        if self.embed_dims % 4:
+            raise ValueError(f"map_head.query_init='segmentation' needs embed_dims divisible by 4, got {self.embed_dims}")
+        for name, value in (("seg_peak_kernel", peak_kernel), ("seg_structure_window", window)):
+            if int(value) != value or value < 1 or value % 2 == 0:
+                raise ValueError(f"map_head.{name} must be a positive odd number of cells, got {value}")
+        if not float(half_length_m) > 0:
+            raise ValueError(f"map_head.seg_half_length_m must be > 0, got {half_length_m}")
+        self.seg_peak_kernel, self.seg_structure_window = int(peak_kernel), int(window)
+        self.seg_half_length_m = float(half_length_m)
+        self.class_embedding = nn.Embedding(self.num_classes, self.embed_dims)
+        self.start_pos = mlp(self.embed_dims, self.embed_dims, self.embed_dims, 2)
 
     def make_layer(self) -> DecoderLayer:
         """One decoder layer (an instance of :attr:`layer_cls`)."""
@@ -129,9 +178,10 @@ class MapTRHead(MapHead):
         )
 
     def reset_parameters(self) -> None:
-        """Xavier reference-point projection, 0.01-prior class bias, zero point-offset bias."""
-        nn.init.xavier_uniform_(self.reference_points.weight)
-        nn.init.zeros_(self.reference_points.bias)
+        """Xavier reference-point projection (learned queries), 0.01-prior class bias, zero point-offset bias."""
+        if self.query_init == "learned":
+            nn.init.xavier_uniform_(self.reference_points.weight)
+            nn.init.zeros_(self.reference_points.bias)
         for branch in self.cls_branches:
             nn.init.constant_(branch[-1].bias, bias_for_prior(0.01))
         for branch in self.reg_branches:
@@ -148,6 +198,21 @@ class MapTRHead(MapHead):
         expand = (batch_size, -1, -1)
         return pos.unsqueeze(0).expand(expand), query.unsqueeze(0).expand(expand), reference.unsqueeze(0).expand(expand)
 
+    def segmentation_queries(self, bev: torch.Tensor, seg: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(query_pos, query (B, N_I * N_P, C), reference (B, N_I * N_P, 2) map-normalized)`` started on
+        the lines of ``seg (B, num_classes, H_bev, W_bev)`` (module docstring)."""
+        b, n_i, n_p, c = bev.shape[0], self.num_instances, self.num_points, self.embed_dims
+        cells, classes = line_peaks(seg, n_i, self.bev_range_m, self.map_range_m, self.seg_peak_kernel)
+        direction = line_directions(seg, cells, classes, self.bev_range_m, self.seg_structure_window)
+        reference = line_references(cells, direction, n_p, self.seg_half_length_m, seg.shape[-2:],
+                                    self.bev_range_m, self.map_range_m).to(bev.dtype).flatten(1, 2)
+        bev_uv = metres_to_normalized(normalized_to_metres(reference, self.map_range_m), self.bev_range_m)
+        point_pos, point_query = self.point_embedding.weight.split(c, dim=-1)  # (N_P, C) each
+        query = (sample_bev(bev, bev_uv).view(b, n_i, n_p, c) + point_query
+                 + self.class_embedding(classes)[:, :, None, :]).flatten(1, 2)
+        pos = (self.start_pos(sine_embedding(reference, c // 2)).view(b, n_i, n_p, c) + point_pos).flatten(1, 2)
+        return pos, query, reference
+
     def forward(self, bev: torch.Tensor) -> dict[str, torch.Tensor]:
         """Predict map instances.
 
@@ -162,7 +227,9 @@ class MapTRHead(MapHead):
             back from the road frame as ``map_pts`` is).
         """
         seg = self.seg_head(bev) if self.seg_head is not None else None
-        if not self.road_frame:
+        if self.query_init == "segmentation":
+            out = self.decode(bev, None, self.segmentation_queries(bev, seg))
+        elif not self.road_frame:
             out = self.decode(bev, None)
         else:
             angle, _ = road_angle_rad(seg, self.bev_range_m, self.road_frame_min_coherence)
@@ -181,13 +248,18 @@ class MapTRHead(MapHead):
         x_min, x_max, y_min, y_max = self.map_range_m
         return torch.stack([pts_m[..., 0].clamp(x_min, x_max), pts_m[..., 1].clamp(y_min, y_max)], dim=-1)
 
-    def decode(self, bev: torch.Tensor, pos_offset: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    def decode(
+        self, bev: torch.Tensor, pos_offset: torch.Tensor | None,
+        start: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
+    ) -> dict[str, torch.Tensor]:
         """The decoder on a BEV (in the frame the points come out in): ``map_logits``, ``map_pts``
         (metres in that frame) and ``map_point_feats`` as :meth:`forward` describes them.
-        ``pos_offset (B, 1, C)``, if given, is added to every query's positional embedding."""
+        ``pos_offset (B, 1, C)``, if given, is added to every query's positional embedding. ``start``, if
+        given, is ``(query_pos, query, reference)`` from :meth:`segmentation_queries`, used instead of
+        the learned :meth:`initial_queries`."""
         b = bev.shape[0]
         n_i, n_p, c = self.num_instances, self.num_points, self.embed_dims
-        query_pos, query, reference = self.initial_queries(b)
+        query_pos, query, reference = self.initial_queries(b) if start is None else start
         if pos_offset is not None:
             query_pos = query_pos + pos_offset
         all_logits, all_pts = [], []
@@ -206,4 +278,4 @@ class MapTRHead(MapHead):
         }
 
 
-__all__ = ["MapDecoderLayer", "MapTRHead"]
+__all__ = ["QUERY_INITS", "MapDecoderLayer", "MapTRHead"]
