@@ -32,6 +32,11 @@ from the segmentation (:func:`pipkit.models.heads.road_frame.road_angle_rad`) li
 dividers' own direction (both modulo 90 deg), per group; ``--road-frame on|off`` decodes the map in
 that road frame, or not, whatever the checkpoint was trained with (a head trained without it has
 no learned angle term).
+
+It also prints, per GT element, how far (chamfer, metres) the nearest prediction scored at least
+``--min-score`` lies from it; and for a head whose queries start on its segmentation
+(``model.map_head.query_init=segmentation``), how far the nearest start line does, and how many of a
+sample's start lines have another one within 2 m (chamfer): lines that start on the same road.
 """
 
 from __future__ import annotations
@@ -53,6 +58,7 @@ from pipkit.errors import PipkitError
 from pipkit.losses.map_raster import map_segmentation_targets
 from pipkit.metrics.evaluator import batch_targets
 from pipkit.metrics.map_ap import MapAP
+from pipkit.models.heads.common import normalized_to_metres
 from pipkit.models.heads.map import MapTRHead
 from pipkit.models.heads.road_frame import road_angle_rad
 from pipkit.models.output import PIPOutput
@@ -130,6 +136,32 @@ def road_angle_error_deg(seg_logits: torch.Tensor, target: dict, bev_range_m: Se
     return abs((diff + 45.0) % 90.0 - 45.0)
 
 
+def chamfer_m(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Symmetric chamfer (the mean of both directions' mean nearest-point distances, metres) between
+    every polyline of ``a (G, P, 2)`` and of ``b (Q, R, 2)``: ``(G, Q)``."""
+    d = torch.cdist(a.float()[:, None], b.float()[None])  # (G, Q, P, R)
+    return 0.5 * (d.min(dim=3).values.mean(dim=2) + d.min(dim=2).values.mean(dim=2))
+
+
+class StartLines:
+    """Records the start lines (metres, ``(B, N_I, N_P, 2)``) of each forward of a maptr head whose
+    queries start on its segmentation (``query_init="segmentation"``); inactive for other heads."""
+
+    def __init__(self, head: torch.nn.Module) -> None:
+        self.last: torch.Tensor | None = None
+        self.active = getattr(head, "query_init", "learned") == "segmentation"
+        if self.active:
+            start = head.segmentation_queries
+
+            def recorded(bev: torch.Tensor, seg: torch.Tensor) -> tuple[torch.Tensor, ...]:
+                queries = start(bev, seg)
+                shape = (bev.shape[0], head.num_instances, head.num_points, 2)
+                self.last = normalized_to_metres(queries[2], head.map_range_m).view(shape)
+                return queries
+
+            head.segmentation_queries = recorded
+
+
 def blinded(batch: Batch) -> Batch:
     """``batch`` with each image ``(3, H, W)`` replaced by its per-channel mean."""
     return dataclasses.replace(batch, imgs=batch.imgs.mean(dim=(-2, -1), keepdim=True).expand_as(batch.imgs))
@@ -139,6 +171,33 @@ def per_class_ap(values: dict[str, torch.Tensor]) -> str:
     """``"divider 0.420, ped_crossing 0.052, boundary 0.330"`` from a MapAP result."""
     return ", ".join(f"{k.removeprefix('map_AP_')} {float(v):.3f}" for k, v in values.items()
                      if k.startswith("map_AP_") and "@" not in k)
+
+
+def record_nearest(nearest: dict[str, list[torch.Tensor]], preds: list, targets: list[dict],
+                   start_lines: torch.Tensor | None, min_score: float) -> None:
+    """Append each GT element's chamfer to its nearest prediction scored >= ``min_score`` (inf where
+    there is none), to its nearest start line, and each start line's to its nearest other one."""
+    for b, (p, t) in enumerate(zip(preds, targets, strict=True)):
+        gt = t["pts"]
+        if len(gt):
+            kept = p.map_pts[p.map_scores >= min_score]
+            nearest["pred"].append(chamfer_m(gt, kept).min(dim=1).values if len(kept) else torch.full((len(gt),), math.inf))
+        if start_lines is not None:
+            if len(gt):
+                nearest["start"].append(chamfer_m(gt, start_lines[b]).min(dim=1).values)
+            between = chamfer_m(start_lines[b], start_lines[b]).fill_diagonal_(math.inf)
+            nearest["twin"].append(between.min(dim=1).values)
+
+
+def print_nearest(nearest: dict[str, list[torch.Tensor]], min_score: float) -> None:
+    """The medians :func:`record_nearest` collected."""
+    if nearest["pred"]:
+        d = torch.cat(nearest["pred"])
+        print(f"GT elements ({len(d)}): nearest prediction scored >= {min_score:g}, chamfer median {d.median():.2f} m")
+    if nearest["start"]:
+        d, twin = torch.cat(nearest["start"]), torch.cat(nearest["twin"])
+        print(f"start lines (query_init=segmentation): nearest to each GT element, chamfer median {d.median():.2f} m; "
+              f"share of start lines with another within 2 m {(twin <= 2.0).float().mean():.2f}")
 
 
 def main() -> None:
@@ -174,6 +233,8 @@ def main() -> None:
     by_angle = {group: (MapAP(), MapAP(thresholds_m=LENIENT_M)) for group in ("straight", "turned")}
     counts = Counter()
     turns: list[torch.Tensor] = []
+    starts = StartLines(model.map_head)
+    nearest: dict[str, list[torch.Tensor]] = {"pred": [], "start": [], "twin": []}
     seen = 0
     with torch.no_grad():
         for batch in loader:
@@ -198,6 +259,7 @@ def main() -> None:
             for p in preds:
                 keep = (p.map_scores >= args.min_score) & (p.map_labels == DIVIDER)
                 turns.append(segment_turns_deg(p.map_pts[keep]))
+            record_nearest(nearest, preds, targets, starts.last, args.min_score)
             seen += len(preds)
             if seen >= args.samples:
                 break
@@ -227,6 +289,7 @@ def main() -> None:
             e = torch.tensor(finite)
             print(f"road angle read from the segmentation, {group} samples with a GT divider ({len(finite)}): "
                   f"error median {e.median():.1f} deg, 90th percentile {e.quantile(0.9):.1f} deg")
+    print_nearest(nearest, args.min_score)
     t = torch.cat(turns) if turns else torch.zeros(0)
     if len(t):
         print(f"dividers scored >= {args.min_score:g}: {len(t)} turns between segments, median {t.median():.1f} deg, "
