@@ -14,7 +14,9 @@ bev_segmentation: false  # also a BEV segmentation of the map (logits map_bev_se
 road_frame: false        # decode in the road frame the segmentation gives (needs bev_segmentation; README)
 road_frame_min_coherence: 0.3  # below this segmentation coherence in [0, 1] a sample stays in the ego frame
 # where the queries start: learned points (MapTR), or segmentation: each instance on a line of the
-# head's own BEV segmentation, along it (needs bev_segmentation, not with road_frame; README)
+# head's own BEV segmentation, along it (needs bev_segmentation, not with road_frame; README). On the
+# demo segmentation does not learn: map mAP 0.003 against 0.091 after 2,000 steps (docs/experiments.md,
+# "Map queries that start on the segmentation")
 query_init: learned
 seg_peak_kernel: 5          # odd NMS window (BEV cells) between two instances' start cells
 seg_structure_window: 5     # odd neighbourhood (BEV cells) a start line's direction is read over
