@@ -35,8 +35,9 @@ no learned angle term).
 
 It also prints, per GT element, how far (chamfer, metres) the nearest prediction scored at least
 ``--min-score`` lies from it; and for a head whose queries start on its segmentation
-(``model.map_head.query_init=segmentation``), how far the nearest start line does, and how many of a
-sample's start lines have another one within 2 m (chamfer): lines that start on the same road.
+(``model.map_head.query_init=segmentation`` or ``mixed``), how far the nearest start line does, how
+many of a sample's start lines have another one within 2 m (chamfer), lines that start on the same
+road, and the share of instance slots that started on the segmentation (``mixed``: where it is sure).
 """
 
 from __future__ import annotations
@@ -144,14 +145,16 @@ def chamfer_m(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 class StartLines:
-    """Records the start lines (metres, ``(B, N_I, N_P, 2)``) of each forward of a maptr head whose
-    queries start on its segmentation (``query_init="segmentation"``); inactive for other heads."""
+    """Records the start lines (metres, ``(B, N_I, N_P, 2)``) of each forward of a maptr head whose queries
+    start on its segmentation (``query_init`` ``"segmentation"`` or ``"mixed"``), and which slots started
+    on it (``sure``; every slot with ``"segmentation"``); inactive for other heads."""
 
     def __init__(self, head: torch.nn.Module) -> None:
         self.last: torch.Tensor | None = None
-        self.active = getattr(head, "query_init", "learned") == "segmentation"
+        self.on_seg: list[torch.Tensor] = []
+        self.active = getattr(head, "query_init", "learned") != "learned"
         if self.active:
-            start = head.segmentation_queries
+            start, seg_start = head.start_queries, head.segmentation_queries
 
             def recorded(bev: torch.Tensor, seg: torch.Tensor) -> tuple[torch.Tensor, ...]:
                 queries = start(bev, seg)
@@ -159,7 +162,13 @@ class StartLines:
                 self.last = normalized_to_metres(queries[2], head.map_range_m).view(shape)
                 return queries
 
-            head.segmentation_queries = recorded
+            def seg_recorded(bev: torch.Tensor, seg: torch.Tensor) -> tuple[torch.Tensor, ...]:
+                queries = seg_start(bev, seg)
+                sure = queries[3] if head.query_init == "mixed" else torch.ones_like(queries[3])
+                self.on_seg.append(sure.float().flatten())
+                return queries
+
+            head.start_queries, head.segmentation_queries = recorded, seg_recorded
 
 
 def blinded(batch: Batch) -> Batch:
@@ -189,15 +198,16 @@ def record_nearest(nearest: dict[str, list[torch.Tensor]], preds: list, targets:
             nearest["twin"].append(between.min(dim=1).values)
 
 
-def print_nearest(nearest: dict[str, list[torch.Tensor]], min_score: float) -> None:
-    """The medians :func:`record_nearest` collected."""
+def print_nearest(nearest: dict[str, list[torch.Tensor]], min_score: float, starts: StartLines) -> None:
+    """The medians :func:`record_nearest` collected, and the share of slots started on the segmentation."""
     if nearest["pred"]:
         d = torch.cat(nearest["pred"])
         print(f"GT elements ({len(d)}): nearest prediction scored >= {min_score:g}, chamfer median {d.median():.2f} m")
     if nearest["start"]:
         d, twin = torch.cat(nearest["start"]), torch.cat(nearest["twin"])
-        print(f"start lines (query_init=segmentation): nearest to each GT element, chamfer median {d.median():.2f} m; "
-              f"share of start lines with another within 2 m {(twin <= 2.0).float().mean():.2f}")
+        print(f"start lines: nearest to each GT element, chamfer median {d.median():.2f} m; share of start lines "
+              f"with another within 2 m {(twin <= 2.0).float().mean():.2f}; "
+              f"share started on the segmentation {torch.cat(starts.on_seg).mean():.2f}")
 
 
 def main() -> None:
@@ -289,7 +299,7 @@ def main() -> None:
             e = torch.tensor(finite)
             print(f"road angle read from the segmentation, {group} samples with a GT divider ({len(finite)}): "
                   f"error median {e.median():.1f} deg, 90th percentile {e.quantile(0.9):.1f} deg")
-    print_nearest(nearest, args.min_score)
+    print_nearest(nearest, args.min_score, starts)
     t = torch.cat(turns) if turns else torch.zeros(0)
     if len(t):
         print(f"dividers scored >= {args.min_score:g}: {len(t)} turns between segments, median {t.median():.1f} deg, "

@@ -7,6 +7,7 @@ model, and the bad options are named."""
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -74,7 +75,7 @@ def test_peaks_lie_on_the_drawn_line_with_its_class_and_direction(deg: float) ->
     """The 3 strongest peaks of one drawn boundary (class 2) at deg lie within 1 m of it, inside the map
     range, carry class 2, and the direction read there is within 3 deg of deg (modulo 180)."""
     logits = drawn_line_logits(deg)
-    cells, classes = line_peaks(logits, 3, GRID_RANGE, MAP_RANGE, kernel=5)
+    cells, classes, _ = line_peaks(logits, 3, GRID_RANGE, MAP_RANGE, kernel=5)
     assert cells.shape == classes.shape == (1, 3)
     assert classes.tolist() == [[2, 2, 2]]
     centre_m = normalized_to_metres(cell_uv(cells, (32, 32)), GRID_RANGE)
@@ -89,7 +90,8 @@ def test_peaks_lie_on_the_drawn_line_with_its_class_and_direction(deg: float) ->
 def test_peaks_are_the_nms_maxima_inside_the_map_range_then_the_strongest_suppressed_cells() -> None:
     """Two lines along x (y = 3 and -9 m, cell centres) whose strength peaks every 16 m (x = -15, 1, 17 m
     inside the map range), and a stronger one at y = 25 m, outside it (the map ends at 15 m): the 6 peaks
-    are exactly those maxima; 2 more are suppressed cells on the lines, one cell from a maximum."""
+    are exactly those maxima, sure at min_prob 0.9 (their probability is 0.95) and not at 0.96; 2 more are
+    suppressed cells on the lines, one cell from a maximum, never sure."""
     x, y = cell_centres(GRID_RANGE, 32, 32)
     strength = 0.75 + 0.2 * torch.cos(2 * math.pi * (x - 1.0) / 16.0)
     prob = torch.zeros(32, 32)
@@ -98,7 +100,7 @@ def test_peaks_are_the_nms_maxima_inside_the_map_range_then_the_strongest_suppre
     prob = torch.maximum(prob, (1 - (y - 25.0).abs() / 2).clamp(min=0))
     logits = torch.full((1, 3, 32, 32), -8.0)
     logits[0, 0] = torch.logit(prob.clamp(1e-3, 1 - 1e-3))
-    cells, classes = line_peaks(logits, 8, GRID_RANGE, MAP_RANGE, kernel=5)
+    cells, classes, sure = line_peaks(logits, 8, GRID_RANGE, MAP_RANGE, kernel=5, min_prob=0.9)
     centre_m = normalized_to_metres(cell_uv(cells, (32, 32)), GRID_RANGE)[0]
     got = {(round(float(px)), round(float(py))) for px, py in centre_m[:6]}
     assert got == {(px, py) for px in (-15, 1, 17) for py in (3, -9)}
@@ -106,13 +108,15 @@ def test_peaks_are_the_nms_maxima_inside_the_map_range_then_the_strongest_suppre
     assert set(centre_m[6:, 1].round().tolist()) <= {3.0, -9.0}  # the fill: on the lines
     next_to_max = (centre_m[6:, 0, None] - torch.tensor([-15.0, 1.0, 17.0])).abs().min(dim=1).values
     assert (next_to_max == 2.0).all()  # a cell from a maximum (the strongest suppressed ones)
+    assert sure.tolist() == [[True] * 6 + [False] * 2]  # the maxima (0.95 >= 0.9) are sure, the fill is not
+    assert not line_peaks(logits, 8, GRID_RANGE, MAP_RANGE, kernel=5, min_prob=0.96)[2].any()
 
 
 def test_a_flat_neighbourhood_reads_ego_x_and_a_line_in_another_class_does_not_steer_it() -> None:
     """The direction is read in the peak's own class: a divider along y in class 0 does not turn the
     reading of class 1's empty map there, which is flat and so along ego x."""
     logits = drawn_line_logits(90.0, cls=0)
-    cells, _ = line_peaks(logits, 1, GRID_RANGE, MAP_RANGE)
+    cells, _, _ = line_peaks(logits, 1, GRID_RANGE, MAP_RANGE)
     direction = line_directions(logits, cells, torch.ones_like(cells), GRID_RANGE)
     torch.testing.assert_close(direction, torch.tensor([[[1.0, 0.0]]]))
 
@@ -154,7 +158,7 @@ def test_the_head_starts_on_the_segmentation_and_refines_from_there() -> None:
     for branch in head.reg_branches:
         torch.nn.init.zeros_(branch[-1].weight)
         torch.nn.init.zeros_(branch[-1].bias)
-    _, _, reference = head.segmentation_queries(bev, drawn)
+    _, _, reference, _ = head.segmentation_queries(bev, drawn)
     with torch.no_grad():
         out = head(bev)
     start_m = normalized_to_metres(reference, MAP_RANGE).view(1, 4, 5, 2)
@@ -211,19 +215,44 @@ def test_the_head_trains_inside_the_full_model() -> None:
         assert param.grad is not None and torch.isfinite(param.grad).all() and param.grad.any()
 
 
+def test_mixed_starts_where_the_segmentation_is_sure_and_at_the_learned_points_elsewhere() -> None:
+    """query_init=mixed with one drawn line at 25 deg (one NMS maximum inside the map, probability 0.99):
+    slot 0 starts on it, slots 1-3 at their learned points with their learned embeddings; with a
+    background-only segmentation the head decodes exactly as from its learned queries."""
+    torch.manual_seed(0)
+    head = small_head(query_init="mixed").eval()
+    drawn = drawn_line_logits(25.0)
+    bev = torch.randn(1, C, 32, 32)
+    seg_pos, seg_query, seg_ref, sure = head.segmentation_queries(bev, drawn)
+    assert sure.tolist() == [[True, False, False, False]]
+    pos, query, ref = head.start_queries(bev, drawn)
+    learned = head.initial_queries(1)
+    n_p = head.num_points
+    for got, seg_part, learned_part in zip((pos, query, ref), (seg_pos, seg_query, seg_ref), learned, strict=True):
+        torch.testing.assert_close(got[:, :n_p], seg_part[:, :n_p])
+        torch.testing.assert_close(got[:, n_p:], learned_part[:, n_p:])
+    head.seg_head = torch.nn.Sequential()  # identity: a BEV of -8 everywhere is a background segmentation
+    background = torch.full((1, C, 32, 32), -8.0)
+    with torch.no_grad():
+        torch.testing.assert_close(head(background)["map_pts"], head.decode(background, None)["map_pts"])
+
+
 @pytest.mark.parametrize(
     ("kw", "needle"),
-    [({"query_init": "peaks"}, "map_head.query_init must be one of learned, segmentation"),
+    [({"query_init": "peaks"}, "map_head.query_init must be one of learned, segmentation, mixed"),
      ({"bev_segmentation": False}, "needs bev_segmentation=true"),
      ({"road_frame": True}, "do not combine"),
      ({"embed_dims": 30, "num_heads": 2}, "embed_dims divisible by 4, got 30"),
      ({"seg_peak_kernel": 4}, "map_head.seg_peak_kernel must be a positive odd"),
      ({"seg_structure_window": 0}, "map_head.seg_structure_window must be a positive odd"),
-     ({"seg_half_length_m": 0.0}, "map_head.seg_half_length_m must be > 0")],
-    ids=["unknown", "no-segmentation", "road-frame", "embed-dims", "even-kernel", "zero-window", "zero-length"],
+     ({"seg_half_length_m": 0.0}, "map_head.seg_half_length_m must be > 0"),
+     ({"query_init": "mixed", "seg_min_prob": 1.5}, "map_head.seg_min_prob must be in [0, 1], got 1.5"),
+     ({"query_init": "mixed", "bev_segmentation": False}, "query_init='mixed' starts the queries on the BEV")],
+    ids=["unknown", "no-segmentation", "road-frame", "embed-dims", "even-kernel", "zero-window", "zero-length",
+         "min-prob", "mixed-no-segmentation"],
 )
 def test_bad_options_are_named(kw: dict, needle: str) -> None:
-    with pytest.raises(ValueError, match=needle.replace("(", r"\(")):
+    with pytest.raises(ValueError, match=re.escape(needle)):
         small_head(**kw)
 
 

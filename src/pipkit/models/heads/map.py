@@ -25,6 +25,9 @@ local direction through one of the segmentation's N_I strongest cells (class-agn
 ``map_range_m``). Point j's content is the BEV feature at its start point plus the learned content of
 point index j and an embedding of the cell's class; its positional embedding is the learned one of
 point index j plus an MLP of the start point's sinusoidal embedding. There is no instance embedding then.
+With ``query_init="mixed"`` instance slot i starts so only where the segmentation is sure of it (its
+i-th strongest cell is an NMS maximum of probability >= ``seg_min_prob``), and at its learned point
+with its learned embedding elsewhere.
 """
 
 from __future__ import annotations
@@ -50,7 +53,7 @@ from pipkit.models.heads.map_seg_init import line_directions, line_peaks, line_r
 from pipkit.models.heads.road_frame import resample_to_road_frame, road_angle_rad, road_to_ego
 from pipkit.registry import register
 
-QUERY_INITS: tuple[str, ...] = ("learned", "segmentation")
+QUERY_INITS: tuple[str, ...] = ("learned", "segmentation", "mixed")
 """Where the map queries start (``query_init``)."""
 
 
@@ -92,11 +95,12 @@ class MapTRHead(MapHead):
         road_frame_min_coherence: a sample whose segmentation has a lower coherence
             (:func:`~pipkit.models.heads.road_frame.road_angle_rad`, in [0, 1]) is decoded in the
             ego frame.
-        query_init: ``"learned"`` (MapTR) or ``"segmentation"`` (module docstring; needs
-            ``bev_segmentation``, not with ``road_frame``, and ``embed_dims`` divisible by 4).
+        query_init: ``"learned"`` (MapTR), ``"segmentation"`` or ``"mixed"`` (module docstring; the
+            last two need ``bev_segmentation``, not with ``road_frame``, and ``embed_dims`` divisible by 4).
         seg_peak_kernel: odd NMS window, in BEV cells, between two instances' start cells.
         seg_structure_window: odd side, in BEV cells, of the neighbourhood a start line's direction is read over.
         seg_half_length_m: a start line reaches this far on either side of its cell.
+        seg_min_prob: with ``"mixed"``, the probability in [0, 1] a start cell needs.
     """
 
     layer_cls: type[MapDecoderLayer] = MapDecoderLayer
@@ -122,6 +126,7 @@ class MapTRHead(MapHead):
         seg_peak_kernel: int = 5,
         seg_structure_window: int = 5,
         seg_half_length_m: float = 8.0,
+        seg_min_prob: float = 0.5,
     ) -> None:
         super().__init__()
         init_map_head(self, embed_dims, num_instances, num_points, num_layers, num_heads, num_cross_points,
@@ -134,7 +139,7 @@ class MapTRHead(MapHead):
             raise ValueError(f"road_frame_min_coherence must be in [0, 1], got {road_frame_min_coherence}")
         self.road_frame, self.road_frame_min_coherence = bool(road_frame), float(road_frame_min_coherence)
         self.road_angle_embed = nn.Linear(2, embed_dims) if self.road_frame else None
-        self._build_query_init(query_init, seg_peak_kernel, seg_structure_window, seg_half_length_m)
+        self._build_query_init(query_init, seg_peak_kernel, seg_structure_window, seg_half_length_m, seg_min_prob)
         self.layers = nn.ModuleList(self.make_layer() for _ in range(num_layers))
         self.cls_branches = nn.ModuleList(
             mlp(embed_dims, embed_dims, num_classes, 3, layer_norm=True) for _ in range(num_layers)
@@ -142,25 +147,32 @@ class MapTRHead(MapHead):
         self.reg_branches = nn.ModuleList(mlp(embed_dims, embed_dims, 2, 3) for _ in range(num_layers))
         self.reset_parameters()
 
-    def _build_query_init(self, query_init: str, peak_kernel: int, window: int, half_length_m: float) -> None:
+    def _build_query_init(
+        self, query_init: str, peak_kernel: int, window: int, half_length_m: float, min_prob: float
+    ) -> None:
         """Check the query-start options and build what they need: the instance embedding and reference
-        projection (``"learned"``), or the class embedding and start-point MLP (``"segmentation"``)."""
+        projection (``"learned"``, ``"mixed"``), the class embedding and start-point MLP (``"segmentation"``,
+        ``"mixed"``)."""
         if query_init not in QUERY_INITS:
             raise ValueError(f"map_head.query_init must be one of {', '.join(QUERY_INITS)}, got {query_init!r}")
         self.query_init = query_init
         self.point_embedding = nn.Embedding(self.num_points, 2 * self.embed_dims)
-        if query_init == "learned":
+        if query_init != "segmentation":
             self.instance_embedding = nn.Embedding(self.num_instances, 2 * self.embed_dims)
             self.reference_points = nn.Linear(self.embed_dims, 2)
+        if query_init == "learned":
             return
         if not self.bev_segmentation:
-            raise ValueError("map_head.query_init='segmentation' starts the queries on the BEV segmentation: "
+            raise ValueError(f"map_head.query_init={query_init!r} starts the queries on the BEV segmentation: "
                              "it needs bev_segmentation=true")
         if self.road_frame:
-            raise ValueError("map_head.query_init='segmentation' and road_frame=true do not combine: "
+            raise ValueError(f"map_head.query_init={query_init!r} and road_frame=true do not combine: "
                              "the start lines are read in the ego frame")
         if self.embed_dims % 4:
-            raise ValueError(f"map_head.query_init='segmentation' needs embed_dims divisible by 4, got {self.embed_dims}")
+            raise ValueError(f"map_head.query_init={query_init!r} needs embed_dims divisible by 4, got {self.embed_dims}")
+        if not 0.0 <= float(min_prob) <= 1.0:
+            raise ValueError(f"map_head.seg_min_prob must be in [0, 1], got {min_prob}")
+        self.seg_min_prob = float(min_prob)
         for name, value in (("seg_peak_kernel", peak_kernel), ("seg_structure_window", window)):
             if int(value) != value or value < 1 or value % 2 == 0:
                 raise ValueError(f"map_head.{name} must be a positive odd number of cells, got {value}")
@@ -179,7 +191,7 @@ class MapTRHead(MapHead):
 
     def reset_parameters(self) -> None:
         """Xavier reference-point projection (learned queries), 0.01-prior class bias, zero point-offset bias."""
-        if self.query_init == "learned":
+        if self.query_init != "segmentation":
             nn.init.xavier_uniform_(self.reference_points.weight)
             nn.init.zeros_(self.reference_points.bias)
         for branch in self.cls_branches:
@@ -198,11 +210,13 @@ class MapTRHead(MapHead):
         expand = (batch_size, -1, -1)
         return pos.unsqueeze(0).expand(expand), query.unsqueeze(0).expand(expand), reference.unsqueeze(0).expand(expand)
 
-    def segmentation_queries(self, bev: torch.Tensor, seg: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(query_pos, query (B, N_I * N_P, C), reference (B, N_I * N_P, 2) map-normalized)`` started on
-        the lines of ``seg (B, num_classes, H_bev, W_bev)`` (module docstring)."""
+    def segmentation_queries(self, bev: torch.Tensor, seg: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(query_pos, query (B, N_I * N_P, C), reference (B, N_I * N_P, 2) map-normalized, sure (B, N_I)
+        bool)`` started on the lines of ``seg (B, num_classes, H_bev, W_bev)`` (module docstring); ``sure``
+        marks the start cells that are NMS maxima of probability >= ``seg_min_prob``."""
         b, n_i, n_p, c = bev.shape[0], self.num_instances, self.num_points, self.embed_dims
-        cells, classes = line_peaks(seg, n_i, self.bev_range_m, self.map_range_m, self.seg_peak_kernel)
+        cells, classes, sure = line_peaks(seg, n_i, self.bev_range_m, self.map_range_m, self.seg_peak_kernel,
+                                          min_prob=self.seg_min_prob)
         direction = line_directions(seg, cells, classes, self.bev_range_m, self.seg_structure_window)
         reference = line_references(cells, direction, n_p, self.seg_half_length_m, seg.shape[-2:],
                                     self.bev_range_m, self.map_range_m).to(bev.dtype).flatten(1, 2)
@@ -211,7 +225,17 @@ class MapTRHead(MapHead):
         query = (sample_bev(bev, bev_uv).view(b, n_i, n_p, c) + point_query
                  + self.class_embedding(classes)[:, :, None, :]).flatten(1, 2)
         pos = (self.start_pos(sine_embedding(reference, c // 2)).view(b, n_i, n_p, c) + point_pos).flatten(1, 2)
-        return pos, query, reference
+        return pos, query, reference, sure
+
+    def start_queries(self, bev: torch.Tensor, seg: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(query_pos, query, reference)`` of ``"segmentation"`` (:meth:`segmentation_queries`) or of
+        ``"mixed"``: per instance slot, the segmentation's where it is sure, else :meth:`initial_queries`."""
+        *started, sure = self.segmentation_queries(bev, seg)
+        if self.query_init == "segmentation":
+            return tuple(started)
+        use = sure.repeat_interleave(self.num_points, dim=1)[:, :, None]  # (B, N_I * N_P, 1)
+        learned = self.initial_queries(bev.shape[0])
+        return tuple(torch.where(use, s, q.to(s.dtype)) for s, q in zip(started, learned, strict=True))
 
     def forward(self, bev: torch.Tensor) -> dict[str, torch.Tensor]:
         """Predict map instances.
@@ -227,8 +251,8 @@ class MapTRHead(MapHead):
             back from the road frame as ``map_pts`` is).
         """
         seg = self.seg_head(bev) if self.seg_head is not None else None
-        if self.query_init == "segmentation":
-            out = self.decode(bev, None, self.segmentation_queries(bev, seg))
+        if self.query_init != "learned":
+            out = self.decode(bev, None, self.start_queries(bev, seg))
         elif not self.road_frame:
             out = self.decode(bev, None)
         else:
@@ -255,7 +279,7 @@ class MapTRHead(MapHead):
         """The decoder on a BEV (in the frame the points come out in): ``map_logits``, ``map_pts``
         (metres in that frame) and ``map_point_feats`` as :meth:`forward` describes them.
         ``pos_offset (B, 1, C)``, if given, is added to every query's positional embedding. ``start``, if
-        given, is ``(query_pos, query, reference)`` from :meth:`segmentation_queries`, used instead of
+        given, is ``(query_pos, query, reference)`` from :meth:`start_queries`, used instead of
         the learned :meth:`initial_queries`."""
         b = bev.shape[0]
         n_i, n_p, c = self.num_instances, self.num_points, self.embed_dims

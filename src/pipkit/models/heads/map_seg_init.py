@@ -51,8 +51,9 @@ def _cell_centres_m(bev_range_m: Sequence[float], height: int, width: int, like:
 
 
 def line_peaks(
-    seg_logits: torch.Tensor, k: int, bev_range_m: Sequence[float], map_range_m: Sequence[float], kernel: int = 5
-) -> tuple[torch.Tensor, torch.Tensor]:
+    seg_logits: torch.Tensor, k: int, bev_range_m: Sequence[float], map_range_m: Sequence[float], kernel: int = 5,
+    min_prob: float = 0.5,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The ``k`` strongest line cells of a map segmentation inside ``map_range_m``.
 
     Args:
@@ -60,9 +61,11 @@ def line_peaks(
         k: peaks per sample; at most the number of cells whose centre lies in ``map_range_m``.
         bev_range_m, map_range_m: ``(x_min, x_max, y_min, y_max)`` of the grid and of the map.
         kernel: odd max-pool NMS window in cells (1: no NMS).
+        min_prob: the probability a maximum needs to count as sure (the third output).
 
     Returns:
-        ``(cell_index (B, k) long, row-major over H * W; class_index (B, k) long)``: the maxima that
+        ``(cell_index (B, k) long, row-major over H * W; class_index (B, k) long; sure (B, k) bool: the
+        cell is an NMS maximum of probability >= min_prob)``: the maxima that
         survive the NMS, strongest first, and the strongest cells the NMS suppresses, ranked at a tenth
         of their probability (so they fill up where fewer than ``k`` maxima stand out of the
         background); all inside ``map_range_m``, no gradient.
@@ -82,7 +85,8 @@ def line_peaks(
     is_max = prob == F.max_pool2d(prob[:, None], kernel, stride=1, padding=kernel // 2)[:, 0]
     score = torch.where(is_max, prob, _SUPPRESSED * prob).masked_fill(~inside, -1.0)
     top = score.flatten(1).topk(k, dim=1).indices  # (B, k) over H * W
-    return top, classes.flatten(1).gather(1, top)
+    sure = (is_max & (prob >= min_prob)).flatten(1).gather(1, top)
+    return top, classes.flatten(1).gather(1, top), sure
 
 
 def line_directions(
