@@ -2,7 +2,8 @@
 the peaks of a hand-drawn segmentation lie on its lines and inside map_range_m, each line's direction
 is read within a few degrees at any angle, the start points lie evenly along it, the head decodes
 from them (and its first layer refines them), every parameter learns, it trains inside the full
-model, and the bad options are named."""
+model and under bf16 autocast, `query_init=mixed` starts only the sure slots there, and the bad
+options are named."""
 
 from __future__ import annotations
 
@@ -262,3 +263,18 @@ def test_more_instances_than_cells_in_the_map_range_is_named() -> None:
     head = small_head(num_instances=9)
     with pytest.raises(ValueError, match="cannot start 9 map instances on the 8 BEV cells inside map_range_m"):
         head(torch.randn(1, C, 4, 4))
+
+
+def test_the_start_queries_hold_under_bf16_autocast() -> None:
+    """Under CPU bf16 autocast (the demo's precision where the CPU has bf16) a segmentation-started head
+    returns finite points inside the map range, and the start lines lie within 1e-2 of float32's."""
+    torch.manual_seed(0)
+    head = small_head().eval()
+    bev = torch.randn(1, C, 32, 32)
+    drawn = drawn_line_logits(25.0)
+    _, _, ref32, _ = head.segmentation_queries(bev, drawn)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        _, _, ref16, _ = head.segmentation_queries(bev, drawn)
+        pts = head(bev)["map_pts"]
+    torch.testing.assert_close(ref16.float(), ref32, atol=1e-2, rtol=0)
+    assert torch.isfinite(pts).all() and (pts[..., 0].abs() <= 30).all() and (pts[..., 1].abs() <= 15).all()

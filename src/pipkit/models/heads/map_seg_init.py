@@ -147,9 +147,12 @@ def line_references(
 
 def sample_bev(bev: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     """Bilinear BEV features at BEV-normalized points: ``bev (B, C, H, W)``, ``uv (B, N, 2)`` (u along
-    rows = ego x, v along columns = ego y; 0 / 1 at the grid's edges) -> ``(B, N, C)``, zeros outside."""
-    grid = (2.0 * uv.flip(-1) - 1.0).unsqueeze(2).to(bev.dtype)  # grid x = column = v, grid y = row = u
-    return F.grid_sample(bev, grid, mode="bilinear", padding_mode="zeros", align_corners=False)[..., 0].transpose(1, 2)
+    rows = ego x, v along columns = ego y; 0 / 1 at the grid's edges) -> ``(B, N, C)`` in ``bev``'s dtype,
+    zeros outside. The sampling runs in float32: a bf16 grid would move the points by up to an eighth of a cell."""
+    grid = (2.0 * uv.float().flip(-1) - 1.0).unsqueeze(2)  # grid x = column = v, grid y = row = u
+    with torch.autocast(device_type=bev.device.type, enabled=False):
+        out = F.grid_sample(bev.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+    return out[..., 0].transpose(1, 2).to(bev.dtype)
 
 
 __all__ = ["line_directions", "line_peaks", "line_references", "sample_bev"]
