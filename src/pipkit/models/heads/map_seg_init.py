@@ -1,4 +1,4 @@
-"""Map queries that start on the BEV segmentation's lines (``query_init="segmentation"``).
+"""Map queries that start on the BEV segmentation's lines (``query_init="segmentation"`` or ``"mixed"``).
 
 The learned queries of :class:`~pipkit.models.heads.map.MapTRHead` start every sample from the same
 points: a map of where lanes usually lie around the ego. Where a road crosses the BEV at an angle the
@@ -19,7 +19,8 @@ heatmap queries:
   direction, centred on the peak, in map-normalized coordinates kept inside (0.01, 0.99).
 
 None of it is differentiated: the segmentation learns from its own loss (``map_seg``), as the
-heatmap does from ``det_heatmap``.
+heatmap does from ``det_heatmap``. On the demo the starts crowd onto the strongest roads and the map
+does not learn (docs/experiments.md, "Map queries that start on the segmentation").
 """
 
 from __future__ import annotations
