@@ -19,8 +19,9 @@ heatmap queries:
   direction, centred on the peak, in map-normalized coordinates kept inside (0.01, 0.99).
 
 None of it is differentiated: the segmentation learns from its own loss (``map_seg``), as the
-heatmap does from ``det_heatmap``. On the demo the starts crowd onto the strongest roads and the map
-does not learn (docs/experiments.md, "Map queries that start on the segmentation").
+heatmap does from ``det_heatmap``. On the demo neither start beats the learned queries: with
+``"segmentation"`` the start lines crowd onto the strongest roads and the map does not learn, with
+``"mixed"`` it maps less (docs/experiments.md, "Map queries that start on the segmentation").
 """
 
 from __future__ import annotations
