@@ -278,3 +278,16 @@ def test_the_start_queries_hold_under_bf16_autocast() -> None:
         pts = head(bev)["map_pts"]
     torch.testing.assert_close(ref16.float(), ref32, atol=1e-2, rtol=0)
     assert torch.isfinite(pts).all() and (pts[..., 0].abs() <= 30).all() and (pts[..., 1].abs() <= 15).all()
+
+
+def test_more_instances_than_the_bev_holds_in_the_map_range_is_a_config_error_at_build() -> None:
+    """The tiny PIP's 16 x 16 BEV over 64 m has 4 m cells, 14 x 8 of them inside the map range (|x| < 30 m,
+    |y| < 15 m): 113 segmentation-started instances are a one-line ConfigError when the model is built,
+    before any batch; 112 build, and learned queries are not limited by the grid."""
+    from pipkit.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=re.escape("model.map_head: num_instances=113 map queries with "
+                                                    "query_init='mixed' do not fit the 112 cells of the 16x16 BEV")):
+        build_module(compose("train", [*TINY, "model.map_head.query_init=mixed", "model.map_head.num_instances=113"]))
+    build_module(compose("train", [*TINY, "model.map_head.query_init=mixed", "model.map_head.num_instances=112"]))
+    build_module(compose("train", [*TINY, "model.map_head.num_instances=113"]))

@@ -123,6 +123,10 @@ class MapHead(nn.Module):
     ``map_bev_seg (B, 3, H_bev, W_bev)`` (a head with ``bev_segmentation``; loss term ``map_seg``).
     """
 
+    def check_bev_shape(self, bev_shape: tuple[int, int]) -> None:
+        """Raise ``ValueError`` naming the option when the head cannot work on a BEV of ``bev_shape``
+        (H_bev, W_bev); the model assembler calls it once, before any batch. The base accepts any."""
+
 
 class MapEncoder(nn.Module):
     """Encodes map polylines to one feature per instance (VectorNet-style).

@@ -112,6 +112,11 @@ class PIP(nn.Module):
             if map_head
             else None
         )
+        if self.map_head is not None:
+            try:
+                self.map_head.check_bev_shape(tuple(self.bev_encoder.bev_shape))
+            except ValueError as exc:
+                raise ConfigError(f"model.map_head: {exc}") from None
         self.interactor = None
         self.traj_decoder = None
         if self.det_head is not None and traj_decoder:

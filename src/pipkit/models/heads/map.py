@@ -49,7 +49,13 @@ from pipkit.models.heads.common import (
     normalized_to_metres,
     sine_embedding,
 )
-from pipkit.models.heads.map_seg_init import line_directions, line_peaks, line_references, sample_bev
+from pipkit.models.heads.map_seg_init import (
+    cells_inside,
+    line_directions,
+    line_peaks,
+    line_references,
+    sample_bev,
+)
 from pipkit.models.heads.road_frame import resample_to_road_frame, road_angle_rad, road_to_ego
 from pipkit.registry import register
 
@@ -182,6 +188,15 @@ class MapTRHead(MapHead):
         self.seg_half_length_m = float(half_length_m)
         self.class_embedding = nn.Embedding(self.num_classes, self.embed_dims)
         self.start_pos = mlp(self.embed_dims, self.embed_dims, self.embed_dims, 2)
+
+    def check_bev_shape(self, bev_shape: tuple[int, int]) -> None:
+        """Queries started on the segmentation need ``num_instances`` cells of the BEV inside ``map_range_m``."""
+        if self.query_init == "learned":
+            return
+        cells = int(cells_inside(bev_shape, self.bev_range_m, self.map_range_m).sum())
+        if self.num_instances > cells:
+            raise ValueError(f"num_instances={self.num_instances} map queries with query_init={self.query_init!r} do not "
+                             f"fit the {cells} cells of the {bev_shape[0]}x{bev_shape[1]} BEV inside map_range_m")
 
     def make_layer(self) -> DecoderLayer:
         """One decoder layer (an instance of :attr:`layer_cls`)."""

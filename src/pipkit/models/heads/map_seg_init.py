@@ -43,13 +43,22 @@ _EDGE_UV = 0.01
 """Start points stay this far inside the map range (normalized), so their logits stay finite and small."""
 
 
-def _cell_centres_m(bev_range_m: Sequence[float], height: int, width: int, like: torch.Tensor) -> torch.Tensor:
-    """``(H, W, 2)`` ego x, y (metres) of the grid's cell centres (rows along x, columns along y)."""
+def _cell_centres_m(bev_range_m: Sequence[float], height: int, width: int) -> torch.Tensor:
+    """``(H, W, 2)`` ego x, y (metres, float32, CPU) of the grid's cell centres (rows along x, columns along y)."""
     x_min, _, y_min, _ = (float(v) for v in bev_range_m)
     cell_x, cell_y = _cell_m(bev_range_m, height, width)
-    xs = x_min + (torch.arange(height, device=like.device, dtype=torch.float32) + 0.5) * cell_x
-    ys = y_min + (torch.arange(width, device=like.device, dtype=torch.float32) + 0.5) * cell_y
+    xs = x_min + (torch.arange(height, dtype=torch.float32) + 0.5) * cell_x
+    ys = y_min + (torch.arange(width, dtype=torch.float32) + 0.5) * cell_y
     return torch.stack(torch.meshgrid(xs, ys, indexing="ij"), dim=-1)
+
+
+def cells_inside(bev_shape: Sequence[int], bev_range_m: Sequence[float], map_range_m: Sequence[float]) -> torch.Tensor:
+    """``(H, W)`` bool: the cells of a ``bev_shape`` grid over ``bev_range_m`` whose centre lies strictly inside
+    ``map_range_m``, the cells an instance may start on."""
+    centres = _cell_centres_m(bev_range_m, int(bev_shape[0]), int(bev_shape[1]))
+    x_min, x_max, y_min, y_max = (float(v) for v in map_range_m)
+    return ((centres[..., 0] > x_min) & (centres[..., 0] < x_max)
+            & (centres[..., 1] > y_min) & (centres[..., 1] < y_max))
 
 
 def line_peaks(
@@ -76,11 +85,7 @@ def line_peaks(
         raise ValueError(f"line_peaks needs (B, C, H, W) logits, got {tuple(seg_logits.shape)}")
     if kernel < 1 or kernel % 2 == 0:
         raise ValueError(f"the NMS kernel must be a positive odd number of cells, got {kernel}")
-    h, w = seg_logits.shape[-2:]
-    centres = _cell_centres_m(bev_range_m, h, w, seg_logits)
-    x_min, x_max, y_min, y_max = (float(v) for v in map_range_m)
-    inside = ((centres[..., 0] > x_min) & (centres[..., 0] < x_max)
-              & (centres[..., 1] > y_min) & (centres[..., 1] < y_max))
+    inside = cells_inside(seg_logits.shape[-2:], bev_range_m, map_range_m).to(seg_logits.device)
     if k > int(inside.sum()):
         raise ValueError(f"cannot start {k} map instances on the {int(inside.sum())} BEV cells inside map_range_m")
     prob, classes = seg_logits.detach().float().sigmoid().max(dim=1)  # (B, H, W)
@@ -157,4 +162,4 @@ def sample_bev(bev: torch.Tensor, uv: torch.Tensor) -> torch.Tensor:
     return out[..., 0].transpose(1, 2).to(bev.dtype)
 
 
-__all__ = ["line_directions", "line_peaks", "line_references", "sample_bev"]
+__all__ = ["cells_inside", "line_directions", "line_peaks", "line_references", "sample_bev"]
