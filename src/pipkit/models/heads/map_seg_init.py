@@ -33,7 +33,7 @@ import torch.nn.functional as F
 
 from pipkit.models.heads.common import metres_to_normalized, normalized_to_metres
 from pipkit.models.heads.det import cell_uv
-from pipkit.models.heads.road_frame import _SCHARR_ROWS, _cell_m
+from pipkit.models.heads.road_frame import cell_centres_m, scharr_gradient
 
 _SUPPRESSED = 0.1
 """A cell the NMS suppresses ranks with this fraction of its probability: a line cell of probability 0.9
@@ -43,19 +43,10 @@ _EDGE_UV = 0.01
 """Start points stay this far inside the map range (normalized), so their logits stay finite and small."""
 
 
-def _cell_centres_m(bev_range_m: Sequence[float], height: int, width: int) -> torch.Tensor:
-    """``(H, W, 2)`` ego x, y (metres, float32, CPU) of the grid's cell centres (rows along x, columns along y)."""
-    x_min, _, y_min, _ = (float(v) for v in bev_range_m)
-    cell_x, cell_y = _cell_m(bev_range_m, height, width)
-    xs = x_min + (torch.arange(height, dtype=torch.float32) + 0.5) * cell_x
-    ys = y_min + (torch.arange(width, dtype=torch.float32) + 0.5) * cell_y
-    return torch.stack(torch.meshgrid(xs, ys, indexing="ij"), dim=-1)
-
-
 def cells_inside(bev_shape: Sequence[int], bev_range_m: Sequence[float], map_range_m: Sequence[float]) -> torch.Tensor:
     """``(H, W)`` bool: the cells of a ``bev_shape`` grid over ``bev_range_m`` whose centre lies strictly inside
     ``map_range_m``, the cells an instance may start on."""
-    centres = _cell_centres_m(bev_range_m, int(bev_shape[0]), int(bev_shape[1]))
+    centres = cell_centres_m(bev_range_m, int(bev_shape[0]), int(bev_shape[1]))
     x_min, x_max, y_min, y_max = (float(v) for v in map_range_m)
     return ((centres[..., 0] > x_min) & (centres[..., 0] < x_max)
             & (centres[..., 1] > y_min) & (centres[..., 1] < y_max))
@@ -115,11 +106,9 @@ def line_directions(
     if window < 1 or window % 2 == 0:
         raise ValueError(f"the structure-tensor window must be a positive odd number of cells, got {window}")
     b, c, h, w = seg_logits.shape
-    cell_x, cell_y = _cell_m(bev_range_m, h, w)
     with torch.autocast(device_type=seg_logits.device.type, enabled=False):
         prob = seg_logits.detach().float().sigmoid().flatten(0, 1).unsqueeze(1)  # (B * C, 1, H, W)
-        kernel = torch.stack([_SCHARR_ROWS / cell_x, _SCHARR_ROWS.T / cell_y]).unsqueeze(1).to(prob)
-        grad = F.conv2d(F.pad(prob, (1, 1, 1, 1), mode="replicate"), kernel)  # (B * C, 2, H, W)
+        grad = scharr_gradient(prob, bev_range_m)  # (B * C, 2, H, W)
         gx, gy = grad[:, 0], grad[:, 1]
         tensor = torch.stack([gx * gx, gx * gy, gy * gy], dim=1)  # (B * C, 3, H, W)
         tensor = F.avg_pool2d(tensor, window, stride=1, padding=window // 2, count_include_pad=False)

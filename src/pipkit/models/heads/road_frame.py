@@ -40,6 +40,25 @@ def _cell_m(bev_range_m: Sequence[float], height: int, width: int) -> tuple[floa
     return (x_max - x_min) / height, (y_max - y_min) / width
 
 
+def cell_centres_m(
+    bev_range_m: Sequence[float], height: int, width: int, device: torch.device | None = None
+) -> torch.Tensor:
+    """``(H, W, 2)`` ego x, y (metres, float32) of a grid's cell centres (rows along x, columns along y)."""
+    x_min, _, y_min, _ = (float(v) for v in bev_range_m)
+    cell_x, cell_y = _cell_m(bev_range_m, height, width)
+    xs = x_min + (torch.arange(height, device=device, dtype=torch.float32) + 0.5) * cell_x
+    ys = y_min + (torch.arange(width, device=device, dtype=torch.float32) + 0.5) * cell_y
+    return torch.stack(torch.meshgrid(xs, ys, indexing="ij"), dim=-1)
+
+
+def scharr_gradient(prob: torch.Tensor, bev_range_m: Sequence[float]) -> torch.Tensor:
+    """``(N, 1, H, W)`` float maps on the grid of ``bev_range_m`` -> ``(N, 2, H, W)``: their derivative along
+    ego x (rows) and ego y (columns) per metre; the edges replicated, so no gradient where the grid ends."""
+    cell_x, cell_y = _cell_m(bev_range_m, *prob.shape[-2:])
+    kernel = torch.stack([_SCHARR_ROWS / cell_x, _SCHARR_ROWS.T / cell_y]).unsqueeze(1).to(prob)
+    return F.conv2d(F.pad(prob, (1, 1, 1, 1), mode="replicate"), kernel)
+
+
 def road_angle_rad(
     seg_logits: torch.Tensor, bev_range_m: Sequence[float], min_coherence: float = 0.0
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -57,18 +76,14 @@ def road_angle_rad(
     """
     if seg_logits.dim() != 4:
         raise ValueError(f"road_angle_rad needs (B, C, H, W) logits, got {tuple(seg_logits.shape)}")
-    h, w = seg_logits.shape[-2:]
-    cell_x, cell_y = _cell_m(bev_range_m, h, w)
     with torch.autocast(device_type=seg_logits.device.type, enabled=False):
-        return _road_angle(seg_logits.detach().float(), cell_x, cell_y, min_coherence)
+        return _road_angle(seg_logits.detach().float(), bev_range_m, min_coherence)
 
 
-def _road_angle(seg_logits: torch.Tensor, cell_x: float, cell_y: float, min_coherence: float) -> tuple[torch.Tensor, ...]:
-    """:func:`road_angle_rad` in float32, the cells ``cell_x`` x ``cell_y`` metres."""
+def _road_angle(seg_logits: torch.Tensor, bev_range_m: Sequence[float], min_coherence: float) -> tuple[torch.Tensor, ...]:
+    """:func:`road_angle_rad` in float32."""
     prob = seg_logits.sigmoid().sum(dim=1, keepdim=True)
-    padded = F.pad(prob, (1, 1, 1, 1), mode="replicate")  # no gradient where the grid ends
-    kernel = torch.stack([_SCHARR_ROWS / cell_x, _SCHARR_ROWS.T / cell_y]).unsqueeze(1).to(prob)
-    grad = F.conv2d(padded, kernel)  # (B, 2, H, W): d/dx, d/dy
+    grad = scharr_gradient(prob, bev_range_m)  # (B, 2, H, W): d/dx, d/dy
     gx, gy = grad[:, 0].flatten(1), grad[:, 1].flatten(1)
     weight = gx.square() + gy.square()
     quad = 4.0 * torch.atan2(gy, gx)
@@ -86,11 +101,8 @@ def resample_to_road_frame(bev: torch.Tensor, angle_rad: torch.Tensor, bev_range
     by up to an eighth of a cell) and the result has ``bev``'s dtype."""
     b, _, h, w = bev.shape
     x_min, x_max, y_min, y_max = (float(v) for v in bev_range_m)
-    cell_x, cell_y = _cell_m(bev_range_m, h, w)
     with torch.autocast(device_type=bev.device.type, enabled=False):
-        xs = x_min + (torch.arange(h, device=bev.device, dtype=torch.float32) + 0.5) * cell_x
-        ys = y_min + (torch.arange(w, device=bev.device, dtype=torch.float32) + 0.5) * cell_y
-        road_xy = torch.stack(torch.meshgrid(xs, ys, indexing="ij"), dim=-1).expand(b, h, w, 2)
+        road_xy = cell_centres_m(bev_range_m, h, w, bev.device).expand(b, h, w, 2)
         ego_xy = rotate_xy(road_xy, angle_rad.float())  # (B, H, W, 2)
         grid = torch.stack(
             [2.0 * (ego_xy[..., 1] - y_min) / (y_max - y_min) - 1.0,  # grid x = column = ego y
@@ -110,4 +122,4 @@ def road_to_ego(pts_m: torch.Tensor, angle_rad: torch.Tensor, batch_dim: int) ->
     return rotate_xy(pts_m, yaw)
 
 
-__all__ = ["resample_to_road_frame", "road_angle_rad", "road_to_ego"]
+__all__ = ["cell_centres_m", "resample_to_road_frame", "road_angle_rad", "road_to_ego", "scharr_gradient"]
