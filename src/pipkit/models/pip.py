@@ -102,21 +102,17 @@ class PIP(nn.Module):
         self.bev_encoder = registry.build("bev_encoder", bev_encoder)
         bev_range = tuple(self.bev_encoder.bev_range_m)
         self.det_head = registry.build("det_head", det_head, bev_range_m=bev_range) if det_head else None
-        if self.det_head is not None:
-            try:
-                self.det_head.check_bev_shape(tuple(self.bev_encoder.bev_shape))
-            except ValueError as exc:
-                raise ConfigError(f"model.det_head: {exc}") from None
         self.map_head = (
             registry.build("map_head", map_head, bev_range_m=bev_range, map_range_m=self.map_range_m)
             if map_head
             else None
         )
-        if self.map_head is not None:
+        for name, head in (("det_head", self.det_head), ("map_head", self.map_head)):
             try:
-                self.map_head.check_bev_shape(tuple(self.bev_encoder.bev_shape))
+                if head is not None:  # a head that cannot work on this BEV is named before any batch
+                    head.check_bev_shape(tuple(self.bev_encoder.bev_shape))
             except ValueError as exc:
-                raise ConfigError(f"model.map_head: {exc}") from None
+                raise ConfigError(f"model.{name}: {exc}") from None
         self.interactor = None
         self.traj_decoder = None
         if self.det_head is not None and traj_decoder:
