@@ -43,10 +43,13 @@ _EDGE_UV = 0.01
 """Start points stay this far inside the map range (normalized), so their logits stay finite and small."""
 
 
-def cells_inside(bev_shape: Sequence[int], bev_range_m: Sequence[float], map_range_m: Sequence[float]) -> torch.Tensor:
-    """``(H, W)`` bool: the cells of a ``bev_shape`` grid over ``bev_range_m`` whose centre lies strictly inside
-    ``map_range_m``, the cells an instance may start on."""
-    centres = cell_centres_m(bev_range_m, int(bev_shape[0]), int(bev_shape[1]))
+def cells_inside(
+    bev_shape: Sequence[int], bev_range_m: Sequence[float], map_range_m: Sequence[float],
+    device: torch.device | None = None,
+) -> torch.Tensor:
+    """``(H, W)`` bool on ``device``: the cells of a ``bev_shape`` grid over ``bev_range_m`` whose centre lies
+    strictly inside ``map_range_m``, the cells an instance may start on."""
+    centres = cell_centres_m(bev_range_m, int(bev_shape[0]), int(bev_shape[1]), device)
     x_min, x_max, y_min, y_max = (float(v) for v in map_range_m)
     return ((centres[..., 0] > x_min) & (centres[..., 0] < x_max)
             & (centres[..., 1] > y_min) & (centres[..., 1] < y_max))
@@ -76,7 +79,7 @@ def line_peaks(
         raise ValueError(f"line_peaks needs (B, C, H, W) logits, got {tuple(seg_logits.shape)}")
     if kernel < 1 or kernel % 2 == 0:
         raise ValueError(f"the NMS kernel must be a positive odd number of cells, got {kernel}")
-    inside = cells_inside(seg_logits.shape[-2:], bev_range_m, map_range_m).to(seg_logits.device)
+    inside = cells_inside(seg_logits.shape[-2:], bev_range_m, map_range_m, seg_logits.device)
     if k > int(inside.sum()):
         raise ValueError(f"cannot start {k} map instances on the {int(inside.sum())} BEV cells inside map_range_m")
     prob, classes = seg_logits.detach().float().sigmoid().max(dim=1)  # (B, H, W)
