@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -373,6 +374,27 @@ def test_train_resumes_from_last_checkpoint(tmp_path: Path, tiny_synth_root: Pat
     assert f"resuming from {first}" in second.stdout
     ckpts = sorted((tmp_path / "outputs" / "train").glob("*/checkpoints/last.ckpt"))
     assert len(ckpts) == 2 and _global_step(ckpts[-1]) == 4 and _global_step(first) == 2
+
+
+def test_a_loss_that_turns_nan_is_one_line_naming_step_and_kept_checkpoint(tmp_path: Path, tiny_synth_root: Path,
+                                                                             monkeypatch: pytest.MonkeyPatch,
+                                                                             capsys: pytest.CaptureFixture[str]) -> None:
+    """A learning rate of 1e9 blows the weights up after the first step: `pipkit train` stops with one line
+    naming the loss term, the step and the kept last.ckpt, which holds the step before (saved after the last
+    step with a finite loss, and nothing after it)."""
+    data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "predict_after_fit=false"]
+    out = pipkit_in_process("train", *data, "trainer.max_steps=6", "optim.lr=1e9",
+                            "+callbacks.model_checkpoint.every_n_train_steps=1", cwd=tmp_path,
+                            monkeypatch=monkeypatch, capsys=capsys)
+    assert out.returncode == 2 and "Traceback" not in out.stderr, out.stderr[-3000:]
+    last = [ln for ln in out.stderr.splitlines() if ln.strip()][-1]  # Lightning's INFO lines come before
+    found = re.fullmatch(r"pipkit: error: loss/\w+ is (nan|inf|-inf) at step (\d+); training stopped before this "
+                         r"step's update, its last checkpoint (\S+) is kept", last)
+    assert found, last
+    step, ckpt = int(found[2]), Path(found[3])
+    assert ckpt.name == "last.ckpt" and ckpt.is_relative_to(tmp_path / "outputs")
+    assert step >= 1 and _global_step(ckpt) == step
+    assert max(_global_step(p) for p in ckpt.parent.glob("*.ckpt")) == step
 
 
 def _model_params(ckpt: Path, part: str) -> dict:

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import re
+
 import lightning as L
 import pytest
 import torch
+from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
 from pipkit.config import compose
@@ -234,16 +237,27 @@ class _Samples(torch.utils.data.Dataset):
         return self.samples[i]
 
 
-def test_non_finite_loss_stops_training_naming_task_and_step(tmp_path) -> None:
-    """A NaN in the GT futures stops fit() with an error naming loss/mot_reg and the step."""
+@pytest.mark.parametrize("checkpointing", [False, True], ids=["no-checkpoint-yet", "checkpoint-of-step-1"])
+def test_non_finite_loss_stops_training_naming_task_step_and_kept_checkpoint(tmp_path, checkpointing: bool) -> None:
+    """A NaN in the GT futures of the second batch stops fit() with an error naming loss/mot_reg, the step and
+    the checkpoint that is kept: last.ckpt of step 1 (saved after the good first step), and nothing written
+    after it; without a checkpoint callback the error says that none was written."""
     bad = sample(9)
     bad.gt_future[0, 3] = float("nan")
     loader = DataLoader(_Samples([sample(10), bad]), batch_size=1, collate_fn=collate_samples)
     module = build_module(compose("train", TINY))
-    trainer = L.Trainer(max_steps=4, logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                        default_root_dir=tmp_path, accelerator="cpu")
-    with pytest.raises(NonFiniteLossError, match=r"loss/mot_reg is nan at step 1"):
+    ckpt_dir = tmp_path / "checkpoints"
+    callbacks = [ModelCheckpoint(dirpath=ckpt_dir, every_n_train_steps=1, save_last=True)] if checkpointing else []
+    trainer = L.Trainer(max_steps=4, logger=False, enable_checkpointing=checkpointing, callbacks=callbacks,
+                        enable_progress_bar=False, default_root_dir=tmp_path, accelerator="cpu")
+    kept = f"its last checkpoint {ckpt_dir / 'last.ckpt'} is kept" if checkpointing else "no checkpoint had been written yet"
+    with pytest.raises(NonFiniteLossError, match=r"loss/mot_reg is nan at step 1; .*" + re.escape(kept)):
         trainer.fit(module, train_dataloaders=loader)
+    if checkpointing:
+        assert sorted(p.name for p in ckpt_dir.iterdir()) == ["epoch=0-step=1.ckpt", "last.ckpt"]
+        state = torch.load(ckpt_dir / "last.ckpt", map_location="cpu", weights_only=False)
+        assert state["global_step"] == 1
+        assert all(torch.isfinite(v).all() for v in state["state_dict"].values() if v.is_floating_point())
 
 
 def test_hd_map_mode_feeds_the_gt_map_to_the_interactor() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Iterable, Mapping
 from typing import Any
@@ -20,7 +21,7 @@ from pipkit.models.postprocess import Predictions, postprocess, postprocess_opti
 
 
 class NonFiniteLossError(PipkitError):
-    """A loss became NaN or inf; training stops and the last good checkpoint is kept."""
+    """A loss became NaN or inf; training stops before that step's update and writes no checkpoint after it."""
 
 
 class PIPModule(L.LightningModule):
@@ -203,9 +204,17 @@ class PIPModule(L.LightningModule):
         for name, value in losses.items():
             if not torch.isfinite(value).all():
                 raise NonFiniteLossError(
-                    f"{name} is {value.item()} at step {self.global_step}; training stopped, "
-                    f"the last good checkpoint is kept"
+                    f"{name} is {value.item()} at step {self.global_step}; training stopped before this "
+                    f"step's update, {self._kept_checkpoint()}"
                 )
+
+    def _kept_checkpoint(self) -> str:
+        """Where the run's last checkpoint lies, for the error that stops training (nothing is written after it)."""
+        callback = getattr(self._trainer, "checkpoint_callback", None) if self._trainer is not None else None
+        path = getattr(callback, "last_model_path", "") or getattr(callback, "best_model_path", "")
+        if path and os.path.isfile(path):
+            return f"its last checkpoint {path} is kept"
+        return "and no checkpoint had been written yet"
 
     # ------------------------------------------------------------------ optimizer
     def configure_optimizers(self):
