@@ -5,11 +5,12 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import lightning as L
 import torch
+import torch.distributed as dist
 from torch import nn
 
 from pipkit.config import is_finite_number
@@ -22,6 +23,31 @@ from pipkit.models.postprocess import Predictions, postprocess, postprocess_opti
 
 class NonFiniteLossError(PipkitError):
     """A loss became NaN or inf; training stops before that step's update and writes no checkpoint after it."""
+
+
+def check_finite_losses(losses: Mapping[str, torch.Tensor], step: int, kept: Callable[[], str]) -> None:
+    """Raise :class:`NonFiniteLossError` where a loss term is NaN or inf, on this process or on another DDP rank.
+
+    Inside a process group the ranks agree by one all-reduce, so that every rank stops at the same step: a
+    rank that stopped alone would leave the others waiting in the gradient all-reduce until its timeout.
+    Every rank must therefore call this at each step, as the module's steps do.
+
+    Args:
+        losses: scalar loss terms by name (``loss/<task>``, ``loss/total``).
+        step: the global step, for the message.
+        kept: what the message says of the run's checkpoints (called only when raising).
+    """
+    values = torch.stack([v.detach().float().sum() for v in losses.values()])
+    non_finite = (~torch.isfinite(values).all()).to(torch.int32)  # one check for all the terms
+    if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+        dist.all_reduce(non_finite, op=dist.ReduceOp.MAX)
+    if not bool(non_finite):
+        return
+    stopped = f"training stopped before this step's update, {kept()}"
+    for name, value in losses.items():
+        if not torch.isfinite(value).all():
+            raise NonFiniteLossError(f"{name} is {value.item()} at step {step}; {stopped}")
+    raise NonFiniteLossError(f"a loss is not finite on another DDP process at step {step}; {stopped}")
 
 
 class PIPModule(L.LightningModule):
@@ -199,14 +225,7 @@ class PIPModule(L.LightningModule):
         return postprocess(self.model(batch), batch.meta, **self.post_cfg)
 
     def _check_finite(self, losses: Mapping[str, torch.Tensor]) -> None:
-        if torch.isfinite(torch.stack([v.detach().float().sum() for v in losses.values()])).all():
-            return  # one check for all the terms (a sum is finite iff every element is, barring overflow)
-        for name, value in losses.items():
-            if not torch.isfinite(value).all():
-                raise NonFiniteLossError(
-                    f"{name} is {value.item()} at step {self.global_step}; training stopped before this "
-                    f"step's update, {self._kept_checkpoint()}"
-                )
+        check_finite_losses(losses, self.global_step, self._kept_checkpoint)
 
     def _kept_checkpoint(self) -> str:
         """Where the run's last checkpoint lies, for the error that stops training (nothing is written after it)."""
