@@ -2,13 +2,9 @@
 
 from __future__ import annotations
 
-import pickle
-
 import torch
-import torch.distributed as dist
-import torch.multiprocessing as mp
 
-from helpers.ddp import free_port
+from helpers.ddp import on_two_gloo_ranks
 from pipkit.losses.motion import winner_take_all_loss
 from pipkit.losses.normalize import global_count
 
@@ -39,15 +35,10 @@ def grads(data: dict) -> tuple[torch.Tensor, torch.Tensor]:
     return traj.grad, logits.grad
 
 
-def _worker(rank: int, port: int, sizes: list[int], queue) -> None:
-    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
-    try:
-        mean = float(global_count(sizes[rank]))
-        g_traj, g_logits = grads(agents(rank, sizes[rank]))
-        # pickled by value: a tensor put as is travels as a shared-memory handle that dies with this process
-        queue.put(pickle.dumps((rank, mean, g_traj, g_logits)))
-    finally:
-        dist.destroy_process_group()
+def _rank_result(rank: int, sizes: list[int]) -> tuple[float, torch.Tensor, torch.Tensor]:
+    mean = float(global_count(sizes[rank]))
+    g_traj, g_logits = grads(agents(rank, sizes[rank]))
+    return mean, g_traj, g_logits
 
 
 def test_global_count_without_ddp_is_the_count_clamped() -> None:
@@ -58,19 +49,10 @@ def test_global_count_without_ddp_is_the_count_clamped() -> None:
 def test_two_ranks_weigh_agents_like_one_process_over_the_union() -> None:
     """Rank 0 holds 5 agents, rank 1 holds 1: the rank-averaged gradients equal one process's on all 6."""
     sizes = [5, 1]
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    port = free_port()
-    procs = [ctx.Process(target=_worker, args=(r, port, sizes, queue)) for r in range(2)]
-    for p in procs:
-        p.start()
-    results = sorted(pickle.loads(queue.get(timeout=120)) for _ in procs)
-    for p in procs:
-        p.join(timeout=60)
-        assert p.exitcode == 0
-    assert [r[1] for r in results] == [3.0, 3.0]  # mean of 5 and 1 on both ranks
-    ddp_traj = [r[2] / 2 for r in results]  # DDP averages each parameter's gradient over the 2 ranks
-    ddp_logits = [r[3] / 2 for r in results]
+    results = on_two_gloo_ranks(_rank_result, sizes)
+    assert [r[0] for r in results] == [3.0, 3.0]  # mean of 5 and 1 on both ranks
+    ddp_traj = [r[1] / 2 for r in results]  # DDP averages each parameter's gradient over the 2 ranks
+    ddp_logits = [r[2] / 2 for r in results]
     first, second = agents(0, 5), agents(1, 1)
     union = {
         "traj": torch.cat([first["traj"], second["traj"]], dim=1),

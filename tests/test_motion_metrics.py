@@ -15,10 +15,8 @@ import warnings
 import numpy as np
 import pytest
 import torch
-import torch.distributed as dist
-import torch.multiprocessing as mp
 
-from helpers.ddp import free_port
+from helpers.ddp import on_two_gloo_ranks
 from pipkit.errors import ConfigError, DataError
 from pipkit.metrics import MotionMetrics
 from pipkit.metrics.functional.motion import match_centers, motion_metrics
@@ -502,39 +500,26 @@ def test_pickle_clone_reset_and_state_dict() -> None:
 SPLITS = {"5+2": (5, 2), "7+0": (7, 0)}
 
 
-def _ddp_worker(rank: int, port: int, queue) -> None:
-    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
-    try:
-        preds, targets = random_samples(4, 7)
-        out = {}
-        for protocol in ("pip", "vip3d", "vad"):
-            for name, (n0, _) in SPLITS.items():
-                lo, hi = (0, n0) if rank == 0 else (n0, 7)
-                m = metric(protocol)
-                if hi > lo:
-                    m.update(preds[lo:hi], targets[lo:hi])
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")  # the empty rank computes before any update
-                    out[protocol, name] = m.compute()
-        # pickled by value: a tensor put as is travels as a shared-memory handle that dies with this process
-        queue.put(pickle.dumps((rank, out)))
-    finally:
-        dist.destroy_process_group()
+def _ddp_scores(rank: int) -> dict:
+    """This rank's compute() of every protocol and split, inside the 2-rank group."""
+    preds, targets = random_samples(4, 7)
+    out = {}
+    for protocol in ("pip", "vip3d", "vad"):
+        for name, (n0, _) in SPLITS.items():
+            lo, hi = (0, n0) if rank == 0 else (n0, 7)
+            m = metric(protocol)
+            if hi > lo:
+                m.update(preds[lo:hi], targets[lo:hi])
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # the empty rank computes before any update
+                out[protocol, name] = m.compute()
+    return out
 
 
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it
 def test_two_gloo_ranks_equal_one_process() -> None:
     """Two gloo ranks holding 5 + 2 and 7 + 0 samples compute, on both ranks, what one process does on all 7."""
-    ctx = mp.get_context("spawn")
-    queue = ctx.Queue()
-    port = free_port()
-    procs = [ctx.Process(target=_ddp_worker, args=(r, port, queue)) for r in range(2)]
-    for p in procs:
-        p.start()
-    results = dict(pickle.loads(queue.get(timeout=120)) for _ in procs)
-    for p in procs:
-        p.join(timeout=60)
-        assert p.exitcode == 0
+    results = on_two_gloo_ranks(_ddp_scores)
     preds, targets = random_samples(4, 7)
     for protocol in ("pip", "vip3d", "vad"):
         single = score(protocol, preds, targets)

@@ -1,4 +1,4 @@
-"""Real 2-process gloo runs of a torchmetrics Metric, for the metrics' DDP tests."""
+"""Real 2-process gloo runs for the DDP tests: a torchmetrics Metric, or any function of the rank."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import importlib
 import os
 import socket
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -49,3 +50,39 @@ def metric_on_two_ranks(metric_path: str, shards: list[list[list[tuple[Any, Any]
 
     mp.spawn(_metric_worker, args=(free_port(), metric_path, shards, str(out_dir)), nprocs=2, join=True)
     return [torch.load(Path(out_dir) / f"{k}.pt") for k in range(len(shards))]
+
+
+def _rank_entry(rank: int, port: int, queue, fn: Callable[..., Any], args: tuple) -> None:
+    import pickle
+
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"tcp://127.0.0.1:{port}", rank=rank, world_size=2)
+    try:
+        # pickled by value: a tensor put as is travels as a shared-memory handle that dies with this process
+        queue.put(pickle.dumps((rank, fn(rank, *args))))
+    finally:
+        dist.destroy_process_group()
+
+
+def on_two_gloo_ranks(fn: Callable[..., Any], *args: Any, timeout_s: float = 120) -> list[Any]:
+    """``[fn(0, *args), fn(1, *args)]``, each run in its own spawned process of a 2-rank gloo group.
+
+    ``fn`` must be a module-level function (spawn pickles it by name) and return a picklable value.
+    Asserts that both processes exit cleanly.
+    """
+    import pickle
+
+    import torch.multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    queue = ctx.Queue()
+    port = free_port()
+    procs = [ctx.Process(target=_rank_entry, args=(rank, port, queue, fn, args)) for rank in range(2)]
+    for proc in procs:
+        proc.start()
+    results = dict(pickle.loads(queue.get(timeout=timeout_s)) for _ in procs)
+    for proc in procs:
+        proc.join(timeout=60)
+        assert proc.exitcode == 0, f"rank {procs.index(proc)} exited with {proc.exitcode}"
+    return [results[0], results[1]]
