@@ -17,8 +17,8 @@ road_frame_min_coherence: 0.3  # below this segmentation coherence in [0, 1] a s
 # head's own BEV segmentation, along it, or mixed: there where the segmentation is sure, else at the
 # learned points (both need bev_segmentation, not with road_frame; README). On the
 # demo segmentation does not learn (map mAP 0.003 against 0.091 after 2,000 steps), mixed learns less
-# (0.066 / 0.069 against 0.091 / 0.074, seeds 42 / 1; docs/experiments.md, "Map queries that start on
-# the segmentation")
+# (0.066 / 0.069 against 0.091 / 0.074, seeds 42 / 1; over 14,741 steps 0.208 against 0.267;
+# docs/experiments.md, "Map queries that start on the segmentation", "`mixed` over the long schedule")
 query_init: learned
 seg_peak_kernel: 5          # odd NMS window (BEV cells) between two instances' start cells
 seg_structure_window: 5     # odd neighbourhood (BEV cells) a start line's direction is read over
