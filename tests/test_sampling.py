@@ -4,7 +4,6 @@ on one rank and on two real gloo ranks, and the DataModule's train loader drawin
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +11,7 @@ import pytest
 import torch
 from torch.utils.data import DistributedSampler, RandomSampler
 
-from helpers.ddp import free_port
+from helpers.ddp import on_two_gloo_ranks
 from pipkit.data.classes import MAP_CLASS_INDEX
 from pipkit.data.datamodule import PIPDataModule
 from pipkit.data.sampling import TurnedSampling, WeightedDistributedSampler, road_off_axis_deg
@@ -140,29 +139,17 @@ def test_sampler_rejects_bad_weights() -> None:
         WeightedDistributedSampler(range(2), [1.0, -1.0])
 
 
-def _gloo_worker(rank: int, port: int, out_dir: str) -> None:
-    import torch.distributed as dist
-
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
-    dist.init_process_group("gloo", rank=rank, world_size=2)
-    try:
-        sampler = WeightedDistributedSampler(range(11), np.arange(1.0, 12.0), seed=5)  # world from the group
-        sampler.set_epoch(2)
-        torch.save({"replicas": sampler.num_replicas, "rank": sampler.rank, "drawn": list(sampler)},
-                   os.path.join(out_dir, f"{rank}.pt"))
-    finally:
-        dist.destroy_process_group()
+def _drawn_on_rank(rank: int) -> dict:
+    sampler = WeightedDistributedSampler(range(11), np.arange(1.0, 12.0), seed=5)  # world from the group
+    sampler.set_epoch(2)
+    return {"replicas": sampler.num_replicas, "rank": sampler.rank, "drawn": list(sampler)}
 
 
-def test_sampler_reads_the_process_group_on_two_gloo_ranks(tmp_path: Path) -> None:
+def test_sampler_reads_the_process_group_on_two_gloo_ranks() -> None:
     """Built under a real 2-process gloo group without num_replicas / rank, each rank takes its own
     slice of the same draw: what one process computes for ranks 0 and 1 of a world of 2. It is a
     DistributedSampler, which is Lightning's test for leaving a loader's sampler in place under DDP."""
-    import torch.multiprocessing as mp
-
-    mp.spawn(_gloo_worker, args=(free_port(), str(tmp_path)), nprocs=2, join=True)
-    for rank in (0, 1):
-        got = torch.load(tmp_path / f"{rank}.pt")
+    for rank, got in enumerate(on_two_gloo_ranks(_drawn_on_rank)):
         assert (got["replicas"], got["rank"]) == (2, rank)
         assert got["drawn"] == _draw(np.arange(1.0, 12.0), epoch=2, seed=5, num_replicas=2, rank=rank)
     assert isinstance(WeightedDistributedSampler(range(2), [1.0, 1.0]), DistributedSampler)
