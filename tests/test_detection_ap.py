@@ -263,7 +263,7 @@ def test_pickle_clone_reset() -> None:
 
 
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it
-def test_ddp_two_gloo_processes_equal_single_process(tmp_path) -> None:
+def test_ddp_two_gloo_processes_equal_single_process() -> None:
     """2 real gloo ranks with 6 / 3 samples, then 9 / 0 (an empty rank that never updates), give the
     single-process result exactly."""
     preds, targets = random_world(np.random.default_rng(5), 9)
@@ -272,4 +272,4 @@ def test_ddp_two_gloo_processes_equal_single_process(tmp_path) -> None:
     want = single.compute()
     b = [(preds[i:j], targets[i:j]) for i, j in ((0, 4), (4, 6), (6, 9))]
     shards = [[b[:2], b[2:]], [b, []]]
-    assert metric_on_two_ranks("pipkit.metrics.detection.DetectionAP", shards, tmp_path) == [want, want]
+    assert metric_on_two_ranks("pipkit.metrics.detection.DetectionAP", shards) == [want, want]
