@@ -6,7 +6,6 @@
     python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20 --turn-deg 25  # every sample turned by 25 deg
     python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20 --turn-deg 25 --turn-ego  # ... and the images warped
     python bench/diagnose_map.py CKPT --samples 240 --blind   # each image replaced by its mean colour
-    python bench/diagnose_map.py CKPT --samples 240 --turned-deg 20 --road-frame on   # decode in the road frame
 
 On the same samples as ``diagnose_agents.py`` (its fixed seed and data set-up) it prints the map AP
 under MapTR's chamfer thresholds (0.5, 1.0, 1.5 m, the in-loop ``val/map_mAP``) and under lenient
@@ -27,17 +26,12 @@ class, in each group. ``--blind`` replaces every image by its mean colour (the c
 kept): what the map scores without reading the images, the prior of its queries and of the
 ego's place on the road.
 
-For such a head it also prints how far the road angle that ``model.map_head.road_frame`` would read
-from the segmentation (:func:`pipkit.models.heads.road_frame.road_angle_rad`) lies from the GT
-dividers' own direction (both modulo 90 deg), per group; ``--road-frame on|off`` decodes the map in
-that road frame, or not, whatever the checkpoint was trained with (a head trained without it has
-no learned angle term).
+For such a head it also prints how far the road angle read from the segmentation
+(:func:`pipkit.metrics.road_angle.road_angle_rad`) lies from the GT dividers' own direction (both
+modulo 90 deg), per group.
 
 It also prints, per GT element, how far (chamfer, metres) the nearest prediction scored at least
-``--min-score`` lies from it; and for a head whose queries start on its segmentation
-(``model.map_head.query_init=segmentation`` or ``mixed``), how far the nearest start line does, how
-many of a sample's start lines have another one within 2 m (chamfer), lines that start on the same
-road, and the share of instance slots that started on the segmentation (``mixed``: where it is sure).
+``--min-score`` lies from it.
 """
 
 from __future__ import annotations
@@ -59,9 +53,7 @@ from pipkit.errors import PipkitError
 from pipkit.losses.map_raster import map_segmentation_targets
 from pipkit.metrics.evaluator import batch_targets
 from pipkit.metrics.map_ap import MapAP
-from pipkit.models.heads.common import normalized_to_metres
-from pipkit.models.heads.map import MapTRHead
-from pipkit.models.heads.road_frame import road_angle_rad
+from pipkit.metrics.road_angle import road_angle_rad
 from pipkit.models.output import PIPOutput
 from pipkit.models.postprocess import postprocess
 
@@ -111,14 +103,6 @@ def seg_targets(out: PIPOutput, batch: Batch, bev_range_m: Sequence[float] | Non
     return map_segmentation_targets(batch.gt_map_pts, batch.gt_map_labels, c, (h, w), bev_range_m)
 
 
-def set_road_frame(map_head: torch.nn.Module, on: bool) -> None:
-    """Switch a maptr-family head's road frame (``road_frame``) on or off after loading; a head
-    trained without it has no angle term (``road_angle_embed`` None), so its queries get none."""
-    if not isinstance(map_head, MapTRHead) or map_head.seg_head is None:
-        raise SystemExit("diagnose_map: --road-frame needs a maptr / maptr_decoupled head with bev_segmentation")
-    map_head.road_frame = on
-
-
 def gt_road_angle_deg(pts: torch.Tensor, labels: torch.Tensor) -> float:
     """Signed length-weighted road direction (deg, modulo 90, in (-45, 45]) of the GT dividers, NaN without one."""
     lines = pts[labels == DIVIDER]
@@ -144,33 +128,6 @@ def chamfer_m(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return 0.5 * (d.min(dim=3).values.mean(dim=2) + d.min(dim=2).values.mean(dim=2))
 
 
-class StartLines:
-    """Records the start lines (metres, ``(B, N_I, N_P, 2)``) of each forward of a maptr head whose queries
-    start on its segmentation (``query_init`` ``"segmentation"`` or ``"mixed"``), and which slots started
-    on it (``sure``; every slot with ``"segmentation"``); inactive for other heads."""
-
-    def __init__(self, head: torch.nn.Module) -> None:
-        self.last: torch.Tensor | None = None
-        self.on_seg: list[torch.Tensor] = []
-        self.active = getattr(head, "query_init", "learned") != "learned"
-        if self.active:
-            start, seg_start = head.start_queries, head.segmentation_queries
-
-            def recorded(bev: torch.Tensor, seg: torch.Tensor) -> tuple[torch.Tensor, ...]:
-                queries = start(bev, seg)
-                shape = (bev.shape[0], head.num_instances, head.num_points, 2)
-                self.last = normalized_to_metres(queries[2], head.map_range_m).view(shape)
-                return queries
-
-            def seg_recorded(bev: torch.Tensor, seg: torch.Tensor) -> tuple[torch.Tensor, ...]:
-                queries = seg_start(bev, seg)
-                sure = queries[3] if head.query_init == "mixed" else torch.ones_like(queries[3])
-                self.on_seg.append(sure.float().flatten())
-                return queries
-
-            head.start_queries, head.segmentation_queries = recorded, seg_recorded
-
-
 def blinded(batch: Batch) -> Batch:
     """``batch`` with each image ``(3, H, W)`` replaced by its per-channel mean."""
     return dataclasses.replace(batch, imgs=batch.imgs.mean(dim=(-2, -1), keepdim=True).expand_as(batch.imgs))
@@ -182,32 +139,21 @@ def per_class_ap(values: dict[str, torch.Tensor]) -> str:
                      if k.startswith("map_AP_") and "@" not in k)
 
 
-def record_nearest(nearest: dict[str, list[torch.Tensor]], preds: list, targets: list[dict],
-                   start_lines: torch.Tensor | None, min_score: float) -> None:
+def record_nearest(nearest: list[torch.Tensor], preds: list, targets: list[dict], min_score: float) -> None:
     """Append each GT element's chamfer to its nearest prediction scored >= ``min_score`` (inf where
-    there is none), to its nearest start line, and each start line's to its nearest other one."""
-    for b, (p, t) in enumerate(zip(preds, targets, strict=True)):
+    there is none)."""
+    for p, t in zip(preds, targets, strict=True):
         gt = t["pts"]
         if len(gt):
             kept = p.map_pts[p.map_scores >= min_score]
-            nearest["pred"].append(chamfer_m(gt, kept).min(dim=1).values if len(kept) else torch.full((len(gt),), math.inf))
-        if start_lines is not None:
-            if len(gt):
-                nearest["start"].append(chamfer_m(gt, start_lines[b]).min(dim=1).values)
-            between = chamfer_m(start_lines[b], start_lines[b]).fill_diagonal_(math.inf)
-            nearest["twin"].append(between.min(dim=1).values)
+            nearest.append(chamfer_m(gt, kept).min(dim=1).values if len(kept) else torch.full((len(gt),), math.inf))
 
 
-def print_nearest(nearest: dict[str, list[torch.Tensor]], min_score: float, starts: StartLines) -> None:
-    """The medians :func:`record_nearest` collected, and the share of slots started on the segmentation."""
-    if nearest["pred"]:
-        d = torch.cat(nearest["pred"])
+def print_nearest(nearest: list[torch.Tensor], min_score: float) -> None:
+    """The median :func:`record_nearest` collected."""
+    if nearest:
+        d = torch.cat(nearest)
         print(f"GT elements ({len(d)}): nearest prediction scored >= {min_score:g}, chamfer median {d.median():.2f} m")
-    if nearest["start"]:
-        d, twin = torch.cat(nearest["start"]), torch.cat(nearest["twin"])
-        print(f"start lines: nearest to each GT element, chamfer median {d.median():.2f} m; share of start lines "
-              f"with another within 2 m {(twin <= 2.0).float().mean():.2f}; "
-              f"share started on the segmentation {torch.cat(starts.on_seg).mean():.2f}")
 
 
 def main() -> None:
@@ -223,16 +169,12 @@ def main() -> None:
     parser.add_argument("--turn-ego", action="store_true",
                         help="with --turn-deg: the cameras stay on the car and the images are warped (a turned ego)")
     parser.add_argument("--blind", action="store_true", help="replace every image by its mean colour")
-    parser.add_argument("--road-frame", choices=("on", "off"), default=None,
-                        help="decode the map in the road frame of its segmentation, or not (default: as trained)")
     args = parser.parse_args()
     if not 0.0 <= args.turn_deg <= 180.0:
         raise SystemExit(f"diagnose_map: --turn-deg must be in [0, 180], got {args.turn_deg:g}")
     if args.turn_ego and args.turn_deg == 0.0:
         raise SystemExit("diagnose_map: --turn-ego needs --turn-deg A > 0 (the ego's turn)")
     model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
-    if args.road_frame is not None:
-        set_road_frame(model.map_head, args.road_frame == "on")
     loader = dm.dataloader(args.split, shuffle=True)
     if args.turn_deg > 0.0:
         dm.datasets[args.split].bev_rotation = FixedTurn(max_deg=args.turn_deg, warp_images=args.turn_ego)
@@ -243,8 +185,7 @@ def main() -> None:
     by_angle = {group: (MapAP(), MapAP(thresholds_m=LENIENT_M)) for group in ("straight", "turned")}
     counts = Counter()
     turns: list[torch.Tensor] = []
-    starts = StartLines(model.map_head)
-    nearest: dict[str, list[torch.Tensor]] = {"pred": [], "start": [], "twin": []}
+    nearest: list[torch.Tensor] = []
     seen = 0
     with torch.no_grad():
         for batch in loader:
@@ -269,7 +210,7 @@ def main() -> None:
             for p in preds:
                 keep = (p.map_scores >= args.min_score) & (p.map_labels == DIVIDER)
                 turns.append(segment_turns_deg(p.map_pts[keep]))
-            record_nearest(nearest, preds, targets, starts.last, args.min_score)
+            record_nearest(nearest, preds, targets, args.min_score)
             seen += len(preds)
             if seen >= args.samples:
                 break
@@ -299,7 +240,7 @@ def main() -> None:
             e = torch.tensor(finite)
             print(f"road angle read from the segmentation, {group} samples with a GT divider ({len(finite)}): "
                   f"error median {e.median():.1f} deg, 90th percentile {e.quantile(0.9):.1f} deg")
-    print_nearest(nearest, args.min_score, starts)
+    print_nearest(nearest, args.min_score)
     t = torch.cat(turns) if turns else torch.zeros(0)
     if len(t):
         print(f"dividers scored >= {args.min_score:g}: {len(t)} turns between segments, median {t.median():.1f} deg, "

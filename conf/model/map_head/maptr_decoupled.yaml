@@ -14,5 +14,3 @@ dropout: 0.1
 num_aux_instances: null  # N_aux one-to-many queries (training only); null = aux_repeat * num_instances; 0 = off
 aux_repeat: 6            # GT repeats for the auxiliary matching (MapTRv2: k = 6)
 bev_segmentation: false  # also a BEV segmentation of the map (logits map_bev_seg, loss term map_seg)
-road_frame: false        # decode in the road frame the segmentation gives (needs bev_segmentation; README)
-road_frame_min_coherence: 0.3  # below this segmentation coherence in [0, 1] a sample stays in the ego frame

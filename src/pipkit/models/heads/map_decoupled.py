@@ -37,13 +37,13 @@ import torch
 from torch import nn
 
 from pipkit.models.heads.common import (
-    check_positive,
     inverse_sigmoid,
     metres_to_normalized,
     normalized_to_metres,
 )
 from pipkit.models.heads.map import MapDecoderLayer, MapTRHead
 from pipkit.registry import register
+from pipkit.validation import check_positive_int, check_range
 
 
 class DecoupledMapDecoderLayer(MapDecoderLayer):
@@ -133,20 +133,16 @@ class MapTRDecoupledHead(MapTRHead):
         num_aux_instances: int | None = None,
         aux_repeat: int = 6,
         bev_segmentation: bool = False,
-        road_frame: bool = False,
-        road_frame_min_coherence: float = 0.3,
     ) -> None:
         super().__init__(
             embed_dims, num_instances, num_points, num_layers, num_heads, num_cross_points, num_classes,
             bev_range_m=bev_range_m, map_range_m=map_range_m, dropout=dropout, bev_segmentation=bev_segmentation,
-            road_frame=road_frame, road_frame_min_coherence=road_frame_min_coherence,
         )
-        check_positive(aux_repeat=aux_repeat)
+        aux_repeat = check_positive_int("aux_repeat", aux_repeat)
         if num_aux_instances is None:
             num_aux_instances = aux_repeat * num_instances
-        if num_aux_instances < 0:
-            raise ValueError(f"num_aux_instances must be >= 0, got {num_aux_instances}")
-        self.num_aux_instances, self.aux_repeat = int(num_aux_instances), int(aux_repeat)
+        self.num_aux_instances = int(check_range("num_aux_instances", num_aux_instances, 0.0))
+        self.aux_repeat = aux_repeat
         self.aux_instance_embedding = (
             nn.Embedding(self.num_aux_instances, 2 * embed_dims) if self.num_aux_instances else None
         )
@@ -157,11 +153,11 @@ class MapTRDecoupledHead(MapTRHead):
         pos, query = embed.flatten(0, 1).split(self.embed_dims, dim=-1)
         return pos, query, self.reference_points(pos).sigmoid()
 
-    def decode(self, bev: torch.Tensor, pos_offset: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    def decode(self, bev: torch.Tensor) -> dict[str, torch.Tensor]:
         """The decoder on a BEV (:meth:`MapTRHead.decode`): ``map_logits``, ``map_pts`` and
         ``map_point_feats`` of the primary queries and, in training mode with N_aux > 0,
         ``map_logits_aux (L, B, N_aux, num_classes)`` and ``map_pts_aux (L, B, N_aux, N_P, 2)``
-        (:meth:`MapTRHead.forward` adds ``map_bev_seg`` and turns the points out of the road frame).
+        (:meth:`MapTRHead.forward` adds ``map_bev_seg``).
         """
         b = bev.shape[0]
         n_i, n_p, c = self.num_instances, self.num_points, self.embed_dims
@@ -173,8 +169,6 @@ class MapTRDecoupledHead(MapTRHead):
             parts.append(self._group_queries(self.aux_instance_embedding.weight))
         n = sum(groups)
         query_pos, query, reference = (torch.cat(t).unsqueeze(0).expand(b, -1, -1) for t in zip(*parts, strict=True))
-        if pos_offset is not None:
-            query_pos = query_pos + pos_offset
         all_logits, all_pts = [], []
         for layer, cls_branch, reg_branch in zip(self.layers, self.cls_branches, self.reg_branches, strict=True):
             bev_uv = metres_to_normalized(normalized_to_metres(reference, self.map_range_m), self.bev_range_m)
