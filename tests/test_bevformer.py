@@ -375,8 +375,20 @@ def test_temporal_conv_fusion_with_one_frame_and_a_bad_count() -> None:
     with torch.no_grad():
         out = enc(feats, img_from_ego, ego_from_past, (64, 112))
     assert out.shape == (2, 32, 12, 16) and torch.isfinite(out).all()
-    with pytest.raises(ConfigError, match="temporal_conv_layers"):
+    with pytest.raises(ConfigError, match=r"bevformer: temporal_conv_layers must be in \[0, inf\), got -1"):
         small_encoder(temporal_conv_layers=-1)
+
+
+@pytest.mark.parametrize(
+    ("kw", "needle"),
+    [({"num_layers": 0}, "bevformer: num_layers must be a positive integer, got 0"),
+     ({"num_points": 1.5}, "bevformer: num_points must be a positive integer, got 1.5"),
+     ({"pillar_heights_m": []}, "bevformer: pillar_heights_m must hold at least one height")],
+    ids=["no-layers", "fractional-points", "no-heights"],
+)
+def test_bad_encoder_sizes_are_config_errors_naming_the_option(kw, needle: str) -> None:
+    with pytest.raises(ConfigError, match=needle):
+        small_encoder(**kw)
 
 
 def test_return_history_is_the_previous_frames_own_bev_aligned_to_the_current_frame() -> None:
@@ -422,56 +434,3 @@ def test_config_keys_are_the_constructor_arguments() -> None:
     enc = registry.build("bev_encoder", node)
     assert isinstance(enc, BEVFormerEncoder) and enc.bev_channels == 32 and enc.bev_shape == (8, 8)
 
-
-# ------------------------------------------------------------------------- cell queries
-@pytest.mark.parametrize(
-    ("cell_queries", "cell_pos", "turns_with_the_frame"),
-    [("shared", "radial", True), ("per_cell", "rowcol", False), ("shared", "rowcol", False), ("per_cell", "radial", False)],
-    ids=["shared-radial", "per-cell-rowcol", "shared-rowcol", "per-cell-radial"],
-)
-def test_a_quarter_turn_of_the_ego_frame_turns_the_bev_only_without_a_per_place_prior(
-    cell_queries: str, cell_pos: str, turns_with_the_frame: bool
-) -> None:
-    """The same images seen from an ego frame turned by 90 deg (img_from_ego @ Rz(90)) on a square grid
-    over a symmetric range: with one shared query and a radial positional embedding every cell meets the
-    same query as the cell the turn maps it onto, so (one layer, T_h = 1, at initialization) the BEV is the
-    first one turned: a world point at ego (x, y) sits at (y, -x), i.e. cell (i, j) -> (j, n - 1 - i).
-    The offset and weight projections, zero at initialization, are given small random weights first, so
-    the positional embedding steers where each cell samples the images. Temporal self-attention's
-    offsets point along the grid's own directions and read zeros past its edge, so the 3-cell rim is
-    left out. A per-cell query or a row/column embedding is a prior tied to the ego's axes: the turned
-    BEV differs."""
-    torch.manual_seed(0)
-    image_hw = (64, 112)
-    enc = small_encoder(num_layers=1, bev_shape=(12, 12), bev_range_m=(-24.0, 24.0, -24.0, 24.0),
-                        cell_queries=cell_queries, cell_pos=cell_pos).eval()
-    with torch.no_grad():
-        for name, param in enc.named_parameters():
-            if name.endswith(("sampling_offsets.weight", "attention_weights.weight")):
-                param.normal_(0.0, 0.05)
-    feats, img_from_ego, ego_from_past = make_inputs(1, 1, image_hw, (16, 32))
-    turned_img_from_ego = img_from_ego @ se2(0.0, 0.0, 90.0)
-    with torch.no_grad():
-        bev = enc(feats, img_from_ego, ego_from_past, image_hw)
-        turned = enc(feats, turned_img_from_ego, ego_from_past, image_hw)
-    expected = bev.transpose(2, 3).flip(3)  # turned[j, n - 1 - i] = bev[i, j]
-    inner = (slice(None), slice(None), slice(3, -3), slice(3, -3))
-    assert turned[inner].abs().max() > 0.1  # the cameras see the inner cells
-    assert torch.allclose(turned[inner], expected[inner], atol=1e-4) is turns_with_the_frame
-
-
-def test_cell_query_options_set_the_parameters_and_a_wrong_one_is_a_config_error() -> None:
-    """shared: one (1, C) query; radial: no row/column tables, an embedding equal on cells at equal
-    distance; an unknown value names the option."""
-    enc = small_encoder(bev_shape=(8, 8), bev_range_m=(-16.0, 16.0, -16.0, 16.0), cell_queries="shared",
-                        cell_pos="radial")
-    names = dict(enc.named_parameters())
-    assert names["bev_queries"].shape == (1, 32) and "row_embed" not in names and "col_embed" not in names
-    pos = enc.query_pos().view(8, 8, 32)
-    assert torch.allclose(pos[1, 2], pos[2, 1]) and torch.allclose(pos[1, 2], pos[6, 5])
-    assert not torch.allclose(pos[0, 0], pos[3, 3])
-    assert small_encoder(bev_shape=(8, 8)).bev_queries.shape == (64, 32)
-    with pytest.raises(ConfigError, match="cell_queries must be one of per_cell, shared, got 'one'"):
-        small_encoder(cell_queries="one")
-    with pytest.raises(ConfigError, match="cell_pos must be one of rowcol, radial, got 'polar'"):
-        small_encoder(cell_pos="polar")

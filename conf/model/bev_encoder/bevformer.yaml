@@ -2,9 +2,7 @@ name: bevformer
 embed_dims: ${model.embed_dims}            # = backbone out_channels
 bev_shape: [200, 200]                      # H_Q x W_Q BEV queries (rows: ego x, columns: ego y)
 bev_range_m: [-51.2, 51.2, -51.2, 51.2]    # x_min, x_max, y_min, y_max, ego frame
-pillar_heights_m: [-1.0, 0.5, 2.0, 3.5]    # ego z of the pillar points each cell is lifted to
-# (none at the ground, z = 0, where the markings lie; [0, 1, 2, 3] gave the demo the same map after 2,000
-# steps, mAP 0.095 against 0.093, turned roads 0.002 against 0.005: docs/experiments.md, "A ground pillar point")
+pillar_heights_m: [-1.0, 0.5, 2.0, 3.5]    # ego z (m) of the pillar points each cell is lifted to
 num_layers: 6
 num_points: 2            # sampling points per head, level and reference point (TSA: per frame, SCA: per height)
 num_heads: ${model.num_heads}
@@ -13,5 +11,3 @@ dropout: 0.1
 history_grad: true       # false: history BEVs built without gradients, as BEVFormer (cheaper; see bench/bench_bev.py)
 temporal_conv_layers: 0   # BEVDet4D-style concat fusion of the aligned previous BEV: n dilated 3x3 convs (0: TSA only, as BEVFormer)
 temporal_self_attention: true  # false: each frame's BEV from its own images alone; the history enters through temporal_conv_layers only
-cell_queries: per_cell # shared: one learned query for every cell, no per-place prior of the ego frame
-cell_pos: rowcol          # radial: a learned function of the distance from the ego only (the same in every direction)

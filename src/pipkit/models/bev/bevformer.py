@@ -42,6 +42,7 @@ from pipkit.models.bev.grid import (
 )
 from pipkit.models.ops.deform_attn import multi_scale_deformable_attention
 from pipkit.registry import register
+from pipkit.validation import check_positive_int, check_range
 
 
 def _init_offset_bias(bias: torch.Tensor, num_heads: int, repeat: int, num_points: int, inner: int) -> None:
@@ -278,14 +279,6 @@ class BEVFormerEncoder(BEVEncoder):
             +-(2**n - 1) cells) -> added to the current BEV (last conv zero-initialized, so it
             starts as the identity), so a cell can compare where things are now with where they
             were.
-        cell_queries: ``"per_cell"`` (BEVFormer): one learned query per cell, ``(H_bev * W_bev, C)``,
-            which can hold a prior of what usually lies at each place of the ego frame.
-            ``"shared"``: one learned query for every cell, ``(1, C)``, so that what a cell holds
-            comes from the images it samples.
-        cell_pos: ``"rowcol"`` (BEVFormer): learned row and column embeddings (ego x, ego y).
-            ``"radial"``: a learned function of the cell's distance from the ego origin only
-            (sinusoids of the distance, a Linear), the same for every direction, so a quarter turn
-            of a square grid maps each cell onto one with the same embedding.
         temporal_self_attention: True (BEVFormer): the current frame's layers attend to the aligned
             previous BEV. False: each frame's BEV is built from its own images alone (TSA attends
             to the frame's own queries), so the history reaches the current BEV only through
@@ -307,15 +300,8 @@ class BEVFormerEncoder(BEVEncoder):
         history_grad: bool = True,
         temporal_conv_layers: int = 0,
         temporal_self_attention: bool = True,
-        cell_queries: str = "per_cell",
-        cell_pos: str = "rowcol",
     ) -> None:
         super().__init__()
-        if cell_queries not in CELL_QUERIES:
-            raise ConfigError(f"bevformer: cell_queries must be one of {', '.join(CELL_QUERIES)}, got {cell_queries!r}")
-        if cell_pos not in CELL_POS:
-            raise ConfigError(f"bevformer: cell_pos must be one of {', '.join(CELL_POS)}, got {cell_pos!r}")
-        self.cell_queries, self.cell_pos = cell_queries, cell_pos
         self.history_grad = bool(history_grad)
         self.temporal_self_attention = bool(temporal_self_attention)
         self.embed_dims = self.bev_channels = int(embed_dims)
@@ -326,27 +312,22 @@ class BEVFormerEncoder(BEVEncoder):
             raise ConfigError("bevformer: bev_shape is (H, W) and bev_range_m (x_min, x_max, y_min, y_max)")
         if self.embed_dims % self.num_heads:
             raise ConfigError(f"bevformer: num_heads={num_heads} must divide embed_dims={embed_dims}")
-        if not self.pillar_heights_m or min(num_layers, num_points, num_levels) < 1:
-            raise ConfigError(
-                "bevformer: pillar_heights_m, num_layers, num_points and num_levels must be non-empty / >= 1"
-            )
+        if not self.pillar_heights_m:
+            raise ConfigError("bevformer: pillar_heights_m must hold at least one height")
+        for name, value in (("num_layers", num_layers), ("num_points", num_points), ("num_levels", num_levels)):
+            check_positive_int(f"bevformer: {name}", value, error=ConfigError)
         h, w = self.bev_shape
         c = self.embed_dims
-        self.bev_queries = nn.Parameter(torch.randn(h * w if cell_queries == "per_cell" else 1, c))
-        if cell_pos == "rowcol":
-            self.row_embed = nn.Parameter(torch.rand(h, c // 2))  # positional embedding: ego x ...
-            self.col_embed = nn.Parameter(torch.rand(w, c - c // 2))  # ... and ego y
-        else:
-            self.register_buffer("cell_range", cell_distance(self.bev_shape, self.bev_range_m), persistent=False)
-            self.radial_embed = nn.Linear(2 * RADIAL_FREQUENCIES, c)
+        self.bev_queries = nn.Parameter(torch.randn(h * w, c))  # one learned query per cell
+        self.row_embed = nn.Parameter(torch.rand(h, c // 2))  # positional embedding: ego x ...
+        self.col_embed = nn.Parameter(torch.rand(w, c - c // 2))  # ... and ego y
         self.level_embeds = nn.Parameter(torch.randn(self.num_levels, c) * 0.02)
         d = len(self.pillar_heights_m)
         self.layers = nn.ModuleList(
             BEVFormerLayer(c, self.num_heads, self.num_levels, int(num_points), d, float(dropout))
             for _ in range(int(num_layers))
         )
-        if int(temporal_conv_layers) < 0:
-            raise ConfigError(f"bevformer: temporal_conv_layers must be >= 0, got {temporal_conv_layers}")
+        check_range("bevformer: temporal_conv_layers", temporal_conv_layers, 0.0, error=ConfigError)
         self.temporal_fusion = temporal_fusion_convs(c, int(temporal_conv_layers)) if temporal_conv_layers else None
 
     def forward_with_history(
@@ -361,8 +342,6 @@ class BEVFormerEncoder(BEVEncoder):
 
     def query_pos(self) -> torch.Tensor:
         """Learned positional embedding of every cell, row-major: ``(H_bev * W_bev, C)``."""
-        if self.cell_pos == "radial":
-            return self.radial_embed(radial_features(self.cell_range))
         h, w = self.bev_shape
         rows = self.row_embed.view(h, 1, -1).expand(h, w, -1)
         cols = self.col_embed.view(1, w, -1).expand(h, w, -1)
@@ -465,30 +444,6 @@ class BEVFormerEncoder(BEVEncoder):
         return (grid, past) if return_history else grid
 
 
-CELL_QUERIES: tuple[str, ...] = ("per_cell", "shared")
-CELL_POS: tuple[str, ...] = ("rowcol", "radial")
-RADIAL_FREQUENCIES = 6
-
-
-def cell_distance(bev_shape: Sequence[int], bev_range_m: Sequence[float]) -> torch.Tensor:
-    """``(H_bev * W_bev,)`` distance of every cell centre from the ego origin, row-major, divided by the
-    grid's largest half-extent (so 1 at the middle of the farthest edge)."""
-    h, w = bev_shape
-    x0, x1, y0, y1 = bev_range_m
-    xs = x0 + (torch.arange(h, dtype=torch.float32) + 0.5) * (x1 - x0) / h
-    ys = y0 + (torch.arange(w, dtype=torch.float32) + 0.5) * (y1 - y0) / w
-    dist = torch.hypot(xs.view(h, 1), ys.view(1, w)).reshape(-1)
-    return dist / max(abs(x0), abs(x1), abs(y0), abs(y1))
-
-
-def radial_features(distance: torch.Tensor) -> torch.Tensor:
-    """``(Q,)`` normalized distances -> ``(Q, 2 * RADIAL_FREQUENCIES)`` sines and cosines at
-    frequencies pi * 2**k, k < RADIAL_FREQUENCIES."""
-    freqs = math.pi * 2.0 ** torch.arange(RADIAL_FREQUENCIES, dtype=distance.dtype, device=distance.device)
-    angle = distance.unsqueeze(-1) * freqs
-    return torch.cat([angle.sin(), angle.cos()], dim=-1)
-
-
 def temporal_fusion_convs(channels: int, num_layers: int) -> nn.Sequential:
     """(B, 2C, H, W) -> (B, C, H, W): ``num_layers`` 3x3 convs, dilations 1, 2, 4, ..., the last zero-initialized."""
     layers: list[nn.Module] = []
@@ -502,4 +457,4 @@ def temporal_fusion_convs(channels: int, num_layers: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-__all__ = ["CELL_POS", "CELL_QUERIES", "BEVFormerEncoder", "BEVFormerLayer", "SpatialCrossAttention", "TemporalSelfAttention", "temporal_fusion_convs"]
+__all__ = ["BEVFormerEncoder", "BEVFormerLayer", "SpatialCrossAttention", "TemporalSelfAttention", "temporal_fusion_convs"]
