@@ -56,6 +56,7 @@ from pipkit.metrics.map_ap import MapAP
 from pipkit.metrics.road_angle import road_angle_rad
 from pipkit.models.output import PIPOutput
 from pipkit.models.postprocess import postprocess
+from pipkit.validation import check_range
 
 DIVIDER = MAP_CLASSES.index("divider")
 LENIENT_M = (1.0, 2.0, 3.0)
@@ -170,8 +171,7 @@ def main() -> None:
                         help="with --turn-deg: the cameras stay on the car and the images are warped (a turned ego)")
     parser.add_argument("--blind", action="store_true", help="replace every image by its mean colour")
     args = parser.parse_args()
-    if not 0.0 <= args.turn_deg <= 180.0:
-        raise SystemExit(f"diagnose_map: --turn-deg must be in [0, 180], got {args.turn_deg:g}")
+    check_range("diagnose_map: --turn-deg", args.turn_deg, 0.0, 180.0, error=SystemExit)
     if args.turn_ego and args.turn_deg == 0.0:
         raise SystemExit("diagnose_map: --turn-ego needs --turn-deg A > 0 (the ego's turn)")
     model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
