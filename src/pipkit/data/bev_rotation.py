@@ -20,10 +20,10 @@ rotated one):
   clipped where the new patch edge is, as in an unrotated sample. Rotating the old points would
   leave corners outside the patch and cut-offs at the old edges.
 
-Why here: in the default synthetic world 5 % of the train samples have roads more than 20 deg
-off the ego's axes, against 18 % of the val samples (its street grids are axis-aligned, so these
-are the frames where the ego turns, and val's egos turn more), so without it the model meets
-turned roads mostly at test time (docs/experiments.md, "The roads that turn").
+Why here: the default synthetic world's street grids are axis-aligned, so roads lie off the ego's
+axes only in the frames where the ego turns, and its val split has more of those than its train
+split (`python bench/road_angles.py` counts them); without the turn the model meets turned roads
+mostly at test time.
 """
 
 from __future__ import annotations
