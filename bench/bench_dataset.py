@@ -17,9 +17,9 @@ import argparse
 import statistics
 import time
 
+from pipkit.commands.build import build_datamodule
 from pipkit.config import compose
 from pipkit.data.dataset import NuScenesDataset
-from pipkit.tasks import build_datamodule
 
 
 def main() -> None:

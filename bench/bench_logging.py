@@ -24,8 +24,8 @@ import torch
 from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import DataLoader, TensorDataset
 
+from pipkit.commands.build import build_datamodule, build_module
 from pipkit.config import compose
-from pipkit.tasks import build_datamodule, build_module
 from pipkit.training.module import PIPModule
 
 

@@ -16,8 +16,8 @@ import time
 
 import torch
 
+from pipkit.commands.build import build_datamodule, build_module
 from pipkit.config import compose, cpu_precision
-from pipkit.tasks import build_datamodule, build_module
 
 
 def main() -> None:

@@ -39,6 +39,8 @@ import math
 
 import torch
 
+from pipkit.commands.build import build_datamodule
+from pipkit.commands.checkpoint import load_checkpoint_model
 from pipkit.config import compose
 from pipkit.data.classes import DYNAMIC_LABELS
 from pipkit.errors import PipkitError
@@ -47,7 +49,6 @@ from pipkit.losses.motion import FRAME_YAW_KEY, anchor_winner
 from pipkit.models.bev.grid import inside_bev_range
 from pipkit.models.motion.frame import rotate_xy
 from pipkit.models.output import cumulate
-from pipkit.tasks import build_datamodule, load_checkpoint_model
 
 FAST_MPS = 5.0
 

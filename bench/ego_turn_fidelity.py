@@ -18,12 +18,12 @@ import math
 
 import numpy as np
 
+from pipkit.commands.build import build_datamodule
 from pipkit.config import compose
 from pipkit.data.ego_turn import warp_to_yawed_rig, yawed_rig
 from pipkit.data.synth.config import SynthConfig
 from pipkit.data.synth.render import Camera, background, camera_rig, render_camera
 from pipkit.data.synth.scene import world_for
-from pipkit.tasks import build_datamodule
 
 
 def main() -> None:

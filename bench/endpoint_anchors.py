@@ -25,10 +25,10 @@ import argparse
 
 import numpy as np
 
+from pipkit.commands.build import build_datamodule
 from pipkit.config import compose
 from pipkit.losses.anchors import SYMMETRIES, endpoint_displacements, kmeans_anchors, symmetric_copies
 from pipkit.models.motion.frame import FRAMES
-from pipkit.tasks import build_datamodule
 
 
 def direction_counts(points_m: np.ndarray, min_m: float = 10.0) -> str:

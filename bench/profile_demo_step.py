@@ -19,8 +19,8 @@ from collections import defaultdict
 
 import torch
 
+from pipkit.commands.build import build_datamodule, build_module
 from pipkit.config import compose
-from pipkit.tasks import build_datamodule, build_module
 
 
 def main() -> None:

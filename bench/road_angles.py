@@ -26,12 +26,12 @@ from collections import Counter
 
 import numpy as np
 
+from pipkit.commands.build import build_datamodule
 from pipkit.config import compose
 from pipkit.data.classes import MAP_CLASSES
 from pipkit.data.sampling import road_off_axis_deg
 from pipkit.data.source import PIPData
 from pipkit.geometry import yaw_from_rotation
-from pipkit.tasks import build_datamodule
 
 
 def axis_offset_deg(yaw_rad: float) -> float:

@@ -247,8 +247,9 @@ def test_a_checkpoint_rebuilds_without_the_pretrained_file_it_names(tmp_path: Pa
     its config outside a checkpoint load, the same backbone still needs the file."""
     import lightning as L
 
+    from pipkit.commands.build import build_module
+    from pipkit.commands.checkpoint import load_checkpoint_model, load_module
     from pipkit.errors import ConfigError
-    from pipkit.tasks import _load_module, build_module, load_checkpoint_model
     from pipkit.training.module import PIPModule
 
     weights = tmp_path / "resnet18-f37072fd.pth"
@@ -263,7 +264,7 @@ def test_a_checkpoint_rebuilds_without_the_pretrained_file_it_names(tmp_path: Pa
                 "pytorch-lightning_version": L.__version__}, ckpt)
     weights.unlink()
     trained = module.model.backbone.trunk.conv1.weight
-    loaded = _load_module(PIPModule, str(ckpt))
+    loaded = load_module(PIPModule, str(ckpt))
     assert torch.equal(loaded.model.backbone.trunk.conv1.weight, trained)
     model, _, _ = load_checkpoint_model(str(ckpt))
     assert torch.equal(model.backbone.trunk.conv1.weight, trained)

@@ -16,6 +16,7 @@ import pipkit.models.bev.ipm  # noqa: F401
 import pipkit.models.bev.lss  # noqa: F401
 from pipkit import registry
 from pipkit.bases import BEVEncoder
+from pipkit.commands.build import build_module
 from pipkit.config import compose
 from pipkit.data.types import collate_samples
 from pipkit.errors import ConfigError
@@ -23,7 +24,6 @@ from pipkit.geometry import rig_img_from_ego as _rig
 from pipkit.models.bev.grid import ego_xy_to_cell, project_to_images
 from pipkit.models.bev.ipm import IPMEncoder
 from pipkit.models.bev.lss import LSSEncoder, frustum_points_ego
-from pipkit.tasks import build_module
 from test_pip import TINY, sample  # the tiny PIP of tests/test_pip.py (tests/ is on sys.path, as for helpers)
 
 ENCODERS = {"lss": LSSEncoder, "ipm": IPMEncoder}

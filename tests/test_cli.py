@@ -455,7 +455,7 @@ def test_init_from_mistakes_are_one_line_before_any_work(tmp_path: Path, tiny_sy
 @pytest.mark.parametrize(
     ("extra", "needle"),
     [
-        (["picture_samples=best"], "picture_samples must be one of first, spread, got best"),
+        (["picture_samples=best"], "picture_samples must be one of first, spread, got 'best'"),
         (["num_pictures=-1"], "num_pictures must be an integer >= 0, got -1"),
     ],
     ids=["unknown-rule", "negative-count"],
@@ -634,8 +634,8 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
 def test_training_names_an_image_that_broke_after_prepare(tmp_path: Path, tiny_synth_root: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """An image corrupted after prepare stops training with one line naming the file (from a worker)."""
+    from pipkit.commands.build import build_datamodule
     from pipkit.config import compose
-    from pipkit.tasks import build_datamodule
 
     root = linked_copy(tiny_synth_root, tmp_path / "root")
     data = ["data=nuscenes", f"data.root={root}", "data.num_history_frames=2"]  # a history frame, as experiment=demo has

@@ -12,6 +12,7 @@ import pipkit.models.motion.decoders.goal as goal_mod
 import pipkit.models.motion.decoders.heatmap as heatmap_mod  # noqa: F401  (registers "heatmap")
 from pipkit import registry
 from pipkit.bases import TrajDecoder
+from pipkit.commands.build import build_module
 from pipkit.config import compose
 from pipkit.data.types import collate_samples
 from pipkit.losses.motion import MatchedAgents, gather_matched, winner_take_all_loss
@@ -24,7 +25,6 @@ from pipkit.models.motion.decoders.goal import (
 )
 from pipkit.models.motion.decoders.heatmap import HeatmapDecoder, cell_centres, greedy_coverage
 from pipkit.models.output import MotionContext, cumulate
-from pipkit.tasks import build_module
 from test_pip import TINY, sample  # the tiny PIP of tests/test_pip.py (tests/ is on sys.path)
 
 C, K, T_F = 16, 4, 6

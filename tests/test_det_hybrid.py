@@ -177,9 +177,9 @@ def test_aux_queries_train_inside_the_full_model() -> None:
     PIPOutput in training and the multi-task loss matches them with the head's aux_repeat; the loss is
     finite and its gradient finite; the motion interactor still sees the N_A primary agents; eval mode has
     no aux outputs."""
+    from pipkit.commands.build import build_module
     from pipkit.config import compose
     from pipkit.data.types import collate_samples
-    from pipkit.tasks import build_module
     from test_pip import TINY, sample
 
     torch.manual_seed(0)

@@ -19,6 +19,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from pipkit.commands.build import build_module
 from pipkit.config import compose
 from pipkit.data.classes import MAP_CLASSES
 from pipkit.data.types import collate_samples
@@ -28,7 +29,6 @@ from pipkit.models.motion.frame import to_agent_frame
 from pipkit.models.motion.interactor import MotionInteractor
 from pipkit.models.motion.vectornet import VectorNetEncoder
 from pipkit.models.pip import pad_polylines
-from pipkit.tasks import build_module
 from test_pip import TINY, sample  # the tiny PIP of tests/test_pip.py (tests/ is on sys.path)
 
 C, K, H = 8, 2, 2

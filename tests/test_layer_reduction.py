@@ -9,12 +9,12 @@ import pytest
 import torch
 from torch import nn
 
+from pipkit.commands.build import build_module
 from pipkit.config import compose
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError
 from pipkit.losses.multitask import MultiTaskLoss
 from pipkit.models.output import PIPOutput
-from pipkit.tasks import build_module
 from test_pip import TINY
 
 MAP_RANGE = (-10.0, 10.0, -10.0, 10.0)  # 20 m wide: a point 2 m off in x costs 0.1 of map_reg

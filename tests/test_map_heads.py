@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from pipkit.bases import MapHead
+from pipkit.commands.build import build_module
 from pipkit.config import compose
 from pipkit.data.types import collate_samples
 from pipkit.losses.det_map import MapLoss
@@ -16,7 +17,6 @@ from pipkit.models.heads.map import MapTRHead
 from pipkit.models.heads.map_decoupled import MapTRDecoupledHead
 from pipkit.models.heads.map_instance import InstanceMapHead
 from pipkit.registry import build
-from pipkit.tasks import build_module
 from test_pip import TINY, sample
 
 BEV_RANGE = (-32.0, 32.0, -16.0, 16.0)  # not square: x and y must not be swapped

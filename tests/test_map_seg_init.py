@@ -13,6 +13,7 @@ import re
 import pytest
 import torch
 
+from pipkit.commands.build import build_module
 from pipkit.config import compose
 from pipkit.data.types import collate_samples
 from pipkit.losses.det_map import MapLoss
@@ -21,7 +22,6 @@ from pipkit.models.heads.common import metres_to_normalized, normalized_to_metre
 from pipkit.models.heads.det import cell_uv
 from pipkit.models.heads.map import MapTRHead
 from pipkit.models.heads.map_seg_init import line_directions, line_peaks, line_references, sample_bev
-from pipkit.tasks import build_module
 from test_pip import TINY, sample
 
 pytestmark = pytest.mark.usefixtures("one_thread")

@@ -6,9 +6,9 @@ import pytest
 import torch
 from torch import nn
 
+from pipkit.commands.build import build_module
 from pipkit.config import compose
 from pipkit.errors import ConfigError
-from pipkit.tasks import build_module
 from pipkit.training.module import flat_keys, optimizer_param_groups
 
 

@@ -11,9 +11,9 @@ import torchvision
 from omegaconf import OmegaConf
 
 from pipkit import registry
+from pipkit.commands.build import build_module
 from pipkit.config import compose
 from pipkit.data.types import collate_samples
-from pipkit.tasks import build_module
 
 IMAGENET_R50 = "resnet50-0676ba61.pth"
 """torchvision's IMAGENET1K_V1 ResNet-50 file, as torch.hub stores it."""
@@ -84,13 +84,13 @@ def test_train_without_the_imagenet_file_is_one_line_before_any_work(
     the path where it is expected, the command that fetches it and the override that trains from scratch
     (model.backbone.pretrained=null), before any data is read (the datamodule is never built, so neither
     is Lightning imported) and nothing is written."""
-    import pipkit.tasks
+    import pipkit.commands.train
     from test_cli import assert_one_line_error, pipkit_in_process
 
     def no_data(*args: object, **kwargs: object) -> None:
         raise AssertionError("the datamodule was built before the backbone weights were checked")
 
-    monkeypatch.setattr(pipkit.tasks, "build_datamodule", no_data)
+    monkeypatch.setattr(pipkit.commands.train, "build_datamodule", no_data)
     monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
     expected = tmp_path / "torch" / "hub" / "checkpoints" / IMAGENET_R50
     out = pipkit_in_process("train", "experiment=paper_r50", cwd=tmp_path, monkeypatch=monkeypatch, capsys=capsys)

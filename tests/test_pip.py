@@ -10,13 +10,13 @@ import torch
 from lightning.pytorch.callbacks import ModelCheckpoint
 from torch.utils.data import DataLoader
 
+from pipkit.commands.build import build_module
 from pipkit.config import compose
 from pipkit.data.types import Batch, Sample, collate_samples
 from pipkit.errors import ConfigError, DataError
 from pipkit.geometry import rig_img_from_ego
 from pipkit.losses.multitask import MultiTaskLoss
 from pipkit.models.postprocess import postprocess
-from pipkit.tasks import build_module
 from pipkit.training.module import NonFiniteLossError, PIPModule
 
 H, W, T_H, N_V, T_F = 64, 112, 2, 6, 12

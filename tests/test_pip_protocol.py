@@ -135,9 +135,9 @@ def test_the_module_scores_pip_over_the_model_bev_range_and_the_index_counts_fra
     """A PIPModule's `pip` metrics take the model's BEV range when `metrics.perception_range_m` is null, an
     explicit range when given, none for vad; each indexed sample's `key_frames_after` counts down to 0 at its
     scene's last key frame, and the evaluator hands it to the motion metrics."""
+    from pipkit.commands.build import build_module
     from pipkit.config import compose
     from pipkit.data.index import IndexConfig, build_index, load_index
-    from pipkit.tasks import build_module
 
     cfg = compose("train", ["experiment=demo"])
     module = build_module(cfg)

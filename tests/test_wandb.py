@@ -51,8 +51,8 @@ def test_the_demo_config_with_loader_workers_and_turned_samples_logs_to_wandb(
     (so the training process itself never imported the map API). The run exits 0 and its files hold the val
     metrics, the val images and the config. A worker forked from the training process ends in W&B's
     ForkedError here."""
+    from pipkit.commands.build import build_datamodule
     from pipkit.config import compose
-    from pipkit.tasks import build_datamodule
 
     data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL, "data.num_workers=1",
             "data.bev_rotation.share=1.0", "predict_after_fit=false"]

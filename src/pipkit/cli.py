@@ -12,6 +12,7 @@ and exits with status 2.
 from __future__ import annotations
 
 import difflib
+import importlib
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -32,41 +33,49 @@ class Command:
     """Turns the command's own positional words into overrides (``viz sample`` -> ``what=sample``)."""
 
 
-def _tasks():  # imported lazily so that `pipkit --help` and `pipkit list` stay fast
-    from pipkit import tasks
+def _hydra_task(module: str, name: str) -> Callable:
+    """The task ``pipkit.commands.<module>.<name>``, imported when it runs, so that `pipkit --help` and
+    `pipkit list` stay fast and a mistake in the overrides is named before the heavy imports."""
 
-    return tasks
-
-
-def _hydra_task(name: str) -> Callable:
     def task(cfg) -> None:
-        getattr(_tasks(), name)(cfg)
+        getattr(importlib.import_module(f"pipkit.commands.{module}"), name)(cfg)
 
     task.__name__ = name
-    task.__module__ = "pipkit.tasks"
+    task.__module__ = f"pipkit.commands.{module}"
     return task
 
 
+def _positional(name: str) -> Callable:
+    """The command ``pipkit.commands.report.<name>`` of a command without a config (its words as they are)."""
+
+    def run(argv: Sequence[str]) -> None:
+        getattr(importlib.import_module("pipkit.commands.report"), name)(argv)
+
+    return run
+
+
 COMMANDS: dict[str, Command] = {
-    "train": Command("train", _hydra_task("train"), "train a model: `pipkit train experiment=demo`"),
-    "predict": Command("predict", _hydra_task("predict"), "write per-sample predictions: ckpt_path=PATH"),
-    "eval": Command("eval", _hydra_task("evaluate"), "score a split, write metrics.json + .md: ckpt_path=PATH"),
-    "synth": Command("synth", _hydra_task("synth"), "write a synthetic nuScenes-format world (root=DIR seed=N)"),
-    "prepare": Command("prepare", _hydra_task("prepare"), "read a nuScenes-format root once and cache its index"),
+    "train": Command("train", _hydra_task("train", "train"), "train a model: `pipkit train experiment=demo`"),
+    "predict": Command("predict", _hydra_task("predict", "predict"), "write per-sample predictions: ckpt_path=PATH"),
+    "eval": Command("eval", _hydra_task("evaluate", "evaluate"),
+                    "score a split, write metrics.json + .md: ckpt_path=PATH"),
+    "synth": Command("synth", _hydra_task("data", "synth"), "write a synthetic nuScenes-format world (root=DIR seed=N)"),
+    "prepare": Command("prepare", _hydra_task("data", "prepare"), "read a nuScenes-format root once and cache its index"),
     "viz": Command(
-        "viz", _hydra_task("viz"), "draw a sample's GT: `pipkit viz sample [split=val index=0]`; "
+        "viz", _hydra_task("viz", "viz"), "draw a sample's GT: `pipkit viz sample [split=val index=0]`; "
         "also pred|attention|modes ckpt_path=PATH, scene [format=mp4|gif]", lambda a: _viz_mode(a)
     ),
-    "bench": Command("bench", _hydra_task("bench"), "per-stage inference latency: `pipkit bench experiment=demo`"),
-    "list": Command(None, lambda argv: _list(argv), "print the registry: `pipkit list [KIND]`"),
-    "report": Command(None, lambda argv: _report(argv), "tabulate a `pipkit train -m` directory: `pipkit report DIR`"),
+    "bench": Command("bench", _hydra_task("bench", "bench"),
+                     "per-stage inference latency: `pipkit bench experiment=demo`"),
+    "list": Command(None, _positional("list_registry"), "print the registry: `pipkit list [KIND]`"),
+    "report": Command(None, _positional("report"), "tabulate a `pipkit train -m` directory: `pipkit report DIR`"),
 }
 
 VIZ_MODES = ("sample", "pred", "attention", "modes", "scene")
 
 
 def _usage() -> str:
-    rows = "\n".join(f"  {name:<9} {cmd.summary}" for name, cmd in COMMANDS.items())
+    rows = "\n".join(f"  {name:<15} {cmd.summary}" for name, cmd in COMMANDS.items())
     return (
         "usage: pipkit <command> [key=value ...] [group=option ...] [-m]\n\n"
         f"commands:\n{rows}\n\n"
@@ -76,34 +85,6 @@ def _usage() -> str:
         "  pipkit prepare data=nuscenes data.root=/data/nuscenes data.version=v1.0-mini\n"
         "  pipkit list traj_decoder\n"
     )
-
-
-def _list(argv: Sequence[str]) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    from pipkit import registry
-
-    if len(argv) > 1 or any(a.startswith("-") for a in argv):
-        raise PipkitError(f"usage: pipkit list [KIND]; kinds: {', '.join(registry.KINDS)}")
-    kind = argv[0] if argv else None
-    entries = registry.entries(kind)
-    table = Table(title=f"pipkit registry{f' ({kind})' if kind else ''}")
-    for column in ("kind", "name", "aliases", "module", "source"):
-        table.add_column(column)
-    for e in entries:
-        table.add_row(e.kind, e.name, ", ".join(e.aliases), e.module, e.source)
-    Console(width=160).print(table)
-
-
-def _report(argv: Sequence[str]) -> None:
-    from pipkit.metrics.report import write_ablation_report
-
-    if len(argv) != 1 or argv[0].startswith("-"):
-        raise PipkitError("usage: pipkit report DIR (a multirun directory of `pipkit train -m`)")
-    path, table = write_ablation_report(argv[0])
-    sys.stdout.write(table)
-    sys.stdout.write(f"\nreport -> {path}\n")
 
 
 def run_hydra_command(name: str, argv: Sequence[str]) -> None:
