@@ -18,9 +18,9 @@ from collections import Counter, defaultdict
 
 import numpy as np
 import torch
-from diagnose_agents import checkpoint_and_data
 
 from pipkit.data.classes import MAP_CLASSES
+from pipkit.diagnostics import checkpoint_and_data
 from pipkit.errors import PipkitError
 from pipkit.metrics.evaluator import batch_targets
 from pipkit.metrics.functional.map_ap import MAPTR_NUM_SAMPLE_POINTS, pair_chamfer, resample_polylines
@@ -88,7 +88,8 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=120)
     parser.add_argument("--min-score", type=float, default=0.3)
     args = parser.parse_args()
-    model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
+    run = checkpoint_and_data(args.ckpt, [], batch_size=2)
+    model, dm = run.model, run.datamodule
     loader = dm.dataloader(args.split, shuffle=True)
     stats: dict[str, list[float]] = defaultdict(list)
     labels_near: Counter = Counter()

@@ -10,7 +10,7 @@ nearest one's depth bin, as the ``bev_depth`` term does (:func:`pipkit.losses.de
 the cross-entropy (nats; a uniform distribution scores ln D), the share whose most likely bin is the
 target's or within one bin of it, and the error of the expected depth (the distribution's mean) against
 the target bin's centre, median and mean in metres. The last row is the error of one constant depth,
-the median target, for scale. Samples are drawn with the fixed seed of ``diagnose_agents.py``.
+the median target, for scale. Samples are drawn with the fixed seed of :func:`pipkit.diagnostics.checkpoint_and_data`.
 """
 
 from __future__ import annotations
@@ -19,8 +19,8 @@ import argparse
 import math
 
 import torch
-from diagnose_agents import checkpoint_and_data
 
+from pipkit.diagnostics import checkpoint_and_data
 from pipkit.errors import PipkitError
 from pipkit.losses.depth import depth_bin_targets
 
@@ -32,7 +32,8 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=80)
     parser.add_argument("--override", action="append", default=[], help="extra config override (repeatable)")
     args = parser.parse_args()
-    model, dm, _ = checkpoint_and_data(args.ckpt, ["data.lidar_depth=true", *args.override], batch_size=2)
+    run = checkpoint_and_data(args.ckpt, ["data.lidar_depth=true", *args.override], batch_size=2)
+    model, dm = run.model, run.datamodule
     enc = model.bev_encoder
     if not hasattr(enc, "depths_m"):
         raise PipkitError(f"{args.ckpt}: its bev_encoder {type(enc).__name__} lifts without a depth distribution")

@@ -19,7 +19,7 @@ classes of the near detections: how often their post-processed label and the dec
 class are that of the nearest GT, the
 probability of that GT class and the sum of the class probabilities (a sum well above the top
 class's probability means the head spreads a box over look-alike classes). The samples
-are drawn with the fixed seed of ``diagnose_agents.py``, so two checkpoints see the same ones.
+are drawn with the fixed seed of :func:`pipkit.diagnostics.checkpoint_and_data`, so two checkpoints see the same ones.
 """
 
 from __future__ import annotations
@@ -28,10 +28,10 @@ import argparse
 import math
 
 import torch
-from diagnose_agents import checkpoint_and_data
 
 from pipkit.data.classes import DET_CLASSES
-from pipkit.data.datamodule import PIPDataModule
+from pipkit.data.source import PIPData
+from pipkit.diagnostics import checkpoint_and_data
 from pipkit.errors import PipkitError
 from pipkit.models.bev.grid import inside_bev_range
 from pipkit.models.heads.det import DETRDetHead, heatmap_peaks
@@ -93,7 +93,7 @@ def nearest_other_m(gt_xy: torch.Tensor) -> torch.Tensor:
     return dist.fill_diagonal_(float("inf")).amin(1) if len(gt_xy) else torch.zeros(0)
 
 
-def collect(model: PIP, dm: PIPDataModule, args: argparse.Namespace) -> tuple[dict[str, list], int]:
+def collect(model: PIP, dm: PIPData, args: argparse.Namespace) -> tuple[dict[str, list], int]:
     """Per-sample results of the first ``args.samples`` samples, as lists of tensors by name."""
     acc: dict[str, list] = {k: [] for k in ("best", "far", "cls_near", "peak_near", "count", "first", "second",
                                             "label", "gap", "right", "p_gt", "p_sum", "label_right")}
@@ -178,7 +178,8 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=80)
     parser.add_argument("--near-m", type=float, default=2.0, help="centre distance (m) that counts as on a GT box")
     args = parser.parse_args()
-    model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
+    run = checkpoint_and_data(args.ckpt, [], batch_size=2)
+    model, dm = run.model, run.datamodule
     acc, seen = collect(model, dm, args)
     report(acc, args, seen, model.det_head)
 

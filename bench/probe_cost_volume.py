@@ -4,7 +4,7 @@
     python bench/probe_cost_volume.py CKPT --radius 2 --samples 40
 
 For the dynamic GT agents centred inside the BEV grid of the first ``--samples`` val samples
-(the same seed-fixed ones as ``diagnose_agents.py``) it takes the cosine cost volume between the
+(the same seed-fixed ones as ``pipkit diagnose-agents``) it takes the cosine cost volume between the
 current BEV and the aligned previous one at the agent's GT centre cell
 (:func:`pipkit.models.ops.local_correlation`) and turns its argmax, and its softmax expectation
 at a few temperatures, into a velocity (shift x cell / (0.5 s x the checkpoint's history stride), the sign of
@@ -24,9 +24,9 @@ from __future__ import annotations
 import argparse
 
 import torch
-from diagnose_agents import checkpoint_and_data
 
 from pipkit.data.classes import DYNAMIC_LABELS
+from pipkit.diagnostics import checkpoint_and_data
 from pipkit.losses.heatmap import centre_cells
 from pipkit.models.bev.grid import inside_bev_range
 from pipkit.models.heads.velocity import CostVolumeVelocity, shift_velocities_mps
@@ -41,7 +41,8 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=120)
     parser.add_argument("--radius", type=int, default=3)
     args = parser.parse_args()
-    model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
+    run = checkpoint_and_data(args.ckpt, [], batch_size=2)
+    model, dm = run.model, run.datamodule
     if not getattr(model, "wants_history_bev", False):
         raise SystemExit(f"{args.ckpt}: the model does not compare two frames (det_head.velocity_history=false)")
     bev_range = model.det_head.bev_range_m

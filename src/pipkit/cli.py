@@ -69,6 +69,14 @@ COMMANDS: dict[str, Command] = {
                      "per-stage inference latency: `pipkit bench experiment=demo`"),
     "list": Command(None, _positional("list_registry"), "print the registry: `pipkit list [KIND]`"),
     "report": Command(None, _positional("report"), "tabulate a `pipkit train -m` directory: `pipkit report DIR`"),
+    "anchors": Command("anchors", _hydra_task("anchors", "anchors"),
+                       "endpoint anchors for loss.motion.assignment=anchor: [k=6 split=train symmetry=rot4]"),
+    "diagnose-agents": Command("diagnose_agents", _hydra_task("diagnose_agents", "diagnose_agents"),
+                               "what a checkpoint perceives of each agent: ckpt_path=PATH [samples=40]"),
+    "diagnose-map": Command("diagnose_map", _hydra_task("diagnose_map", "diagnose_map"),
+                            "a checkpoint's map against the GT: ckpt_path=PATH [turned_deg=20]"),
+    "val-curve": Command("val_curve", _hydra_task("val_curve", "val_curve"),
+                         "a run's validation curve from its metrics.csv: run=RUN_DIR [keys=[...]]"),
 }
 
 VIZ_MODES = ("sample", "pred", "attention", "modes", "scene")
