@@ -56,10 +56,11 @@ test-full: install
 lint: install
 	$(VENV)/bin/ruff check src tests bench
 
+# Every benchmark of bench/ (bench/run_all.py lists them), each in its own process, into one JSON file.
+BENCH_OUT ?= outputs/bench/bench.json
+
 bench: install
-	$(PY) bench/bench_synth.py
-	$(PY) bench/bench_bev.py
-	$(PY) bench/bench_model.py
+	$(PY) bench/run_all.py --out $(BENCH_OUT)
 
 clean:
 	rm -rf $(VENV) outputs multirun

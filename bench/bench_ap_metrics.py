@@ -23,6 +23,7 @@ import time
 import numpy as np
 import torch
 
+from pipkit.bench import report_table
 from pipkit.metrics.detection import DetectionAP
 from pipkit.metrics.functional.map_ap import resample_polylines
 from pipkit.metrics.map_ap import MapAP
@@ -98,11 +99,10 @@ def main() -> None:
                                     ("DetectionAP", det_data, DetectionAP, "det_mAP")):
         preds, targets = make(args.samples, args.seed)
         wall, cpu, out = run(metric(), preds, targets, args.batch_size)
-        rows.append((name, wall, cpu, out[key]))
-    print(f"{args.samples} samples, {args.batch_size} per update, torch threads {torch.get_num_threads()}")
-    print(f"{'metric':<12} {'wall s':>8} {'cpu s':>8} {'ms/sample':>10} {'mAP':>7}")
-    for name, wall, cpu, value in rows:
-        print(f"{name:<12} {wall:8.2f} {cpu:8.2f} {1e3 * wall / args.samples:10.2f} {value:7.3f}")
+        rows.append({"metric": name, "wall_s": wall, "cpu_s": cpu, "ms_per_sample": 1e3 * wall / args.samples,
+                     "mAP": float(out[key])})
+    report_table(f"{args.samples} samples, {args.batch_size} per update, torch threads {torch.get_num_threads()}",
+                 rows, {"mAP": ".3f"})
 
 
 if __name__ == "__main__":

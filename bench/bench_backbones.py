@@ -20,6 +20,7 @@ import torch
 from omegaconf import OmegaConf
 
 from pipkit import registry
+from pipkit.bench import report_table
 from pipkit.config import compose
 
 
@@ -40,14 +41,16 @@ def main() -> None:
     demo = compose("train", ["experiment=demo"])
     height, width = demo.data.image_size
     images = torch.randn(int(demo.data.batch_size) * 6, 3, int(height), int(width))
-    print(f"{len(images)} + {len(images)} images {height}x{width}, 2 threads, median of {args.repeats}\n")
-    print("| backbone | parameters (M) | forward (no grad) + forward + backward (ms) |\n|---|---|---|")
+    rows = []
     for name in args.names:
         cfg = compose("train", ["experiment=demo", f"model/backbone={name}"])  # keeps the demo's levels
         net = registry.build("backbone", OmegaConf.to_container(cfg.model.backbone, resolve=True)).train()
         times = [step_s(net, images) for _ in range(args.repeats + 2)][2:]
         params = sum(p.numel() for p in net.parameters()) / 1e6
-        print(f"| {name} | {params:.2f} | {1000 * statistics.median(times):.0f} |")
+        rows.append({"backbone": name, "parameters_M": params,
+                     "forward_no_grad_plus_forward_backward_ms": 1000 * statistics.median(times)})
+    report_table(f"{len(images)} + {len(images)} images {height}x{width}, 2 threads, median of {args.repeats}", rows,
+                 {"forward_no_grad_plus_forward_backward_ms": ".0f"})
 
 
 if __name__ == "__main__":

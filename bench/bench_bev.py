@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from pipkit.bench import report_table
 from pipkit.geometry import rig_img_from_ego
 from pipkit.models.backbones import ResNet18, ResNet50
 from pipkit.models.bev import BEVFormerEncoder
@@ -210,10 +211,6 @@ def run_case(case: Case, repeat: int, device: torch.device) -> dict:
     }
 
 
-def _cell(seconds: float) -> str:
-    return f"{'-':>10}" if math.isnan(seconds) else f"{seconds:10.3f}"
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -227,23 +224,13 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     cases = [c for c in CASES if args.only is None or args.only in c.tags]
-    print(
-        f"device {device}, torch {torch.__version__}, {torch.get_num_threads()} threads; best of {args.repeat}"
-    )
-    header = (
-        f"{'config':40} {'B x T_h x N_v, HxW':22} {'bb Mp':>6} {'enc Mp':>7} {'fwd s':>7} "
-        f"{'fwd+bwd s':>10} {'f+b cpu s':>10} {'enc f+b s':>10}"
-    )
-    print(header)
-    print("-" * len(header))
+    rows = []
     for case in cases:
         r = run_case(case, args.repeat, device)
-        print(
-            f"{r['name']:40} {r['images']:22} {r['bb_params_m']:6.2f} {r['enc_params_m']:7.2f} "
-            f"{r['fwd_s']:7.3f} {r['fwd_bwd_s']:10.3f} {r['fwd_bwd_cpu_s']:10.3f} {_cell(r['enc_fwd_bwd_s'])}",
-            flush=True,
-        )
-
+        rows.append({k: None if isinstance(v, float) and math.isnan(v) else v for k, v in r.items()})
+        print(f"  done {case.name}", flush=True)
+    report_table(f"device {device}, torch {torch.__version__}, {torch.get_num_threads()} threads; best of {args.repeat}",
+                 rows, {k: ".3f" for k in ("fwd_s", "fwd_bwd_s", "fwd_bwd_cpu_s", "enc_fwd_bwd_s")})
 
 if __name__ == "__main__":
     main()

@@ -17,6 +17,7 @@ import argparse
 import statistics
 import time
 
+from pipkit.bench import report_table
 from pipkit.commands.build import build_datamodule
 from pipkit.config import compose
 from pipkit.data.dataset import NuScenesDataset
@@ -31,7 +32,7 @@ def main() -> None:
     cfg = compose("train", ["experiment=demo", "data.num_workers=0", *args.override])
     dm = build_datamodule(cfg, lightning=False)
     dm.setup("fit")
-    print("| bev_rotation | items | median (ms) | mean (ms) |\n|---|---|---|---|")
+    rows = []
     turned = {"max_deg": args.max_deg}
     for label, rotation in (("off", None), (f"max_deg {args.max_deg:g}, share 1", turned),
                             (f"max_deg {args.max_deg:g}, share 1, warp_images", {**turned, "warp_images": True})):
@@ -43,7 +44,9 @@ def main() -> None:
             start = time.perf_counter()
             ds[i % len(ds)]
             times.append(1e3 * (time.perf_counter() - start))
-        print(f"| {label} | {len(times)} | {statistics.median(times):.1f} | {statistics.fmean(times):.1f} |")
+        rows.append({"bev_rotation": label, "items": len(times), "median_ms": statistics.median(times),
+                     "mean_ms": statistics.fmean(times)})
+    report_table("one train item read in one process (images and GT)", rows, {"median_ms": ".1f", "mean_ms": ".1f"})
 
 
 if __name__ == "__main__":

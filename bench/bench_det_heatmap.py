@@ -22,6 +22,7 @@ import torch
 from omegaconf import OmegaConf
 
 from pipkit import registry
+from pipkit.bench import report_table
 from pipkit.config import compose
 
 
@@ -36,8 +37,8 @@ def main() -> None:
     node = OmegaConf.to_container(cfg.model.det_head, resolve=True)
     bev_range = tuple(enc.bev_range_m)
     shape = (1, int(cfg.model.embed_dims), *enc.bev_shape)
-    print(f"det head of experiment=demo on a {shape[2]}x{shape[3]} BEV of {shape[1]} channels, "
-          f"{args.threads} threads, median of {args.repeats} rounds (the three heads in turn each round)\n")
+    title = (f"det head of experiment=demo on a {shape[2]}x{shape[3]} BEV of {shape[1]} channels, "
+             f"{args.threads} threads, median of {args.repeats} rounds (the three heads in turn each round)")
     history = torch.randn(shape)
     rows = []
     for label, extra in (("upsample 1", {"heatmap_upsample": 1}),
@@ -68,14 +69,16 @@ def main() -> None:
                 fn(head, bev, hist)
                 if round_ >= 3:
                     times.setdefault((label, kind), []).append(1e3 * (time.perf_counter() - start))
-    print("| heatmap | heatmap cells | params | training call (ms) | inference call (ms) |\n|---|---|---|---|---|")
+    table = []
     for label, head, bev, hist in rows:
         head.eval()
         with torch.no_grad():
             cells = tuple(call(head, bev, hist)["det_heatmap"].shape[-2:])
         params = sum(p.numel() for p in head.parameters())
-        print(f"| {label} | {cells[0]}x{cells[1]} | {params:,} | {statistics.median(times[label, 'train']):.1f} | "
-              f"{statistics.median(times[label, 'infer']):.1f} |")
+        table.append({"heatmap": label, "heatmap_cells": f"{cells[0]}x{cells[1]}", "params": params,
+                      "training_call_ms": statistics.median(times[label, "train"]),
+                      "inference_call_ms": statistics.median(times[label, "infer"])})
+    report_table(title, table, {"params": ",", "training_call_ms": ".1f", "inference_call_ms": ".1f"})
 
 
 if __name__ == "__main__":

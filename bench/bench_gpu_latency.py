@@ -39,6 +39,7 @@ from contextlib import nullcontext
 import torch
 from bench_model import EXPERIMENTS, build, fake_batch
 
+from pipkit.bench import report_table
 from pipkit.models.postprocess import postprocess
 
 PRECISIONS = {"fp32": None, "fp16": torch.float16, "bf16": torch.bfloat16}
@@ -87,17 +88,18 @@ def main() -> None:
     size = ["data.image_size=[{},{}]".format(*args.image_size)] if args.image_size else []
     card = torch.cuda.get_device_name() if args.device == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     extra = f", overrides {' '.join(args.override)}" if args.override else ""
-    print(f"experiment=paper_r50 on {card}, torch {torch.__version__}, batch 1, "
-          f"{args.repeats} forwards after {args.warmup} warm-up{extra}")
-    print("| frames | precision | image | median (ms) | p10–p90 (ms) | peak GPU memory (GiB) |")
-    print("|---|---|---|---|---|---|")
+    rows = []
     for frames in args.history_frames:
         overrides = [*EXPERIMENTS["paper_r50"], f"data.num_history_frames={frames}", *size, *args.override]
         for precision in args.precision:
             r = time_forward_ms(overrides, args.device, precision, args.repeats, args.warmup)
             image = "x".join(map(str, args.image_size)) if args.image_size else "448x800"
-            print(f"| {frames} | {precision} | {image} | {r['median']:.1f} | {r['p10']:.1f}–{r['p90']:.1f} | "
-                  f"{r['peak_gib']:.2f} |", flush=True)
+            rows.append({"frames": frames, "precision": precision, "image": image, "median_ms": r["median"],
+                         "p10_ms": r["p10"], "p90_ms": r["p90"], "peak_gpu_memory_GiB": r["peak_gib"]})
+            print(f"  done {frames} frames, {precision}", flush=True)
+    report_table(f"experiment=paper_r50 on {card}, torch {torch.__version__}, batch 1, "
+                 f"{args.repeats} forwards after {args.warmup} warm-up{extra}", rows,
+                 {"median_ms": ".1f", "p10_ms": ".1f", "p90_ms": ".1f", "peak_gpu_memory_GiB": ".2f"})
 
 
 if __name__ == "__main__":

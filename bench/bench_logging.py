@@ -24,6 +24,7 @@ import torch
 from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import DataLoader, TensorDataset
 
+from pipkit.bench import report_table
 from pipkit.commands.build import build_datamodule, build_module
 from pipkit.config import compose
 from pipkit.training.module import PIPModule
@@ -79,11 +80,9 @@ def _fit(module: L.LightningModule, loader, steps: int, log_every_n_steps: int, 
 def per_key_cost(num_keys: int, root: str) -> None:
     loader = DataLoader(TensorDataset(torch.randn(2000, 4)), batch_size=2)
     ms = {n: 1e3 * _fit(_KeyLogger(n), loader, 1000, 10, root) for n in (0, num_keys)}
-    print("| keys logged a step | ms a step |")
-    print("|---|---|")
-    for n, value in ms.items():
-        print(f"| {n} | {value:.2f} |")
-    print(f"Lightning's log: {(ms[num_keys] - ms[0]) / num_keys:.3f} ms a key\n")
+    report_table("a one-layer model logging N keys a step (1,000 steps)",
+                 [{"keys_logged_a_step": n, "ms_a_step": value} for n, value in ms.items()],
+                 note=f"Lightning's log: {(ms[num_keys] - ms[0]) / num_keys:.3f} ms a key")
 
 
 def demo_steps(rounds: int, steps: int, overrides: list[str], root: str) -> None:
@@ -101,11 +100,10 @@ def demo_steps(rounds: int, steps: int, overrides: list[str], root: str) -> None
             ms[name].append(1e3 * _fit(module, DataLoader(batches, batch_size=None), steps,
                                        int(cfg.trainer.log_every_n_steps), f"{root}/{r}"))
     keys = len(module.criterion(module.model(batches[0]), batches[0]))
-    print(f"demo config, {keys} loss keys, threads {torch.get_num_threads()}, {rounds} rounds x {steps} steps")
-    print("| logging | ms a step, each round | median |")
-    print("|---|---|---|")
-    for name, values in ms.items():
-        print(f"| {name} | {', '.join(f'{v:.0f}' for v in values)} | {statistics.median(values):.0f} |")
+    rows = [{"logging": name, "ms_a_step_each_round": [round(v, 1) for v in values],
+             "median_ms": statistics.median(values)} for name, values in ms.items()]
+    report_table(f"demo config, {keys} loss keys, threads {torch.get_num_threads()}, {rounds} rounds x {steps} steps",
+                 rows, {"median_ms": ".0f"})
 
 
 def main() -> None:

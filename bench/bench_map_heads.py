@@ -26,6 +26,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
+from pipkit.bench import report_table
 from pipkit.models.heads.map import MapTRHead
 from pipkit.models.heads.map_decoupled import MapTRDecoupledHead
 from pipkit.models.heads.map_instance import InstanceMapHead
@@ -144,16 +145,13 @@ def main() -> None:
             inputs, q, n = layer_inputs(head, args.batch, 50, device)
             elems = attention_elements(layer, inputs)
             t_f, t_fb, t_a, peak = measure(layer, inputs, args.repeat, device)
-            rows.append((f"{n_i}x{n_p}", label, n, q, elems, elems * 4 / 2**20, t_f, t_fb, t_a, peak))
+            rows.append({"N_I x N_P": f"{n_i}x{n_p}", "head": label, "instances": n, "queries": q,
+                         "attn_elems": elems, "attn_MB": elems * 4 / 2**20, "fwd_s": t_f, "fwd_bwd_s": t_fb,
+                         "self_attn_fwd_bwd_s": t_a, "peak_MB": peak})
             print(f"  done {label} {n_i}x{n_p}", flush=True)
-    print(f"\nmap heads, one decoder layer, C={c}, B={args.batch}, 8 heads, BEV 50x50, {device}, "
-          f"{torch.get_num_threads()} threads")
-    header = ("N_I x N_P", "head", "instances", "queries", "attn elems", "attn MB", "fwd s", "fwd+bwd s",
-              "self-attn f+b s", "peak MB")
-    print("| " + " | ".join(header) + " |")
-    print("|" + "---|" * len(header))
-    for size, label, n, q, elems, mb, t_f, t_fb, t_a, peak in rows:
-        print(f"| {size} | {label} | {n} | {q} | {elems:.3g} | {mb:.1f} | {t_f:.3f} | {t_fb:.3f} | {t_a:.3f} | {peak} |")
+    report_table(f"map heads, one decoder layer, C={c}, B={args.batch}, 8 heads, BEV 50x50, {device}, "
+                 f"{torch.get_num_threads()} threads", rows,
+                 {"attn_elems": ".3g", "attn_MB": ".1f", "fwd_s": ".3f", "fwd_bwd_s": ".3f", "self_attn_fwd_bwd_s": ".3f"})
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import time
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from pipkit.bench import report_table
 from pipkit.config import compose
 from pipkit.data.types import Batch
 from pipkit.geometry import rig_img_from_ego
@@ -84,14 +85,12 @@ def main() -> None:
     for name, overrides in EXPERIMENTS.items():
         params, gflop = flops_per_sample(overrides)
         lat = latency_ms(overrides, args.latency_repeats) if name == "demo" else None
-        rows.append((name, params, gflop, lat))
-    print(f"threads: {torch.get_num_threads()}")
-    print("| experiment | params (M) | GFLOP / sample (fwd) | CPU latency / sample (ms): median | min-max |")
-    print("|---|---|---|---|---|")
-    for name, params, gflop, lat in rows:
-        med = f"{statistics.median(lat):.0f}" if lat else "-"
-        spread = f"{min(lat):.0f}-{max(lat):.0f}" if lat else "-"
-        print(f"| {name} | {params:.1f} | {gflop:.1f} | {med} | {spread} |")
+        rows.append({"experiment": name, "params_M": params, "GFLOP_per_sample_fwd": gflop,
+                     "cpu_latency_median_ms": statistics.median(lat) if lat else None,
+                     "cpu_latency_min_ms": min(lat) if lat else None, "cpu_latency_max_ms": max(lat) if lat else None})
+    report_table(f"PIP configs, batch 1, threads {torch.get_num_threads()}", rows,
+                 {"params_M": ".1f", "GFLOP_per_sample_fwd": ".1f", "cpu_latency_median_ms": ".0f",
+                  "cpu_latency_min_ms": ".0f", "cpu_latency_max_ms": ".0f"})
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import time
 import numpy as np
 import torch
 
+from pipkit.bench import report_table
 from pipkit.metrics import MotionMetrics
 
 NUSCENES_VAL_SAMPLES = 6019
@@ -85,19 +86,18 @@ def main() -> None:
     preds, targets = make_data(args.samples, k, t_f, args.seed)
     n_gt = sum(len(t["centers"]) for t in targets)
     n_pred = sum(len(p["centers"]) for p in preds)
-    print(f"data: {args.samples} samples, {n_gt / args.samples:.1f} GT and {n_pred / args.samples:.1f} "
-          f"predictions per sample, K={k}, T_f={t_f} (built in {time.perf_counter() - t0:.1f} s)")
-    header = f"{'protocol':<9} {'samples':>8} {'batch':>6} {'wall s':>8} {'cpu s':>7}  {'EPA':>7} {'minADE':>7} {'minFDE':>7} {'MR':>6}"
-    print(header)
-    print("-" * len(header))
+    title = (f"data: {args.samples} samples, {n_gt / args.samples:.1f} GT and {n_pred / args.samples:.1f} "
+             f"predictions per sample, K={k}, T_f={t_f} (built in {time.perf_counter() - t0:.1f} s)")
+    rows = []
     for protocol in ("pip", "vip3d", "vad"):
         best = None
         for _ in range(max(1, args.repeat)):
             res = run(protocol, preds, targets, args.batch_size, k, t_f)
             best = res if best is None or res[0] < best[0] else best
         wall, cpu, m = best
-        print(f"{protocol:<9} {args.samples:>8} {args.batch_size:>6} {wall:>8.2f} {cpu:>7.2f}  "
-              f"{m['EPA']:>7.3f} {m['minADE']:>7.3f} {m['minFDE']:>7.3f} {m['MR']:>6.3f}")
+        rows.append({"protocol": protocol, "samples": args.samples, "batch": args.batch_size, "wall_s": wall,
+                     "cpu_s": cpu, **{key: float(m[key]) for key in ("EPA", "minADE", "minFDE", "MR")}})
+    report_table(title, rows, {key: ".3f" for key in ("EPA", "minADE", "minFDE", "MR")})
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ import time
 
 import torch
 
+from pipkit.bench import report_table
 from pipkit.commands.build import build_datamodule, build_module
 from pipkit.config import compose, cpu_precision
 
@@ -44,10 +45,10 @@ def main() -> None:
             opt.step()
             if i >= 2:
                 times[mode].append(time.perf_counter() - start)
-    print(f"demo training step, 2 threads; ${{cpu_precision:}} here = {cpu_precision()}")
-    print(f"{'precision':10s} {'median s':>9s} {'min s':>7s} {'max s':>7s} {'steps':>6s}")
-    for mode, ts in times.items():
-        print(f"{mode:10s} {statistics.median(ts):9.3f} {min(ts):7.3f} {max(ts):7.3f} {len(ts):6d}")
+    rows = [{"precision": mode, "median_s": statistics.median(ts), "min_s": min(ts), "max_s": max(ts), "steps": len(ts)}
+            for mode, ts in times.items()]
+    report_table(f"demo training step, 2 threads; ${{cpu_precision:}} here = {cpu_precision()}", rows,
+                 {k: ".3f" for k in ("median_s", "min_s", "max_s")})
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from pipkit.bench import report_table
 from pipkit.data.synth import SynthConfig, generate
 
 
@@ -32,22 +33,18 @@ def main() -> None:
             shutil.rmtree(tmp, ignore_errors=True)
     workers = args.workers if args.workers is not None else min(os.cpu_count() or 1, summary["scenes"])
     rows = [
-        ("scenes (train / val)", f"{summary['scenes']} ({summary['train_scenes']} / {summary['val_scenes']})"),
+        ("scenes", summary["scenes"]), ("train scenes", summary["train_scenes"]), ("val scenes", summary["val_scenes"]),
         ("key frames", summary["samples"]),
-        ("images", f"{summary['images']} ({cfg.image_width}x{cfg.image_height})"),
+        ("images", summary["images"]), ("image size", f"{cfg.image_width}x{cfg.image_height}"),
         ("lidar sweeps", summary["lidar_sweeps"]),
         ("annotations", summary["annotations"]),
         ("instances", summary["instances"]),
-        ("seconds (wall)", f"{wall:.1f}"),
+        ("seconds (wall)", round(wall, 1)),
         ("workers", workers),
-        ("MB on disk", f"{summary['bytes'] / 1e6:.1f}"),
+        ("MB on disk", round(summary["bytes"] / 1e6, 1)),
     ]
-    rows += [(f"  {name}", n) for name, n in summary["annotations_per_class"].items()]
-    width = max(len(r[0]) for r in rows)
-    print(f"| {'pipkit synth (default config)':<{width}} | value |")
-    print(f"|{'-' * (width + 2)}|-------|")
-    for name, value in rows:
-        print(f"| {name:<{width}} | {value} |")
+    rows += [(f"annotations: {name}", n) for name, n in summary["annotations_per_class"].items()]
+    report_table("pipkit synth (default config)", [{"what": name, "value": value} for name, value in rows])
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from collections import defaultdict
 
 import torch
 
+from pipkit.bench import report_table
 from pipkit.commands.build import build_datamodule, build_module
 from pipkit.config import compose
 
@@ -70,13 +71,10 @@ def main() -> None:
             for name, value in stage_s.items():
                 per_stage[name].append(value)
     n = args.batches - args.warmup
-    print(f"threads {torch.get_num_threads()}, batch {cfg.data.batch_size}, {n} timed steps, freeze={args.freeze}")
-    print("| part | median (ms) |")
-    print("|---|---|")
-    for name, values in per_stage.items():
-        print(f"| forward: {name} | {1e3 * statistics.median(values):.0f} |")
-    for name, values in phases.items():
-        print(f"| {name} | {1e3 * statistics.median(values):.0f} |")
+    rows = [{"part": f"forward: {name}", "median_ms": 1e3 * statistics.median(values)} for name, values in per_stage.items()]
+    rows += [{"part": name, "median_ms": 1e3 * statistics.median(values)} for name, values in phases.items()]
+    report_table(f"demo training step by part: threads {torch.get_num_threads()}, batch {cfg.data.batch_size}, "
+                 f"{n} timed steps, freeze={args.freeze}", rows, {"median_ms": ".0f"})
 
 
 if __name__ == "__main__":

@@ -52,3 +52,73 @@ def test_summarize_percentiles() -> None:
     assert stats["median_ms"] == pytest.approx(6.0) and stats["min_ms"] == pytest.approx(1.0)
     assert stats["p10_ms"] == pytest.approx(2.0) and stats["p90_ms"] == pytest.approx(10.0)
     assert summarize([0.005])["p90_ms"] == pytest.approx(5.0)
+
+
+def _run_all():
+    """bench/run_all.py as a module (bench/ is no package)."""
+    import importlib.util
+    import sys
+
+    if "bench_run_all" not in sys.modules:  # its dataclass looks its module up there
+        path = Path(__file__).resolve().parents[1] / "bench" / "run_all.py"
+        spec = importlib.util.spec_from_file_location("bench_run_all", path)
+        module = importlib.util.module_from_spec(spec)
+        sys.modules["bench_run_all"] = module
+        spec.loader.exec_module(module)
+    return sys.modules["bench_run_all"]
+
+
+def test_report_table_prints_markdown_and_hands_the_rows_over(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    """The title and a Markdown table with the given formats on stdout; under $PIPKIT_BENCH_ROWS the same rows,
+    numbers unformatted, as one JSON line per table."""
+    from pipkit.bench import ROWS_ENV, read_tables, report_table
+
+    target = tmp_path / "tables.jsonl"
+    monkeypatch.setenv(ROWS_ENV, str(target))
+    report_table("two rows", [{"name": "a", "ms": 1.234, "n": 3}, {"name": "b", "ms": None, "n": 4}], {"ms": ".1f"},
+                 note="a note")
+    report_table("empty", [])
+    assert capsys.readouterr().out.splitlines()[:7] == [
+        "two rows", "", "| name | ms | n |", "|---|---|---|", "| a | 1.2 | 3 |", "| b | - | 4 |", ""]
+    tables = read_tables(target)
+    assert tables[0] == {"title": "two rows", "rows": [{"name": "a", "ms": 1.234, "n": 3},
+                                                       {"name": "b", "ms": None, "n": 4}], "note": "a note"}
+    assert tables[1]["rows"] == [] and read_tables(tmp_path / "none.jsonl") == []
+
+
+def test_run_all_writes_one_json_of_every_benchmark(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """One fast real benchmark (bench_motion_metrics on 40 samples) runs in its own process and its table's rows
+    land in the JSON with its command and wall time; a GPU benchmark without CUDA is skipped with the reason;
+    a benchmark that fails is recorded with its error, the others still run, and the exit status is 1."""
+    import torch
+
+    run_all = _run_all()
+    monkeypatch.setattr(run_all, "BENCHMARKS", (
+        run_all.Benchmark("bench_motion_metrics", ("--samples", "40")),
+        run_all.Benchmark("bench_gpu_latency", needs_cuda=True),
+        run_all.Benchmark("bench_motion_metrics", ("--no-such-option",)),
+    ))
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    out = tmp_path / "bench" / "bench.json"
+    assert run_all.main(["--out", str(out)]) == 1
+    report = json.loads(out.read_text())
+    assert {"cpu", "cores", "torch", "torch_threads"} <= set(report["machine"])
+    ok, skipped, failed = report["benchmarks"]
+    assert ok["status"] == "ok" and ok["command"] == "python bench/bench_motion_metrics.py --samples 40"
+    assert ok["wall_s"] > 0
+    (table,) = ok["tables"]
+    assert [row["protocol"] for row in table["rows"]] == ["pip", "vip3d", "vad"]
+    assert all(row["samples"] == 40 and 0.0 <= row["MR"] <= 1.0 for row in table["rows"])
+    assert skipped == {"name": "bench_gpu_latency", "command": "python bench/bench_gpu_latency.py",
+                       "status": "skipped", "reason": "needs a CUDA device", "tables": []}
+    assert failed["status"] == "failed" and "--no-such-option" in failed["error"] and failed["tables"] == []
+
+
+def test_run_all_lists_every_benchmark_script() -> None:
+    """Each bench_*.py (and the demo step's profile) is in the suite, and each entry names a script that exists."""
+    run_all = _run_all()
+    bench_dir = Path(run_all.__file__).parent
+    names = {b.name for b in run_all.BENCHMARKS}
+    assert {p.stem for p in bench_dir.glob("bench_*.py")} | {"profile_demo_step"} == names
+    assert all((bench_dir / f"{name}.py").is_file() for name in names)

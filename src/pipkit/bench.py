@@ -14,14 +14,19 @@ stage on CUDA), so no model code changes for the bench:
 
 A plain ``postprocess(model(batch))`` is timed as well (``forward``): it should agree with
 ``total`` within noise. Warm-up runs are excluded; every figure is over ``repeats`` runs.
+
+:func:`report_table` is how the scripts in ``bench/`` report: each prints its tables as Markdown and,
+under ``bench/run_all.py`` (``make bench``), also hands their rows over for the suite's one JSON file.
 """
 
 from __future__ import annotations
 
+import json
+import os
 import platform
 import statistics
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,6 +37,7 @@ from pipkit.errors import ConfigError, PipkitError
 from pipkit.geometry import rig_img_from_ego
 from pipkit.models.output import PIPOutput
 from pipkit.models.postprocess import postprocess
+from pipkit.validation import check_positive_int, check_range
 
 STAGES = ("backbone", "bev_encoder", "det_head", "map_head", "motion", "postprocess")
 """The timed stages, in the order PIP.forward runs them; ``total`` is their end-to-end sum."""
@@ -156,8 +162,9 @@ class BenchResult:
 def run_bench(model, batch: Batch, post_cfg: Mapping[str, Any], device: torch.device, repeats: int,
               warmup: int) -> BenchResult:
     """Time ``repeats`` staged passes and ``repeats`` plain passes (after ``warmup`` of each)."""
-    if repeats < 1 or warmup < 0:
-        raise ConfigError(f"repeats must be >= 1 and warmup >= 0, got repeats={repeats}, warmup={warmup}")
+    check_positive_int("repeats", repeats, error=ConfigError)
+    if int(check_range("warmup", warmup, 0.0, error=ConfigError)) != warmup:
+        raise ConfigError(f"warmup must be an integer >= 0, got {warmup!r}")
     model.eval()
     runs: dict[str, list[float]] = {name: [] for name in (*STAGES, "total")}
     plain: list[float] = []
@@ -210,3 +217,50 @@ def rich_table(result: BenchResult, title: str = "pipkit bench"):
                      f"torch {info.get('torch')} | threads {info.get('threads')} | "
                      f"{info.get('repeats')} repeats after {info.get('warmup')} warm-up")
     return table
+
+
+ROWS_ENV = "PIPKIT_BENCH_ROWS"
+"""Where :func:`report_table` appends its tables (one JSON object a line): set by ``bench/run_all.py``."""
+
+
+def _cell(value: Any, fmt: str | None) -> str:
+    if value is None:
+        return "-"
+    if fmt is not None:
+        return format(value, fmt)
+    if isinstance(value, float):
+        return f"{value:.3g}" if abs(value) < 1e-2 and value != 0 else f"{value:.2f}"
+    return str(value)
+
+
+def markdown_table(rows: Sequence[Mapping[str, Any]], formats: Mapping[str, str] | None = None) -> str:
+    """``rows`` (dicts with the same keys, the columns) as a Markdown table; ``formats`` maps a column to
+    a format spec (``".1f"``), other floats get 2 decimals (3 significant digits below 0.01)."""
+    if not rows:
+        return "(no rows)"
+    columns = list(rows[0])
+    formats = formats or {}
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(_cell(row.get(c), formats.get(c)) for c in columns) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def report_table(title: str, rows: Sequence[Mapping[str, Any]], formats: Mapping[str, str] | None = None,
+                 note: str = "") -> None:
+    """Print ``title``, ``rows`` as a Markdown table (:func:`markdown_table`) and ``note``; where
+    ``$PIPKIT_BENCH_ROWS`` names a file, also append ``{"title", "rows", "note"}`` to it as one JSON line
+    (the rows' values as they are: numbers stay numbers)."""
+    print(f"{title}\n\n{markdown_table(rows, formats)}" + (f"\n\n{note}" if note else "") + "\n", flush=True)
+    target = os.environ.get(ROWS_ENV)
+    if target:
+        with open(target, "a") as fh:
+            fh.write(json.dumps({"title": title, "rows": [dict(r) for r in rows], "note": note}, default=str) + "\n")
+
+
+def read_tables(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """The tables :func:`report_table` appended to ``path`` (none where it does not exist)."""
+    try:
+        with open(path) as fh:
+            return [json.loads(line) for line in fh if line.strip()]
+    except FileNotFoundError:
+        return []
