@@ -133,7 +133,7 @@ loss:
     # the mode score's target is the anchor nearest the GT endpoint, not the nearest current mode:
     # with the fde winner the score fell to ln 6 in 3 of 5 fixed-step runs, with anchors in none of 4
     assignment: anchor
-    # `python bench/endpoint_anchors.py --symmetry rot4` on the default synthetic world's train split
+    # `pipkit anchors symmetry=rot4` on the default synthetic world's train split
     # (k-means of its 1,630 endpoints and their quarter turns: stand, ahead 23 m, right, left, behind
     # 33 m, ahead 47.5 m; shares 0.46, 0.23, 0.07, 0.03, 0.07, 0.14). Without the turns there is no
     # anchor to the left (crossing traffic is rare in train) and val's left-movers get "stand". One per

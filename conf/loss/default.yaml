@@ -34,5 +34,5 @@ det:                 # options of the detection loss (pipkit.losses.det_map.DetL
   aux_weight: 1.0              # the one-to-many auxiliary queries' terms (model.det_head.num_aux_queries > 0) are added into det_cls / det_reg times this
 motion:              # options of the winner-take-all motion loss (pipkit.losses.motion)
   assignment: fde    # the winning mode: fde (PIP: smallest final displacement of the current modes) | anchor (nearest of anchors_m, fixed by the GT)
-  anchors_m: null    # anchor: K x [x, y] endpoint anchors (m from the centre, at 6 s); bench/endpoint_anchors.py clusters them
+  anchors_m: null    # anchor: K x [x, y] endpoint anchors (m from the centre, at 6 s); `pipkit anchors` clusters them
   anchor_frame: ego  # the anchors' axes: ego | agent (x along the agent's motion; needs model.traj_decoder.agent_frame=true)

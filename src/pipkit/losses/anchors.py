@@ -1,7 +1,7 @@
 """Endpoint anchors of the motion loss's ``assignment=anchor`` (MultiPath's anchors, MTR's intention points).
 
 :func:`kmeans_anchors` clusters GT endpoint displacements (metres from the agent's centre,
-ego-frame or agent-frame axes, at the last future step) into K anchors; ``bench/endpoint_anchors.py`` runs it
+ego-frame or agent-frame axes, at the last future step) into K anchors; ``pipkit anchors`` runs it
 on a split of the prepared index and prints them for ``loss.motion.anchors_m``.
 """
 

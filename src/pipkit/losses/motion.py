@@ -14,7 +14,7 @@ detection loss matched to a query (the last layer's assignment):
   axes, at the last future step) is nearest the GT displacement, each anchor scaled to the
   agent's last valid step (a straight line at constant speed). The target of ``mode_cls`` then
   does not move with the modes, so the score cannot chase its own regression; mode k learns
-  the futures that end near its anchor. ``bench/endpoint_anchors.py`` clusters them from a split.
+  the futures that end near its anchor. ``pipkit anchors`` clusters them from a split.
   With ``anchor_frame="agent"`` the anchors are in each agent's frame (x along the way it moves)
   and the GT displacement is rotated into the frame the decoder predicts in (its
   ``agent_frame_yaw_rad`` output, :mod:`pipkit.models.motion.frame`) before the nearest anchor

@@ -281,7 +281,7 @@ def check_motion_options(motion: dict[str, Any], num_modes: int) -> tuple[str, t
     except (TypeError, ValueError, RuntimeError):
         raise ConfigError(
             f"loss.motion.anchors_m must be {num_modes} finite [x, y] pairs (one per mode, model.num_modes="
-            f"{num_modes}) for assignment=anchor, got {raw!r}; `python bench/endpoint_anchors.py --k {num_modes}` "
+            f"{num_modes}) for assignment=anchor, got {raw!r}; `pipkit anchors k={num_modes}` "
             "clusters them from the train split"
         ) from None
     return mode, anchors

@@ -50,7 +50,7 @@ def local_correlation(current: torch.Tensor, previous: torch.Tensor, radius: int
     # One window row (dy) at a time, its n column shifts a strided view of the padded rows: each
     # (B, C, H, W, n) product is 1/n of what one F.unfold of all n^2 shifts made, and stays in cache.
     # At the demo's (1, 64, 32, 32), radius 4, on a 2-core CPU: 24.8 -> 3.8 ms, and 55.4 -> 7.1 ms at
-    # batch 2 (bench/bench_correlation.py, the two ways alternating).
+    # batch 2 (the two ways alternating; docs/experiments.md, measured speeds).
     for row in range(n):
         window = padded[:, :, row:row + h, :].unfold(3, n, 1)  # (B, C, H, W, n): dx = -r .. r
         out[:, row] = (cur * window).sum(dim=1).permute(0, 3, 1, 2)
