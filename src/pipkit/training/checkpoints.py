@@ -33,7 +33,7 @@ CHECKPOINT_ERRORS = (KeyError, TypeError, RuntimeError, OSError, EOFError, Value
 CHECKPOINT_TYPES: tuple[Any, ...] = ()
 """The types a pipkit checkpoint holds beyond those ``torch.load(weights_only=True)`` rebuilds by itself
 (tensors, ``torch.Size``, dtypes, ``OrderedDict``, dicts, lists, tuples, sets, strings, numbers, booleans,
-None): none. PIPModule saves its hyper-parameters as plain containers (``tasks.build_module`` converts the
+None): none. PIPModule saves its hyper-parameters as plain containers (``commands.build.build_module`` converts the
 OmegaConf nodes), its schedule's lambda is a closure (saved as None), and Lightning's loop, optimizer,
 callback and mixed-precision states are numbers, strings and tensors. ``tests/test_checkpoint_safety.py``
 checks that a trained run's checkpoint needs nothing else, so a new type shows up there as a failing test,
