@@ -74,7 +74,8 @@ def test_help_lists_the_commands(tmp_path: Path) -> None:
     """`pipkit --help` prints every command."""
     out = pipkit("--help", cwd=tmp_path)
     assert out.returncode == 0
-    for command in ("synth", "prepare", "viz", "list", "train", "predict"):
+    for command in ("synth", "prepare", "viz", "list", "train", "predict", "anchors", "diagnose-agents",
+                    "diagnose-map", "val-curve"):
         assert f"  {command} " in out.stdout
 
 

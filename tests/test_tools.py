@@ -43,8 +43,10 @@ def test_checkpoint_and_data_follows_the_model_and_fixes_the_samples(tiny_ckpt: 
     runs = [checkpoint_and_data(str(tiny_ckpt), _data(tiny_synth_root), batch_size=2) for _ in range(2)]
     run = runs[0]
     assert not run.model.training and run.model.num_future_steps == 4
-    assert run.datamodule.num_history_frames == run.model.num_history_frames
-    assert run.datamodule.num_future_steps == 4 and run.datamodule.batch_size == 2
+    params = run.datamodule.index_params
+    assert params["num_history_frames"] == run.model.num_history_frames
+    assert params["history_stride"] == run.model.history_stride
+    assert params["num_future_steps"] == 4 and run.datamodule.batch_size == 2
     assert run.anchors_m.tolist() == [[0.0, 0.0], [20.0, 0.0], [-20.0, 0.0]]
     tokens = []
     for again in runs:
@@ -104,8 +106,8 @@ def test_diagnose_agents_mistakes_are_one_line(args: list[str], needle: str, tin
 def test_diagnose_map_prints_ap_and_segment_turns(tiny_ckpt: Path, tiny_synth_root: Path, work: Path,
                                                  monkeypatch: pytest.MonkeyPatch,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
-    """Strict and lenient AP with each class, the two road-angle groups, and the dividers' turns; with every
-    sample turned and blinded, the header says so."""
+    """Strict and lenient AP with each class, the two road-angle groups, each GT element's nearest prediction
+    and the dividers' turns; with every sample turned and blinded, the header says so."""
     out = pipkit_in_process("diagnose-map", f"ckpt_path={tiny_ckpt}", *_data(tiny_synth_root), "samples=2",
                             "turned_deg=20", "turn_deg=25", "blind=true", "min_score=0",
                             cwd=work, monkeypatch=monkeypatch, capsys=capsys)
@@ -114,7 +116,9 @@ def test_diagnose_map_prints_ap_and_segment_turns(tiny_ckpt: Path, tiny_synth_ro
     assert re.search(r"^MapTR thresholds 0.5 / 1 / 1.5 m: mAP \d\.\d{3} \(divider \d", out.stdout, flags=re.M)
     assert re.search(r"^lenient thresholds 1 / 2 / 3 m: mAP \d\.\d{3}", out.stdout, flags=re.M)
     assert "roads (< / >= 20 deg off the ego axes)" in out.stdout
-    assert re.search(r"^dividers scored >= 0: \d+ turns between segments", out.stdout, flags=re.M)
+    assert re.search(r"^GT elements \(\d+\): nearest prediction scored >= 0, chamfer median", out.stdout, flags=re.M)
+    # the dividers' turns close the printout (an untrained head may label no element a divider)
+    assert re.search(r"^(dividers scored >= 0: \d+ turns between segments|no divider scored >= 0)", out.stdout.splitlines()[-1])
 
 
 def test_diagnose_map_refuses_a_turned_ego_without_a_turn(tiny_ckpt: Path, tiny_synth_root: Path, work: Path,
