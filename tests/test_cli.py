@@ -74,7 +74,8 @@ def test_help_lists_the_commands(tmp_path: Path) -> None:
     """`pipkit --help` prints every command."""
     out = pipkit("--help", cwd=tmp_path)
     assert out.returncode == 0
-    for command in ("synth", "prepare", "viz", "list", "train", "predict"):
+    for command in ("synth", "prepare", "viz", "list", "train", "predict", "anchors", "diagnose-agents",
+                    "diagnose-map", "val-curve"):
         assert f"  {command} " in out.stdout
 
 
@@ -455,7 +456,7 @@ def test_init_from_mistakes_are_one_line_before_any_work(tmp_path: Path, tiny_sy
 @pytest.mark.parametrize(
     ("extra", "needle"),
     [
-        (["picture_samples=best"], "picture_samples must be one of first, spread, got best"),
+        (["picture_samples=best"], "picture_samples must be one of first, spread, got 'best'"),
         (["num_pictures=-1"], "num_pictures must be an integer >= 0, got -1"),
     ],
     ids=["unknown-rule", "negative-count"],
@@ -634,8 +635,8 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
 def test_training_names_an_image_that_broke_after_prepare(tmp_path: Path, tiny_synth_root: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """An image corrupted after prepare stops training with one line naming the file (from a worker)."""
+    from pipkit.commands.build import build_datamodule
     from pipkit.config import compose
-    from pipkit.tasks import build_datamodule
 
     root = linked_copy(tiny_synth_root, tmp_path / "root")
     data = ["data=nuscenes", f"data.root={root}", "data.num_history_frames=2"]  # a history frame, as experiment=demo has

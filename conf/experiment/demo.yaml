@@ -80,8 +80,8 @@ loss:
     # the mode score's target is the anchor nearest the GT endpoint, which does not move with the modes
     assignment: anchor
     # m, ego axes, one per mode (stand, ahead, right, left, behind, far ahead): k-means of the default
-    # synthetic world's train endpoints with their quarter turns (`python bench/endpoint_anchors.py
-    # --symmetry rot4`); an override of model.num_modes needs its own loss.motion.anchors_m
+    # synthetic world's train endpoints with their quarter turns (`pipkit anchors
+    # symmetry=rot4`); an override of model.num_modes needs its own loss.motion.anchors_m
     anchors_m: [[-0.6, -0.1], [23.3, 0.7], [0.1, -33.3], [-0.5, 33.3], [-33.4, -0.2], [47.5, -0.1]]
 
 trainer:
