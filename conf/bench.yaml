@@ -25,6 +25,7 @@ postprocess:
   max_map_elements: 50
   nms_radius_m: 0.0
   nms_class_agnostic: false
+  heading_from_velocity_mps: null
 
 hydra:
   run:

@@ -28,7 +28,7 @@ optim:
   warmup_steps: 100
   min_lr_ratio: 0.01
   time_budget_s: null     # set: the cosine follows wall time over this budget (demo)
-  lr_mult: null           # {parameter-name prefix: lr factor}: optim.lr_mult={model.det_head.velocity_map_head:5}
+  lr_mult: null           # {parameter-name prefix: lr factor}: optim.lr_mult={model.det_head.velocity:5}
   fused: null             # AdamW's fused kernel: null = where the parameters' device has it (CPU, CUDA)
 
 postprocess:
@@ -36,6 +36,7 @@ postprocess:
   max_map_elements: 50
   nms_radius_m: 0.0       # m: > 0 drops a box within this of a higher-scored box of its class (circle NMS on the BEV centres); 0 = off
   nms_class_agnostic: false  # true: the NMS compares boxes of every class, not only of one
+  heading_from_velocity_mps: null  # m/s: a box moving at least this fast takes its heading from its velocity; null = off
 
 metrics:                 # val/test metrics, logged per epoch as val/<key>, test/<key>
   enabled: true

@@ -27,6 +27,7 @@ postprocess:             # the checkpoint's post-processing; a value set here re
   max_map_elements: null
   nms_radius_m: null      # m: > 0 drops a box within this of a higher-scored box of its class; 0 = off
   nms_class_agnostic: null  # true: the NMS compares boxes of every class, not only of one
+  heading_from_velocity_mps: null  # m/s: a box moving at least this fast takes its heading from its velocity
 
 score_threshold: 0.3     # predictions drawn (and used by modes) from this score
 agent: null              # attention: rank of the prediction by score (0 = best, the default)

@@ -106,18 +106,19 @@ def test_bad_config_fails_before_any_work(tmp_path: Path, args: list[str], needl
 @pytest.mark.parametrize(
     ("override", "needle"),
     [
-        ("model.det_head.frame_interval_s=0", "det_head 'detr': frame_interval_s must be positive, got 0"),
+        ("model.det_head.velocity.frame_interval_s=0",
+         "det_velocity 'track': frame_interval_s must be in (0, inf), got 0"),
         ("model.bev_encoder.bev_shape=[0,0]", "bev_encoder 'bevformer': bev_shape must be 2 positive integers"),
         ("data.history_stride=0", "data.history_stride must be an integer >= 1, got 0"),
         # the demo's class-agnostic heatmap peaks give at most one query per cell of the 16 x 16 grid, upsampled 2x
         ("model.num_agent_queries=1100", "model.det_head: num_queries=1100 heatmap queries do not fit a 32x32 BEV "
                                          "(a 16x16 BEV upsampled 2x) with peak_mode='class_agnostic' (at most 1024)"),
-        ("model.det_head.heatmap_upsample_mode=nearest",
-         "det_head 'detr': heatmap_upsample_mode must be one of bev, subpixel, got 'nearest'"),
+        ("model.det_head.queries.peak_mode=per_cell",
+         "det_query_init 'heatmap': peak_mode must be one of per_class, class_agnostic, got 'per_cell'"),
         ("model.num_modes=0", "model.num_modes must be a positive integer, got 0"),
         ("model.num_future_steps=0", "model.num_future_steps must be a positive integer, got 0"),
     ],
-    ids=["component-value", "bev-shape", "resolver-value", "queries-over-cells", "upsample-mode", "zero-modes",
+    ids=["component-value", "bev-shape", "resolver-value", "queries-over-cells", "peak-mode", "zero-modes",
          "zero-future-steps"],
 )
 def test_a_bad_model_value_is_one_line_before_any_work(tmp_path: Path, override: str, needle: str,

@@ -130,10 +130,11 @@ def test_experiment_overrides_top_level_values() -> None:
 
 @pytest.mark.parametrize(("stride", "interval_s"), [(1, 0.5), (2, 1.0), (3, 1.5)])
 def test_the_cost_volume_frame_interval_follows_the_history_stride(stride: int, interval_s: float) -> None:
-    """The det head's frame_interval_s is 0.5 s key frames times data.history_stride, so a longer stride
-    does not silently halve the velocity the cost volume reads."""
+    """The det head's velocity.frame_interval_s (the track's and its cost volume's) is 0.5 s key frames times
+    data.history_stride, so a longer stride does not silently halve the velocity the cost volume reads."""
     cfg = compose("train", ["experiment=demo", f"data.history_stride={stride}"])
-    assert cfg.model.det_head.frame_interval_s == pytest.approx(interval_s)
+    velocity = cfg.model.det_head.velocity
+    assert velocity.frame_interval_s == velocity.source.frame_interval_s == pytest.approx(interval_s)
 
 
 def test_the_demo_decoder_reads_the_loss_anchors() -> None:

@@ -1,8 +1,9 @@
 """Every registered component builds from its default config and keeps its kind's contract.
 
 Parametrized over the registry itself: a new built-in (or installed plugin) entry is tested
-here without a new test. Built-ins must ship ``conf/model/<kind>/<name>.yaml``; the contract
-of each kind is the docstring of its base class in :mod:`pipkit.bases`.
+here without a new test. Built-ins must ship ``conf/model/<kind>/<name>.yaml`` (the det head's
+parts: ``conf/model/det_head/<part>/<name>.yaml``); the contract of each kind is the docstring
+of its base class in :mod:`pipkit.bases`.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from collections.abc import Callable
 
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from pipkit import registry
 from pipkit.config import compose, config_root
@@ -27,7 +29,10 @@ SMALL = [
     f"model.num_agent_queries={N_A}", f"model.num_modes={K}", f"model.bev_encoder.bev_shape=[{BEV_SHAPE[0]},{BEV_SHAPE[1]}]",
     f"model.map_head.num_instances={N_I}", f"model.map_head.num_points={N_P}", "model.num_heads=4",
 ]
-MODEL_KINDS = ("backbone", "bev_encoder", "det_head", "map_head", "map_encoder", "map_filter", "traj_decoder")
+MODEL_KINDS = ("backbone", "bev_encoder", "det_head", "det_query_init", "det_velocity", "map_head", "map_encoder",
+               "map_filter", "traj_decoder")
+PART_GROUPS = {"det_query_init": "det_head/queries", "det_velocity": "det_head/velocity"}
+"""The kinds whose config nodes are parts of another component's: their config group."""
 
 
 def _entries() -> list[tuple[str, str]]:
@@ -38,7 +43,12 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _cfg(kind: str, name: str):
-    return compose("train", [*SMALL, f"model/{kind}={name}"])
+    return compose("train", [*SMALL, f"model/{PART_GROUPS.get(kind, kind)}={name}"])
+
+
+def _node(cfg, kind: str):
+    """The kind's config node in the composed tree (``model.det_head.queries`` for a det_query_init)."""
+    return OmegaConf.select(cfg.model, PART_GROUPS.get(kind, kind).replace("/", "."))
 
 
 def _check_backbone(obj, cfg) -> None:
@@ -68,6 +78,34 @@ def _check_det_head(obj, cfg) -> None:
     layers = out["det_logits"].shape[0]
     assert out["det_logits"].shape == (layers, B, N_A, 10) and out["det_boxes"].shape == (layers, B, N_A, 10)
     assert out["agent_queries"].shape == (B, N_A, C) and torch.isfinite(out["det_boxes"]).all()
+
+
+def _check_det_query_init(obj, cfg) -> None:
+    obj.check_bev_shape(BEV_SHAPE)
+    obj.reset_parameters()
+    start = obj(torch.randn(B, C, *BEV_SHAPE), False)
+    assert start.pos_embed.shape == start.content.shape == (B, N_A, C)
+    assert start.reference_uv.shape == (B, N_A, 2) and ((start.reference_uv >= 0) & (start.reference_uv <= 1)).all()
+    if start.heatmap is not None:
+        assert start.heatmap.shape[:2] == (B, 10) and start.peak_scores.shape in ((B, N_A), (B, N_A, 10))
+    assert obj.num_aux_queries >= 0 and obj.aux_repeat >= 1
+
+
+def _check_det_velocity(obj, cfg) -> None:
+    bev = torch.randn(B, C, *BEV_SHAPE)
+    history = torch.randn(B, C, *BEV_SHAPE) if obj.needs_history_bev else None
+    velocity = obj(bev, history)
+    if velocity.velocity_mps is not None:
+        assert velocity.velocity_mps.shape == (B, 2, *BEV_SHAPE) and torch.isfinite(velocity.velocity_mps).all()
+    assert not obj.from_map or velocity.velocity_mps is not None
+    if velocity.shift_logits is not None:
+        assert obj.shift_window is not None and velocity.shift_logits.shape == (
+            B, (2 * obj.shift_window.radius + 1) ** 2, *BEV_SHAPE)
+    from pipkit.models.heads.det_velocity import PreviousDetections
+
+    boxes = torch.randn(B, N_A, 10)
+    refined = obj.refine(boxes, history, lambda _: PreviousDetections(torch.randn(B, 3, 2), torch.rand(B, 3)))
+    assert refined.shape == boxes.shape and torch.equal(refined[..., :8], boxes[..., :8])
 
 
 def _check_map_head(obj, cfg) -> None:
@@ -105,11 +143,13 @@ def _check_traj_decoder(obj, cfg) -> None:
 
 CHECKS: dict[str, Callable] = {
     "backbone": _check_backbone, "bev_encoder": _check_bev_encoder, "det_head": _check_det_head,
-    "map_head": _check_map_head, "map_encoder": _check_map_encoder, "map_filter": _check_map_filter,
+    "det_query_init": _check_det_query_init, "det_velocity": _check_det_velocity, "map_head": _check_map_head, "map_encoder": _check_map_encoder, "map_filter": _check_map_filter,
     "traj_decoder": _check_traj_decoder,
 }
 EXTRA: dict[str, dict] = {
     "det_head": {"bev_range_m": BEV_RANGE},
+    "det_query_init": {"embed_dims": C, "num_queries": N_A, "num_classes": 10},
+    "det_velocity": {"embed_dims": C, "bev_range_m": BEV_RANGE},
     "map_head": {"bev_range_m": BEV_RANGE, "map_range_m": (-30.0, 30.0, -15.0, 15.0)},
 }
 
@@ -125,10 +165,11 @@ def test_component_builds_from_its_config_and_keeps_the_contract(kind: str, name
     shapes its kind's contract names."""
     entry = registry.get(kind, name)
     if entry.distribution is None:
-        assert (config_root() / "model" / kind / f"{name}.yaml").is_file(), f"built-in {kind} '{name}' has no config"
+        group = PART_GROUPS.get(kind, kind)
+        assert (config_root() / "model" / group / f"{name}.yaml").is_file(), f"built-in {kind} '{name}' has no config"
     torch.manual_seed(0)
     cfg = _cfg(kind, name)
-    obj = registry.build(kind, cfg.model[kind], **EXTRA.get(kind, {}))
+    obj = registry.build(kind, _node(cfg, kind), **EXTRA.get(kind, {}))
     assert isinstance(obj, registry.KINDS[kind].base)
     with torch.no_grad():
         CHECKS[kind](obj, cfg)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 import torch
@@ -15,10 +16,12 @@ BEV_RANGE = (-32.0, 32.0, -16.0, 16.0)
 C = 32
 
 
-def head(**kw) -> DETRDetHead:
-    args = dict(embed_dims=C, num_queries=6, num_layers=2, num_heads=4, num_points=2, bev_range_m=BEV_RANGE,
-                dropout=0.0, query_init="heatmap", num_aux_queries=9, aux_repeat=3)
-    return DETRDetHead(**{**args, **kw})
+def head(query_init: str = "heatmap", num_queries: int = 6, **queries) -> DETRDetHead:
+    """A small detr head whose ``query_init`` queries (the part's ``queries`` options; 9 auxiliary ones
+    matched to the GT repeated 3 times unless they say otherwise)."""
+    return DETRDetHead(embed_dims=C, num_queries=num_queries, num_layers=2, num_heads=4, num_points=2,
+                       bev_range_m=BEV_RANGE, dropout=0.0,
+                       queries={"name": query_init, "num_aux_queries": 9, "aux_repeat": 3, **queries})
 
 
 def box(x: float, y: float) -> list[float]:
@@ -40,7 +43,7 @@ def test_aux_queries_are_decoded_in_training_only_and_leave_the_primary_outputs_
     with_aux = head(query_init=query_init).train()
     plain = head(query_init=query_init, num_aux_queries=0).train()
     missing, unexpected = plain.load_state_dict(with_aux.state_dict(), strict=False)
-    assert not missing and all(k.startswith("aux_") for k in unexpected)
+    assert not missing and all(k.startswith("queries.aux_") for k in unexpected)
     bev = torch.randn(2, C, 32, 16)
     out, ref = with_aux(bev), plain(bev)
     assert out["det_logits_aux"].shape == (2, 2, 9, 10) and out["det_boxes_aux"].shape == (2, 2, 9, 10)
@@ -61,8 +64,8 @@ def test_heatmap_aux_queries_start_on_the_aux_peak_mode_peaks() -> None:
     for branch in h.reg_branches:  # no box offsets: each box centre is its query's start cell
         torch.nn.init.zeros_(branch[-1].weight)
     with torch.no_grad():
-        h.heatmap_head[-1].weight.zero_()
-        h.heatmap_head[-1].bias.fill_(-30.0)
+        h.queries.heatmap_head[-1].weight.zero_()
+        h.queries.heatmap_head[-1].bias.fill_(-30.0)
     bev = torch.randn(1, C, 32, 16)
 
     def forced_heatmap(_: torch.Tensor) -> torch.Tensor:
@@ -70,7 +73,7 @@ def test_heatmap_aux_queries_start_on_the_aux_peak_mode_peaks() -> None:
         logits[0, 0, 21, 5], logits[0, 1, 21, 5], logits[0, 9, 3, 3] = 5.0, 4.0, 2.0
         return logits
 
-    h.heatmap_head.forward = forced_heatmap  # type: ignore[method-assign]
+    h.queries.heatmap_head.forward = forced_heatmap  # type: ignore[method-assign]
     out = h.train()(bev)
     centre = [(21 + 0.5) * 2 - 32, (5 + 0.5) * 2 - 16]  # row 21 -> x 11 m, col 5 -> y -5 m
     cone = [(3 + 0.5) * 2 - 32, (3 + 0.5) * 2 - 16]
@@ -134,7 +137,7 @@ def test_gradients_reach_the_learned_aux_queries() -> None:
         out["det_logits"], out["det_boxes"], [torch.tensor([box(11.0, -5.0)])], [torch.tensor([0])],
         det_logits_aux=out["det_logits_aux"], det_boxes_aux=out["det_boxes_aux"])
     sum(terms.values()).backward()
-    for p in (h.aux_query_embedding.weight, h.aux_reference_logits):
+    for p in (h.queries.aux_query_embedding.weight, h.queries.aux_reference_logits):
         assert p.grad is not None and p.grad.abs().sum() > 0
 
 
@@ -143,22 +146,23 @@ def test_gradients_reach_the_learned_aux_queries() -> None:
     [
         ({"num_aux_queries": -1}, "num_aux_queries must be an integer >= 0, got -1"),
         ({"num_aux_queries": 2.5}, "num_aux_queries must be an integer >= 0, got 2.5"),
-        ({"aux_repeat": 0}, "aux_repeat must be an integer >= 1, got 0"),
-        ({"aux_peak_mode": "nms"}, "aux_peak_mode must be one of per_class, per_cell, class_agnostic, got 'nms'"),
+        ({"aux_repeat": 0}, "aux_repeat must be a positive integer, got 0"),
+        ({"aux_peak_mode": "nms"}, "aux_peak_mode must be one of per_class, class_agnostic, got 'nms'"),
     ],
     ids=["negative", "fraction", "zero-repeat", "bad-mode"],
 )
 def test_bad_aux_options_fail_at_construction_naming_them(kwargs: dict, needle: str) -> None:
-    with pytest.raises(ValueError, match="^" + needle.replace("(", r"\(").replace(")", r"\)") + "$"):
+    """A bad option of the query part is one line naming the part and the option."""
+    with pytest.raises(ValueError, match="^det_query_init 'heatmap': " + re.escape(needle) + "$"):
         head(**kwargs)
 
 
 def test_too_many_aux_peaks_fail_the_bev_check_naming_the_option() -> None:
-    """aux_peak_mode=per_cell keeps one peak per cell: 9 auxiliary queries do not fit a 2x4 grid."""
-    h = head(aux_peak_mode="per_cell", num_queries=2)
+    """aux_peak_mode=class_agnostic keeps one peak per cell: 9 auxiliary queries do not fit a 2x4 grid."""
+    h = head(aux_peak_mode="class_agnostic", num_queries=2)
     h.check_bev_shape((4, 4))
     with pytest.raises(ValueError, match=r"num_aux_queries=9 heatmap queries do not fit a 2x4 BEV with "
-                                         r"aux_peak_mode='per_cell' \(at most 8\)"):
+                                         r"aux_peak_mode='class_agnostic' \(at most 8\)"):
         h.check_bev_shape((2, 4))
 
 
@@ -173,7 +177,7 @@ def test_bad_aux_loss_options_fail_naming_them(kwargs: dict, needle: str) -> Non
 
 
 def test_aux_queries_train_inside_the_full_model() -> None:
-    """A tiny PIP (the demo's detr_tracked head) with model.det_head.num_aux_queries=20: the aux outputs reach
+    """A tiny PIP (the demo's detr_tracked head) with model.det_head.queries.num_aux_queries=20: the aux outputs reach
     PIPOutput in training and the multi-task loss matches them with the head's aux_repeat; the loss is
     finite and its gradient finite; the motion interactor still sees the N_A primary agents; eval mode has
     no aux outputs."""
@@ -183,8 +187,8 @@ def test_aux_queries_train_inside_the_full_model() -> None:
     from test_pip import TINY, sample
 
     torch.manual_seed(0)
-    module = build_module(compose("train", [*TINY, "model.det_head.num_aux_queries=20",
-                                            "model.det_head.aux_repeat=2"]))
+    module = build_module(compose("train", [*TINY, "model.det_head.queries.num_aux_queries=20",
+                                            "model.det_head.queries.aux_repeat=2"]))
     assert module.criterion.det_loss.aux_repeat == module.model.det_head.aux_repeat == 2
     batch = collate_samples([sample(0), sample(1)])
     module.train()

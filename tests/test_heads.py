@@ -9,7 +9,8 @@ from pipkit.bases import DetHead, MapHead
 from pipkit.losses.det_map import DetLoss, MapLoss
 from pipkit.models.heads import DETRDetHead, MapDecoderLayer, MapTRHead
 from pipkit.models.heads.common import BEVDeformableAttention, metres_to_normalized, normalized_to_metres
-from pipkit.models.heads.det import heading_from_velocity, orient_along_velocity
+from pipkit.models.heads.det import orient_along_velocity
+from pipkit.models.postprocess import heading_from_velocity, postprocess, postprocess_options
 
 BEV_RANGE = (-32.0, 32.0, -16.0, 16.0)  # deliberately not square: x and y must not be swapped
 MAP_RANGE = (-30.0, 30.0, -15.0, 15.0)
@@ -161,17 +162,6 @@ def test_configs_build_through_the_registry() -> None:
     assert mp(torch.randn(1, 32, 8, 8))["map_pts"].shape == (1, 1, 3, cfg.model.map_head.num_points, 2)
 
 
-def test_velocity_scale_multiplies_only_the_velocity_columns() -> None:
-    """velocity_scale_mps=5 returns 5x the velocity of the same weights at 1.0; every other column is equal."""
-    torch.manual_seed(0)
-    raw, scaled = small_det(), small_det(velocity_scale_mps=5.0)
-    scaled.load_state_dict(raw.state_dict())
-    bev = torch.randn(1, C, 16, 8)
-    a, b = raw(bev)["det_boxes"], scaled(bev)["det_boxes"]
-    assert torch.allclose(b[..., 8:10], 5.0 * a[..., 8:10], atol=1e-6)
-    assert torch.equal(a[..., :8], b[..., :8])
-
-
 def test_orient_along_velocity_turns_only_boxes_that_move_against_their_heading() -> None:
     """Heading (cos, sin) = (1, 0) driving (-3, 0) m/s turns to (-1, 0); driving (3, 0), or (-0.5, 0) under the
     1 m/s threshold, or sideways (0, 3), it stays; the other columns never change."""
@@ -194,11 +184,12 @@ def test_orient_along_velocity_turns_only_boxes_that_move_against_their_heading(
     assert torch.allclose(b[..., 6:8], torch.where((along < 0)[..., None], -a[..., 6:8], a[..., 6:8]))
 
 
-def test_heading_from_velocity_takes_the_velocity_yaw_of_fast_boxes_in_eval_only() -> None:
+def test_heading_from_velocity_takes_the_velocity_yaw_of_fast_boxes_in_the_post_processing() -> None:
     """Threshold 2 m/s: a box driving (0, 3) m/s takes yaw pi/2, (sin, cos) = (1, 0); one driving (-3, -4)
     takes (-0.8, -0.6); one at (1, 0) m/s (too slow) and a standing one keep their (sin, cos); the other
-    columns never change. In the head it applies in eval mode only: training scores the head's own
-    heading. A threshold <= 0 is refused."""
+    columns never change. It is a post-processing rule: the predictions of a head's output take the
+    velocity's yaw, the output itself (what the loss scores) keeps the head's own heading. A threshold <= 0
+    is refused naming postprocess.heading_from_velocity_mps."""
     def box(sin_cos, velocity):
         return [1.0, 2.0, 0.5, 2.0, 4.0, 1.5, *sin_cos, *velocity]
 
@@ -208,20 +199,25 @@ def test_heading_from_velocity_takes_the_velocity_yaw_of_fast_boxes_in_eval_only
     expected = torch.tensor([[1.0, 0.0], [-0.8, -0.6], [0.6, 0.8], [0.0, 1.0]])
     assert torch.allclose(out[:, 6:8], expected)
     assert torch.equal(out[:, :6], boxes[:, :6]) and torch.equal(out[:, 8:], boxes[:, 8:])
+    from pipkit.errors import ConfigError
+    from pipkit.models.output import PIPOutput
+
     torch.manual_seed(0)
-    raw, along = small_det(), small_det(heading_from_velocity_mps=1e-3)
-    along.load_state_dict(raw.state_dict())
-    bev = torch.randn(1, C, 16, 8)
-    assert torch.equal(raw.train()(bev)["det_boxes"], along.train()(bev)["det_boxes"])
-    a, b = raw.eval()(bev)["det_boxes"], along.eval()(bev)["det_boxes"]
-    unit = a[..., 8:10].flip(-1) / a[..., 8:10].norm(dim=-1, keepdim=True)
-    assert torch.allclose(b[..., 6:8], unit, atol=1e-5) and not torch.allclose(a[..., 6:8], unit, atol=1e-2)
-    with pytest.raises(ValueError, match="heading_from_velocity_mps"):
-        small_det(heading_from_velocity_mps=0.0)
+    det = small_det().eval()(torch.randn(1, C, 16, 8))
+    out = PIPOutput(det_logits=det["det_logits"], det_boxes=det["det_boxes"].clone())
+    own, along = (postprocess(out, [{}], heading_from_velocity_mps=mps)[0].boxes for mps in (None, 1e-3))
+    velocity = along[:, 7:9]
+    torch.testing.assert_close(along[:, 6], torch.atan2(velocity[:, 1], velocity[:, 0]))
+    assert not torch.allclose(own[:, 6], along[:, 6], atol=1e-2)
+    assert torch.equal(own[:, :6], along[:, :6]) and torch.equal(own[:, 7:], along[:, 7:])
+    assert torch.equal(out.det_boxes, det["det_boxes"])
+    assert postprocess_options({"heading_from_velocity_mps": 2})["heading_from_velocity_mps"] == 2.0
+    with pytest.raises(ConfigError, match=r"postprocess.heading_from_velocity_mps must be in \(0, inf\), got 0"):
+        postprocess_options({"heading_from_velocity_mps": 0})
 
 
-@pytest.mark.parametrize("bad", [{"embed_dims": 30}, {"num_layers": 0}, {"velocity_scale_mps": 0.0},
-                                 {"heading_along_velocity_mps": -1.0}])
+@pytest.mark.parametrize("bad", [{"embed_dims": 30}, {"num_layers": 0}, {"heading_along_velocity_mps": -1.0},
+                                 {"queries": {"name": "heatmap", "upsample": 0}}])
 def test_bad_arguments_are_refused(bad: dict) -> None:
     """Non-positive sizes and embed_dims not divisible by the heads / 4 raise a ValueError at construction."""
     with pytest.raises(ValueError):

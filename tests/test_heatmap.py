@@ -7,13 +7,14 @@ import math
 import pytest
 import torch
 
+from pipkit.errors import ComponentValueError, ConfigError, RegistryError
 from pipkit.losses.det_map import DetLoss
 from pipkit.losses.focal import gaussian_focal_loss
 from pipkit.losses.heatmap import center_heatmap_targets, center_velocity_targets, gaussian_radius
-from pipkit.models.bev.grid import sample_bev
 from pipkit.models.heads import DETRDetHead
 from pipkit.models.heads.common import normalized_to_metres
-from pipkit.models.heads.det import cell_uv, heatmap_peaks
+from pipkit.models.heads.det_queries import cell_uv, heatmap_peaks
+from pipkit.registry import build
 
 BEV_RANGE = (-32.0, 32.0, -16.0, 16.0)  # 2 m cells along x (32 rows), 2 m along y (16 cols)
 SHAPE = (10, 32, 16)
@@ -78,8 +79,6 @@ def test_peaks_are_local_maxima_in_score_order() -> None:
     # per class: the car and the truck peak in the same cell (2, 2) each give a query, and the
     # pedestrian next to it at (2, 3) survives the pedestrian heatmap's own NMS
     pytest.param("per_class", [2 * 8 + 2, 2 * 8 + 2, 2 * 8 + 3], [0, 1, 8], id="per-class"),
-    # per cell: (2, 2) keeps only its car; the next peaks are the pedestrian and the cone
-    pytest.param("per_cell", [2 * 8 + 2, 2 * 8 + 3, 6 * 8 + 6], [0, 8, 9], id="per-cell"),
     # class agnostic: the pedestrian is within the 3x3 window of the car on the max over classes
     pytest.param("class_agnostic", [2 * 8 + 2, 6 * 8 + 6, 5 * 8 + 0], [0, 9, 2], id="class-agnostic"),
 ])
@@ -97,8 +96,8 @@ def test_bad_peak_modes_fail_naming_the_mode() -> None:
     logits = torch.zeros(1, 10, 4, 4)
     with pytest.raises(ValueError, match="peak mode must be one of"):
         heatmap_peaks(logits, 2, 3, "nms")
-    with pytest.raises(ValueError, match="cannot pick 17 peaks.*'per_cell'"):
-        heatmap_peaks(logits, 17, 3, "per_cell")
+    with pytest.raises(ValueError, match="cannot pick 17 peaks.*'class_agnostic'"):
+        heatmap_peaks(logits, 17, 3, "class_agnostic")
     assert heatmap_peaks(logits, 17, 3, "per_class")[0].shape == (1, 17)
 
 
@@ -112,10 +111,18 @@ def test_gaussian_focal_loss_is_small_for_a_right_heatmap_and_finite_for_extreme
     assert torch.isfinite(gaussian_focal_loss(torch.full_like(t, -1e4), t))
 
 
-def heatmap_head(**kw) -> DETRDetHead:
+def heatmap_head(queries: dict | None = None, velocity: dict | None = None, **kw) -> DETRDetHead:
+    """A small detr head with heatmap queries; ``queries`` / ``velocity`` are options of its two parts (the
+    velocity part named by ``velocity["name"]``, none by default)."""
     args = dict(embed_dims=C, num_queries=12, num_layers=2, num_heads=4, num_points=2, bev_range_m=BEV_RANGE,
-                dropout=0.0, query_init="heatmap")
+                dropout=0.0, queries={"name": "heatmap", **(queries or {})}, velocity=velocity or {"name": "none"})
     return DETRDetHead(**{**args, **kw})
+
+
+def built(**kw) -> DETRDetHead:
+    """:func:`heatmap_head` through the registry, as the assembler builds it: a bad option is one line."""
+    return build("det_head", {"name": "detr", **kw}, embed_dims=C, num_queries=12, num_layers=2, num_heads=4,
+                 num_points=2, bev_range_m=BEV_RANGE, dropout=0.0)
 
 
 def test_heatmap_head_contract_and_queries_start_at_peaks() -> None:
@@ -129,22 +136,28 @@ def test_heatmap_head_contract_and_queries_start_at_peaks() -> None:
     peaks_xy = normalized_to_metres(cell_uv(cells, (32, 16)), BEV_RANGE)
     # untrained box offsets are small in logit space: centres stay within a few metres of their peak
     assert (out["det_boxes"][0, ..., :2] - peaks_xy).norm(dim=-1).median() < 4.0
-    with pytest.raises(ValueError, match="query_init"):
-        heatmap_head(query_init="anchors")
+    with pytest.raises(RegistryError, match="unknown det_query_init 'anchors'; available: heatmap, learned"):
+        built(queries={"name": "anchors"})
 
 
 def test_head_picks_its_queries_with_its_peak_mode() -> None:
-    """peak_mode=per_cell: the 12 queries' first-layer boxes start from 12 different cells (the cells of
-    heatmap_peaks(..., mode="per_cell")); a bad mode fails at construction naming the option."""
+    """queries.peak_mode=class_agnostic: the 12 queries' first-layer boxes start from 12 different cells (the
+    cells of heatmap_peaks(..., mode="class_agnostic")); a bad mode fails at construction, in one line naming
+    the part and the option; so does an option the part does not take."""
     torch.manual_seed(0)
-    head = heatmap_head(peak_mode="per_cell")
+    head = heatmap_head({"peak_mode": "class_agnostic"})
     out = head(torch.randn(1, C, 32, 16))
-    cells, _ = heatmap_peaks(out["det_heatmap"], 12, 3, "per_cell")
+    cells, _ = heatmap_peaks(out["det_heatmap"], 12, 3, "class_agnostic")
     assert len(set(cells[0].tolist())) == 12
     peaks_xy = normalized_to_metres(cell_uv(cells, (32, 16)), BEV_RANGE)
     assert (out["det_boxes"][0, ..., :2] - peaks_xy).norm(dim=-1).median() < 4.0
-    with pytest.raises(ValueError, match="peak_mode must be one of"):
-        heatmap_head(peak_mode="nms")
+    with pytest.raises(ComponentValueError, match="det_query_init 'heatmap': peak_mode must be one of "
+                                                  "per_class, class_agnostic, got 'per_cell'"):
+        built(queries={"name": "heatmap", "peak_mode": "per_cell"})
+    with pytest.raises(ConfigError, match="det_query_init 'learned'.*'peak_mode'"):
+        built(queries={"name": "learned", "peak_mode": "per_class"})
+    with pytest.raises(ComponentValueError, match="nms_kernel must be a positive odd integer, got 4"):
+        built(queries={"name": "heatmap", "nms_kernel": 4})
 
 
 def test_gradients_reach_every_heatmap_head_parameter() -> None:
@@ -181,7 +194,7 @@ def test_every_class_peak_scores_hold_each_class_heatmap_probability_at_the_quer
     """peak_score=every_class: det_query_scores (B, N_A, 10) is sigmoid(heatmap) of every class at each
     query's peak cell; its entry for the peak's own class is the peak_class score."""
     torch.manual_seed(0)
-    head = heatmap_head(peak_score="every_class", peak_mode="class_agnostic")
+    head = heatmap_head({"peak_score": "every_class", "peak_mode": "class_agnostic"})
     out = head(torch.randn(2, C, 32, 16))
     cells, classes = heatmap_peaks(out["det_heatmap"], 12, 3, "class_agnostic")
     scores = out["det_query_scores"]
@@ -190,16 +203,16 @@ def test_every_class_peak_scores_hold_each_class_heatmap_probability_at_the_quer
     for b in range(2):
         torch.testing.assert_close(scores[b], out["det_heatmap"][b][:, rows[b], cols[b]].T.sigmoid())
     # the peak's own class: what the default peak_class score of the same head holds
-    default = heatmap_head(peak_mode="class_agnostic")
+    default = heatmap_head({"peak_mode": "class_agnostic"})
     default.load_state_dict(head.state_dict())
     torch.manual_seed(1)
     bev = torch.randn(2, C, 32, 16)
     own, every = default(bev)["det_query_scores"], head(bev)["det_query_scores"]
-    _, classes = heatmap_peaks(head.heatmap_head(bev), 12, 3, "class_agnostic")
+    _, classes = heatmap_peaks(head.queries.heatmap_head(bev), 12, 3, "class_agnostic")
     assert own.shape == (2, 12)
     torch.testing.assert_close(every.gather(2, classes[..., None]).squeeze(2), own)
     with pytest.raises(ValueError, match="peak_score must be one of peak_class, every_class, got 'max'"):
-        heatmap_head(peak_score="max")
+        heatmap_head({"peak_score": "max"})
 
 
 def test_postprocess_fuses_per_class_peak_scores_class_by_class() -> None:
@@ -215,30 +228,6 @@ def test_postprocess_fuses_per_class_peak_scores_class_by_class() -> None:
     out = PIPOutput(det_logits=logits, det_boxes=torch.zeros(1, 1, 1, 10), det_query_scores=heat)
     pred = postprocess(out, [{}], max_agents=1)[0]
     assert pred.labels.tolist() == [1] and pred.scores.tolist() == pytest.approx([0.54], rel=1e-4)
-
-
-def test_class_from_heatmap_starts_every_layer_at_the_peaks_logits_and_drops_the_peak_score() -> None:
-    """class_from_heatmap: with the class branches' last weights zeroed, every layer's logits are exactly
-    the heatmap's logits of all 10 classes at the query's peak cell (the branch's bias starts at 0); the
-    class loss sends no gradient into the heatmap (detached), there is no det_query_scores, and the head
-    needs heatmap queries."""
-    torch.manual_seed(0)
-    head = heatmap_head(class_from_heatmap=True)
-    assert all(branch[-1].bias.abs().max() == 0 for branch in head.cls_branches)
-    with torch.no_grad():
-        for branch in head.cls_branches:
-            branch[-1].weight.zero_()
-    out = head(torch.randn(2, C, 32, 16))
-    assert "det_query_scores" not in out and out["det_heatmap"].shape == (2, 10, 32, 16)
-    cells, _ = heatmap_peaks(out["det_heatmap"], 12)  # (B, 12) flat cell indices, in the head's order
-    at_peaks = out["det_heatmap"].flatten(2).gather(2, cells[:, None, :].expand(-1, 10, -1)).transpose(1, 2)
-    for layer in range(2):
-        assert torch.allclose(out["det_logits"][layer], at_peaks, atol=1e-6)
-    out["det_logits"].sum().backward()
-    assert all(p.grad is None or not p.grad.any() for p in head.heatmap_head.parameters())
-    assert heatmap_head().cls_branches[0][-1].bias[0].item() == pytest.approx(math.log(0.01 / 0.99), abs=1e-5)
-    with pytest.raises(ValueError, match="class_from_heatmap needs query_init='heatmap'"):
-        heatmap_head(query_init="learned", class_from_heatmap=True)
 
 
 def test_dense_velocity_loss_reads_the_centre_cell_of_each_in_range_gt() -> None:
@@ -330,11 +319,12 @@ def test_mse_dense_velocity_loss_is_half_the_squared_error() -> None:
         DetLoss(bev_range_m=BEV_RANGE, velocity_map_loss="huber")
 
 
-def test_dense_velocity_head_output_gradients_and_its_requirement() -> None:
-    """dense_velocity adds det_velocity_map (B, 2, H, W) in m/s (times velocity_scale_mps); det_vel_map sends
-    gradient to every parameter of its conv head; it needs query_init=heatmap."""
+def test_dense_velocity_head_output_gradients_and_learned_queries() -> None:
+    """velocity dense_map adds det_velocity_map (B, 2, H, W) in m/s; det_vel_map sends gradient to every
+    parameter of its conv head; learned queries take a dense map as well (it trains at the GT centres, not at
+    the heatmap's)."""
     torch.manual_seed(0)
-    head = heatmap_head(dense_velocity=True, velocity_scale_mps=5.0)
+    head = heatmap_head(velocity={"name": "dense_map", "from_map": False})
     out = head(torch.randn(2, C, 32, 16))
     assert out["det_velocity_map"].shape == (2, 2, 32, 16)
     gt_boxes = [torch.tensor([box(11.0, -5.0)]), torch.tensor([box(3.0, 3.0)])]
@@ -343,21 +333,21 @@ def test_dense_velocity_head_output_gradients_and_its_requirement() -> None:
                                                out["det_heatmap"], out["det_velocity_map"])
     assert set(losses) == {"det_cls", "det_reg", "det_heatmap", "det_vel_map"}
     losses["det_vel_map"].backward()
-    silent = [n for n, p in head.velocity_map_head.named_parameters() if p.grad is None or not p.grad.any()]
+    silent = [n for n, p in head.velocity.map_head.named_parameters() if p.grad is None or not p.grad.any()]
     assert not silent, silent
-    with pytest.raises(ValueError, match="dense_velocity"):
-        heatmap_head(query_init="learned", dense_velocity=True)
+    learned = heatmap_head(queries={"name": "learned"}, velocity={"name": "dense_map"})
+    assert learned(torch.randn(1, C, 32, 16))["det_velocity_map"].shape == (1, 2, 32, 16)
 
 
 def test_velocity_history_head_reads_the_aligned_previous_bev_and_is_required_both_ways() -> None:
-    """velocity_history=true: the dense velocity head takes concat(bev, history_bev) through dilated
-    convs (1, 2, 4), so changing only history_bev changes det_velocity_map but not the boxes' other
-    columns; the head needs_history_bev, refuses a call without it, and a plain head refuses one with
-    it; both options need dense_velocity."""
+    """velocity dense_map with history=true (from_map=false): the dense velocity head takes concat(bev,
+    history_bev) through dilated convs (1, 2, 4), so changing only history_bev changes det_velocity_map but
+    not the boxes; the head needs_history_bev, refuses a call without it, and a plain head refuses one with
+    it; a non-bool history is refused naming it."""
     torch.manual_seed(0)
-    head = heatmap_head(dense_velocity=True, velocity_history=True).eval()
+    head = heatmap_head(velocity={"name": "dense_map", "history": True, "from_map": False}).eval()
     assert head.needs_history_bev and not heatmap_head().needs_history_bev
-    dilations = [m.dilation[0] for m in head.velocity_map_head if isinstance(m, torch.nn.Conv2d)]
+    dilations = [m.dilation[0] for m in head.velocity.map_head if isinstance(m, torch.nn.Conv2d)]
     assert dilations == [1, 2, 4, 1]
     bev = torch.randn(1, C, 32, 16)
     with torch.no_grad():
@@ -366,27 +356,26 @@ def test_velocity_history_head_reads_the_aligned_previous_bev_and_is_required_bo
     assert torch.equal(a["det_boxes"], b["det_boxes"])
     with pytest.raises(ValueError, match="history_bev is required"):
         head(bev)
-    with pytest.raises(ValueError, match="only taken with velocity_history"):
+    with pytest.raises(ValueError, match="only taken by a velocity part that reads it"):
         heatmap_head()(bev, bev)
-    for option in ("velocity_history", "velocity_from_map"):
-        with pytest.raises(ValueError, match=f"{option} needs dense_velocity"):
-            heatmap_head(**{option: True})
+    with pytest.raises(ComponentValueError, match="det_velocity 'dense_map': history must be true or false"):
+        built(velocity={"name": "dense_map", "history": "yes"})
 
 
 def test_velocity_from_map_reads_the_dense_map_at_each_box_centre() -> None:
-    """velocity_from_map=true: with the query's own velocity output zeroed, every layer's box velocity is
+    """velocity dense_map, from_map=true: with the query's own velocity output zeroed, every layer's box velocity is
     the dense map at its centre: a map that is (x, y) of each cell centre in metres (a linear field, so
     bilinear sampling is exact inside the grid) gives each box velocity == its own (x, y); the map gets
     gradient through the boxes."""
     torch.manual_seed(0)
-    head = heatmap_head(dense_velocity=True, velocity_from_map=True)
+    head = heatmap_head(velocity={"name": "dense_map", "from_map": True})
     for branch in head.reg_branches:
         with torch.no_grad():
             branch[-1].weight[8:10] = 0.0
             branch[-1].bias[8:10] = 0.0
     rows = normalized_to_metres(cell_uv(torch.arange(32 * 16), (32, 16)), BEV_RANGE)  # (H*W, 2) ego x, y
     field = rows.T.reshape(1, 2, 32, 16).requires_grad_(True)
-    head.velocity_map_head.register_forward_hook(lambda m, i, o: field)
+    head.velocity.map_head.register_forward_hook(lambda m, i, o: field)
     out = head(torch.randn(1, C, 32, 16))
     boxes = out["det_boxes"]  # (L, 1, N, 10)
     inside = ((boxes[..., 0].abs() < 31.0) & (boxes[..., 1].abs() < 15.0))
@@ -397,13 +386,13 @@ def test_velocity_from_map_reads_the_dense_map_at_each_box_centre() -> None:
 
 
 def test_velocity_correlation_feeds_the_cost_volume_to_the_velocity_head() -> None:
-    """velocity_correlation_radius=2: the velocity head's first conv takes 2C + 25 channels (the two BEVs and
-    their 5x5 cost volume). With the weights of the 2C BEV channels zeroed the map reads the cost volume
-    only: a rescaled history (same cosines) gives the same map, a shifted one another. A radius without
-    velocity_history, or a negative one, is refused."""
+    """dense_map with correlation_radius=2: the velocity head's first conv takes 2C + 25 channels (the two
+    BEVs and their 5x5 cost volume). With the weights of the 2C BEV channels zeroed the map reads the cost
+    volume only: a rescaled history (same cosines) gives the same map, a shifted one another. A radius
+    without history, or a negative one, is refused."""
     torch.manual_seed(0)
-    head = heatmap_head(dense_velocity=True, velocity_history=True, velocity_correlation_radius=2).eval()
-    first = head.velocity_map_head[0]
+    head = heatmap_head(velocity={"name": "dense_map", "history": True, "correlation_radius": 2}).eval()
+    first = head.velocity.map_head[0]
     assert first.in_channels == 2 * C + 25
     with torch.no_grad():
         first.weight[:, : 2 * C] = 0.0
@@ -413,20 +402,20 @@ def test_velocity_correlation_feeds_the_cost_volume_to_the_velocity_head() -> No
         shifted = head(bev, history.roll(1, dims=-1))["det_velocity_map"]
     assert a.shape == (1, 2, 32, 16)
     assert torch.allclose(a, scaled, atol=1e-5) and (a - shifted).abs().mean() > 1e-4
-    with pytest.raises(ValueError, match="velocity_correlation_radius"):
-        heatmap_head(dense_velocity=True, velocity_correlation_radius=2)
-    with pytest.raises(ValueError, match="velocity_correlation_radius"):
-        heatmap_head(dense_velocity=True, velocity_history=True, velocity_correlation_radius=-1)
+    with pytest.raises(ComponentValueError, match="correlation_radius must be an integer >= 0 and needs history"):
+        built(velocity={"name": "dense_map", "history": False, "correlation_radius": 2})
+    with pytest.raises(ComponentValueError, match="correlation_radius must be in"):
+        built(velocity={"name": "dense_map", "history": True, "correlation_radius": -1})
 
 
 def test_cost_volume_velocity_reads_the_shift_of_an_object_in_m_per_s() -> None:
-    """velocity_cost_volume: a static random background and one object whose feature sits at row 10 now and
+    """velocity cost_volume: a static random background and one object whose feature sits at row 10 now and
     row 11 (ego x + 2 m on this 2 m grid) a frame (0.5 s) earlier: before any training the map at the object
     reads (-4, 0) m/s; shifted a column the other way it reads (0, +4); the background reads ~0 where each
     cell matches itself. It needs a radius >= 1."""
     torch.manual_seed(0)
-    head = heatmap_head(dense_velocity=True, velocity_history=True, velocity_correlation_radius=2,
-                        velocity_cost_volume=True, frame_interval_s=0.5).eval()
+    head = heatmap_head(velocity={"name": "cost_volume", "radius": 2, "frame_interval_s": 0.5}).eval()
+    assert head.needs_history_bev and head.velocity_shift == (2, 0.5)
     h, w = 32, 16
     assert (BEV_RANGE[1] - BEV_RANGE[0]) / h == 2.0 and (BEV_RANGE[3] - BEV_RANGE[2]) / w == 2.0
     background = torch.randn(1, C, h, w)
@@ -440,66 +429,10 @@ def test_cost_volume_velocity_reads_the_shift_of_an_object_in_m_per_s() -> None:
         assert velocity.shape == (1, 2, h, w)
         assert torch.allclose(velocity[0, :, 10, 8], torch.tensor(expected), atol=0.1)
         assert velocity[0, :, 20, 4].abs().max() < 0.1  # a background cell far from the object
-    with pytest.raises(ValueError, match="radius >= 1"):
-        heatmap_head(dense_velocity=True, velocity_history=True, velocity_cost_volume=True)
-
-
-@pytest.mark.parametrize("correction", ["full", "gate"])
-def test_gated_cost_volume_correction_cannot_move_the_cosines_peak(correction: str) -> None:
-    """With random weights in the correction's last conv, "gate" keeps, at every cell, the shift where the
-    cosines peak among the non-zero shifts (it only boosts the zero shift and rescales the cosines), while
-    "full" moves it at some cells; "gate" outputs 2 maps, "full" one per shift. An unknown correction is an
-    error naming the option."""
-    from pipkit.models.heads.velocity import CostVolumeVelocity
-    from pipkit.models.ops.correlation import correlation_shifts, local_correlation
-
-    torch.manual_seed(0)
-    head = CostVolumeVelocity(C, 2, 0.5, BEV_RANGE, correction=correction)
-    assert head.correction[-1].out_channels == (25 if correction == "full" else 2)
-    with torch.no_grad():
-        head.correction[-1].weight.normal_(0.0, 1.0)
-        head.correction[-1].bias.normal_(0.0, 1.0)
-        bev, history = torch.randn(1, C, 32, 16), torch.randn(1, C, 32, 16)
-        _, logits = head(bev, history)
-        corr = local_correlation(bev, history, 2)
-    moving = ~(correlation_shifts(2) == 0).all(dim=1)  # (25,) all shifts but the zero one
-    same_peak = logits[:, moving].argmax(dim=1) == corr[:, moving].argmax(dim=1)  # (1, H, W)
-    if correction == "gate":
-        assert same_peak.all()
-    else:
-        assert not same_peak.all()
-    with pytest.raises(ValueError, match="velocity_correction must be one of full, gate"):
-        CostVolumeVelocity(C, 2, 0.5, BEV_RANGE, correction="shift")
-
-
-def test_peak_readout_reads_a_hedge_as_the_moving_shift_not_the_mean() -> None:
-    """Radius 2 on 2 m cells, frames 1 s apart (one cell = 2 m/s). Cell 0: the shift (1, 0) alone is likely:
-    it reads (-2, 0) m/s. Cell 1: the zero shift holds 0.4 and (1, 0) 0.6 (a hedge): "peak" reads (-2, 0),
-    where the expectation reads 0.6 of it. Cell 2: standing holds 0.6: it reads 0. Cell 3: (1, 0) and
-    (1, 1) equally likely: their mean, (-2, -1). A shift two cells from the peak plays no part. An unknown
-    read-out is an error naming the option; the det head passes both options to its cost volume."""
-    from pipkit.models.heads.velocity import CostVolumeVelocity, peak_velocity, shift_velocities_mps
-    from pipkit.models.ops.correlation import correlation_shifts
-
-    shifts = correlation_shifts(2).tolist()
-    velocities = shift_velocities_mps(2, (32, 16), BEV_RANGE, 1.0)
-    logits = torch.full((1, len(shifts), 1, 4), -30.0)
-    zero, down, diag, far = (shifts.index(s) for s in ([0, 0], [1, 0], [1, 1], [-1, -2]))
-    logits[0, down, 0, 0] = 5.0
-    logits[0, zero, 0, 1], logits[0, down, 0, 1] = math.log(0.4), math.log(0.6)
-    logits[0, zero, 0, 2], logits[0, down, 0, 2] = math.log(0.6), math.log(0.4)
-    logits[0, down, 0, 3] = logits[0, diag, 0, 3] = 5.0
-    logits[0, far, 0, 3] = 4.0
-    velocity = peak_velocity(logits, 2, velocities)[0, :, 0].T  # (4, 2)
-    expected = torch.tensor([[-2.0, 0.0], [-2.0, 0.0], [0.0, 0.0], [-2.0, -1.0]])
-    assert torch.allclose(velocity, expected, atol=1e-3)
-    expectation = torch.einsum("bkhw,kd->bdhw", logits.softmax(dim=1), velocities)[0, :, 0, 1]
-    assert torch.allclose(expectation, torch.tensor([-1.2, 0.0]), atol=1e-3)
-    with pytest.raises(ValueError, match="velocity_readout must be one of expectation, peak"):
-        CostVolumeVelocity(C, 2, 1.0, BEV_RANGE, readout="argmax")
-    head = heatmap_head(dense_velocity=True, velocity_history=True, velocity_correlation_radius=2,
-                        velocity_cost_volume=True, velocity_correction="gate", velocity_readout="peak")
-    assert head.velocity_map_head.correction_kind == "gate" and head.velocity_map_head.readout == "peak"
+    with pytest.raises(ComponentValueError, match="det_velocity 'cost_volume': the cost-volume velocity needs radius >= 1"):
+        built(velocity={"name": "cost_volume", "radius": 0, "frame_interval_s": 0.5})
+    with pytest.raises(ComponentValueError, match="frame_interval_s must be positive, got 0"):
+        built(velocity={"name": "cost_volume", "radius": 2, "frame_interval_s": 0})
 
 
 def test_velocity_from_track_pairs_each_box_with_the_previous_detection_its_velocity_points_to() -> None:
@@ -509,7 +442,7 @@ def test_velocity_from_track_pairs_each_box_with_the_previous_detection_its_velo
     detection at (0, 10.5): 0.5 m/s is under 3 m/s, so it keeps (0, 0). Box 2 at (-10, 0) has its nearest
     detection 6 m away, outside the gate, and keeps its velocity. Only the velocity columns change, the
     tracked velocity carries no gradient, and no previous detection leaves the boxes as they are."""
-    from pipkit.models.heads.det import velocity_from_track
+    from pipkit.models.heads.det_velocity import velocity_from_track
 
     def box(x, y, vx, vy):
         return [x, y, 0.5, 2.0, 4.0, 1.5, 0.0, 1.0, vx, vy]
@@ -526,36 +459,41 @@ def test_velocity_from_track_pairs_each_box_with_the_previous_detection_its_velo
     assert torch.equal(velocity_from_track(boxes, torch.zeros(1, 0, 2), torch.zeros(1, 0), 1.0, 4.0, 0.3, 3.0), boxes)
 
 
-def test_track_velocity_changes_only_the_last_layers_velocity_and_needs_the_history() -> None:
-    """track_velocity=true (every previous detection and every tracked speed accepted, an unlimited gate): the
-    head gives the same logits and the same boxes as without it, except the last layer's velocity, which
-    some boxes change. Without velocity_history, or with a non-positive gate or a score outside [0, 1],
-    it is refused, naming the option."""
+def test_track_velocity_changes_only_the_last_layers_velocity() -> None:
+    """velocity track over a dense map (every previous detection and every tracked speed accepted, an
+    unlimited gate): the head gives the same logits and the same boxes as with the map alone, except the last
+    layer's velocity, which some boxes change; its map module's parameters are the source's. A track needs
+    the history BEV even over a source that does not read it. A non-positive gate, a score outside [0, 1], a
+    track as its own source or a frame interval other than its cost volume's is refused, naming the option."""
     torch.manual_seed(0)
-    base = dict(dense_velocity=True, velocity_history=True, velocity_from_map=True)
-    plain = heatmap_head(**base).eval()
-    tracked = heatmap_head(**base, track_velocity=True, track_gate_m=1e3, track_min_score=0.0,
-                           track_min_speed_mps=1e-3).eval()
-    tracked.load_state_dict(plain.state_dict())
+    source = {"name": "dense_map", "history": True, "from_map": True}
+    plain = heatmap_head(velocity=source).eval()
+    track = {"name": "track", "source": source, "frame_interval_s": 0.5}
+    tracked = heatmap_head(velocity={**track, "gate_m": 1e3, "min_score": 0.0, "min_speed_mps": 1e-3}).eval()
+    assert {n.replace("velocity.source.", "velocity.") for n, _ in tracked.named_parameters()} == {
+        n for n, _ in plain.named_parameters()}
+    tracked.load_state_dict({k.replace("velocity.", "velocity.source."): v for k, v in plain.state_dict().items()})
     bev, history = torch.randn(1, C, 32, 16), torch.randn(1, C, 32, 16)
     with torch.no_grad():
         a, b = plain(bev, history), tracked(bev, history)
     assert torch.equal(a["det_logits"], b["det_logits"]) and torch.equal(a["det_boxes"][:-1], b["det_boxes"][:-1])
     assert torch.equal(a["det_boxes"][-1, ..., :8], b["det_boxes"][-1, ..., :8])
     assert (a["det_boxes"][-1, ..., 8:10] - b["det_boxes"][-1, ..., 8:10]).abs().max() > 1e-3
-    with pytest.raises(ValueError, match="track_velocity needs velocity_history"):
-        heatmap_head(dense_velocity=True, track_velocity=True)
-    for bad in ({"track_gate_m": 0.0}, {"track_min_score": 1.5}, {"track_min_speed_mps": -1.0}):
-        with pytest.raises(ValueError, match=next(iter(bad))):
-            heatmap_head(**base, track_velocity=True, **bad)
+    assert heatmap_head(velocity={**track, "source": {"name": "none"}}).needs_history_bev
+    cost_volume = {"name": "cost_volume", "radius": 2, "frame_interval_s": 1.0}
+    for bad in ({"gate_m": 0.0}, {"min_score": 1.5}, {"min_speed_mps": -1.0}, {"source": track},
+                {"frame_interval_s": 0.5, "source": cost_volume}):
+        with pytest.raises(ComponentValueError, match=f"det_velocity 'track': {next(iter(bad))}|another track|"
+                                                      "frame_interval_s=0.5 differs from its source's 1.0"):
+            built(velocity={**track, **bad})
 
 
 def test_upsampled_heatmap_starts_queries_on_the_finer_cells() -> None:
-    """heatmap_upsample=2 on a 32x16 BEV of 2 m cells: det_heatmap is 64x32 (1 m cells), and a peak forced
+    """queries.upsample=2 on a 32x16 BEV of 2 m cells: det_heatmap is 64x32 (1 m cells), and a peak forced
     at fine cell (43, 10) starts its query (zero box offsets) at that cell's centre, x = -32 + 43.5 = 11.5 m,
     y = -16 + 10.5 = -5.5 m. The peak count check counts the finer cells; 0 is refused."""
     torch.manual_seed(0)
-    head = heatmap_head(heatmap_upsample=2, peak_mode="class_agnostic", num_queries=1)
+    head = heatmap_head({"upsample": 2, "peak_mode": "class_agnostic"}, num_queries=1)
     for branch in head.reg_branches:
         torch.nn.init.zeros_(branch[-1].weight)
 
@@ -565,62 +503,16 @@ def test_upsampled_heatmap_starts_queries_on_the_finer_cells() -> None:
         logits[:, 3, 43, 10] = 4.0
         return logits
 
-    head.heatmap_head.forward = forced  # type: ignore[method-assign]
+    head.queries.heatmap_head.forward = forced  # type: ignore[method-assign]
     out = head(torch.randn(1, C, 32, 16))
     assert out["det_heatmap"].shape == (1, 10, 64, 32)
     torch.testing.assert_close(out["det_boxes"][0, 0, 0, :2], torch.tensor([11.5, -5.5]))
     head.check_bev_shape((2, 1))  # 2x1 BEV cells -> 4x2 = 8 heatmap cells for 1 query
     with pytest.raises(ValueError, match=r"num_queries=20 heatmap queries do not fit a 4x2 BEV \(a 2x1 BEV "
                                          r"upsampled 2x\) with peak_mode='class_agnostic' \(at most 8\)"):
-        heatmap_head(heatmap_upsample=2, peak_mode="class_agnostic", num_queries=20).check_bev_shape((2, 1))
-    with pytest.raises(ValueError, match="heatmap_upsample must be an integer >= 1, got 0"):
-        heatmap_head(heatmap_upsample=0)
-
-
-def test_subpixel_heatmap_convolves_the_coarse_bev_and_shuffles_its_logits() -> None:
-    """heatmap_upsample_mode=subpixel on a 32x16 BEV: the heatmap head's 3x3 conv sees the 32x16 cells, its
-    last conv gives 10 * 2 * 2 logits per cell, and the heatmap is 64x32. Channel 3 * 4 + 1 * 2 + 0 = 14 of
-    coarse cell (21, 5) is class 3 at fine cell (2 * 21 + 1, 2 * 5 + 0) = (43, 10): a BEV that lights only
-    that logit starts the query at x = -32 + 43.5 = 11.5 m, y = -16 + 10.5 = -5.5 m, with the content of
-    the BEV read at that fine cell's centre."""
-    torch.manual_seed(0)
-    head = heatmap_head(heatmap_upsample=2, heatmap_upsample_mode="subpixel", peak_mode="class_agnostic",
-                        num_queries=1)
-    seen: list[tuple[int, ...]] = []
-    head.heatmap_head[0].register_forward_hook(lambda m, args, out: seen.append(tuple(args[0].shape)))
-    out = head(torch.randn(1, C, 32, 16))
-    assert seen == [(1, C, 32, 16)] and out["det_heatmap"].shape == (1, 10, 64, 32)
-    assert head.heatmap_logits_conv.out_channels == 40
-
-    for i in range(3):  # the conv trunk passes the BEV through; the 1x1 conv reads channel 0 into logit 14
-        head.heatmap_head[i] = torch.nn.Identity()
-    with torch.no_grad():
-        head.heatmap_logits_conv.weight.zero_()
-        head.heatmap_logits_conv.bias.fill_(-30.0)
-        head.heatmap_logits_conv.weight[14, 0] = 34.0
-    for branch in head.reg_branches:
-        torch.nn.init.zeros_(branch[-1].weight)
-    bev = torch.zeros(1, C, 32, 16)
-    bev[0, 0, 21, 5] = 1.0
-    out = head(bev)
-    heatmap = out["det_heatmap"][0]
-    assert heatmap[3, 43, 10] == 4.0 and (heatmap > -30.0).sum() == 1
-    torch.testing.assert_close(out["det_boxes"][0, 0, 0, :2], torch.tensor([11.5, -5.5]))
-
-
-def test_subpixel_content_equals_the_interpolated_bev_at_every_fine_cell() -> None:
-    """The subpixel mode reads a query's content from the coarse BEV at the fine cell's centre
-    (``sample_bev``); at every fine cell of a random 7x5 BEV, border rows included, that is the value the
-    ``bev`` mode gathers from the BEV interpolated 2x and 3x."""
-    torch.manual_seed(0)
-    bev = torch.randn(2, C, 7, 5)
-    for u in (2, 3):
-        fine = torch.nn.functional.interpolate(bev, scale_factor=u, mode="bilinear", align_corners=False)
-        cells = torch.arange(7 * u * 5 * u).expand(2, -1)
-        read = sample_bev(bev, cell_uv(cells, (7 * u, 5 * u)))
-        torch.testing.assert_close(read, fine.flatten(2).transpose(1, 2), atol=1e-5, rtol=1e-5)
-    with pytest.raises(ValueError, match="heatmap_upsample_mode must be one of bev, subpixel, got 'nearest'"):
-        heatmap_head(heatmap_upsample=2, heatmap_upsample_mode="nearest")
+        heatmap_head({"upsample": 2, "peak_mode": "class_agnostic"}, num_queries=20).check_bev_shape((2, 1))
+    with pytest.raises(ComponentValueError, match="upsample must be a positive integer, got 0"):
+        built(queries={"name": "heatmap", "upsample": 0})
 
 
 def test_heatmap_targets_follow_the_upsampled_grid() -> None:
@@ -634,3 +526,25 @@ def test_heatmap_targets_follow_the_upsampled_grid() -> None:
     loss = DetLoss(bev_range_m=BEV_RANGE).heatmap_loss
     upsampled = torch.nn.functional.interpolate(coarse, scale_factor=2, mode="nearest")
     assert loss(as_logits(fine), gt, [torch.tensor([0])]) < 0.5 * loss(as_logits(upsampled), gt, [torch.tensor([0])])
+
+
+def test_a_state_dict_from_before_the_parts_loads_under_their_keys() -> None:
+    """A det head's state dict saved when the queries and the velocity were attributes of the head itself
+    (``heatmap_head.*``, ``class_embedding.*``, ``velocity_map_head.*``; learned: ``query_embedding.*``,
+    ``reference_logits``) loads into the head with parts, tensor for tensor, for a track over a cost volume
+    (whose map is the track's source's) and for learned queries with auxiliary ones."""
+    track = {"name": "track", "source": {"name": "cost_volume", "radius": 2, "frame_interval_s": 0.5},
+             "frame_interval_s": 0.5}
+    renames = {"queries.": "", "velocity.source.map_head.": "velocity_map_head.", "velocity.map_head.": "velocity_map_head."}
+    for kw in ({"velocity": track}, {"queries": {"name": "learned", "num_aux_queries": 3}}):
+        torch.manual_seed(0)
+        source = heatmap_head(**kw)
+        old = {}
+        for key, tensor in source.state_dict().items():
+            prefix = next((p for p in renames if key.startswith(p)), None)
+            old[key if prefix is None else renames[prefix] + key[len(prefix):]] = tensor
+        assert any(k.startswith(("heatmap_head.", "query_embedding.")) for k in old)
+        torch.manual_seed(1)
+        target = heatmap_head(**kw)
+        target.load_state_dict(old, strict=True)
+        assert all(torch.equal(target.state_dict()[k], v) for k, v in source.state_dict().items())

@@ -59,12 +59,12 @@ def test_nested_and_dotted_keys_flatten_alike() -> None:
 
 
 def test_the_train_config_takes_lr_mult_and_a_wrong_key_fails_when_the_module_is_built() -> None:
-    """`optim.lr_mult={model.det_head.velocity_map_head:5}` on the command line gives that head 5x the demo's
+    """`optim.lr_mult={model.det_head.velocity:5}` on the command line gives the velocity part 5x the demo's
     lr; a misspelt module path is a ConfigError naming it before any data is read."""
-    cfg = compose("train", ["experiment=demo", "optim.lr_mult={model.det_head.velocity_map_head:5}"])
+    cfg = compose("train", ["experiment=demo", "optim.lr_mult={model.det_head.velocity:5}"])
     module = build_module(cfg)
     lrs = {id(p): g["lr"] for g in module._param_groups() for p in g["params"]}
-    head = module.model.det_head.velocity_map_head
+    head = module.model.det_head.velocity
     assert [lrs[id(p)] for p in head.parameters()] == pytest.approx([5 * cfg.optim.lr] * len(list(head.parameters())))
     backbone = list(module.model.backbone.parameters())
     assert [lrs[id(p)] for p in backbone] == pytest.approx([cfg.optim.lr] * len(backbone))

@@ -76,8 +76,8 @@ def test_output_shapes_follow_the_contract(module) -> None:
     assert torch.allclose(first, out.traj[0][preds[0].query_index][:, :, 0], atol=1e-5)
 
 
-@pytest.mark.parametrize("query_init", ["learned", "heatmap"])
-def test_total_loss_reaches_every_trainable_parameter(query_init: str) -> None:
+@pytest.mark.parametrize("queries", ["learned", "heatmap_class_agnostic"])
+def test_total_loss_reaches_every_trainable_parameter(queries: str) -> None:
     """The total loss gives a gradient to every trainable parameter, with either detection query init.
 
     Two set-up choices, both of which the untrained model needs: the map filter is
@@ -88,7 +88,7 @@ def test_total_loss_reaches_every_trainable_parameter(query_init: str) -> None:
     """
     torch.manual_seed(0)
     module = build_module(compose("train", [*TINY, "model/map_filter=distance", "model/det_head=detr",
-                                            f"model.det_head.query_init={query_init}"]))
+                                            f"model/det_head/queries={queries}"]))
     batch = collate_samples([sample(2), sample(3)])
     opt = torch.optim.SGD(module.parameters(), lr=1e-2)
     for _ in range(2):
@@ -101,7 +101,7 @@ def test_total_loss_reaches_every_trainable_parameter(query_init: str) -> None:
     assert not missing, missing[:10]
     assert {"loss/det_cls", "loss/det_reg", "loss/map_cls", "loss/map_reg", "loss/mot_reg", "loss/mode_cls",
             "loss/total"} <= set(losses)
-    assert ("loss/det_heatmap" in losses) == (query_init == "heatmap")
+    assert ("loss/det_heatmap" in losses) == (queries != "learned")
 
 
 def test_samples_without_agents_or_map_are_finite(module) -> None:
@@ -308,14 +308,14 @@ def test_a_decoder_s_own_loss_terms_are_weighted_and_named() -> None:
         MultiTaskLoss({**weights, "bogus": 1.0}, module.model)
 
 
-REGRESSED = ["model.det_head.velocity_correlation_radius=0", "model.det_head.velocity_cost_volume=false"]
-COST_VOLUME = ["model.det_head.velocity_correlation_radius=2", "model.det_head.velocity_cost_volume=true"]
+REGRESSED = ["model/det_head/velocity=dense_map"]
+COST_VOLUME = ["model/det_head/velocity=cost_volume", "model.det_head.velocity.radius=2"]
 
 
 @pytest.mark.parametrize(("encoder", "extra"), [("bevformer", REGRESSED), ("lss", REGRESSED), ("bevformer", COST_VOLUME)],
                          ids=["bevformer", "lss", "bevformer-cost-volume"])
 def test_velocity_history_hands_the_aligned_previous_bev_to_the_det_head(encoder: str, extra: list[str]) -> None:
-    """det_head.velocity_history=true: PIP hands the encoder's aligned previous-frame BEV to the det head,
+    """A velocity part that reads the history (dense_map with history=true): PIP hands the encoder's aligned previous-frame BEV to the det head,
     so the dense velocity map changes when only the history frame's images do, and the total loss
     reaches the velocity head; with bevformer and with lss (the default forward_with_history), and with
     the cost-volume velocity (whose zero-initialized correction passes gradient to its last conv and the
@@ -323,8 +323,7 @@ def test_velocity_history_hands_the_aligned_previous_bev_to_the_det_head(encoder
     torch.manual_seed(0)
     # without the demo's map segmentation conv, whose parameters would shift the seeded init of the
     # velocity head
-    opts = ["model/det_head=detr", "model.det_head.dense_velocity=true", "model.det_head.velocity_history=true",
-            "model.det_head.velocity_from_map=true", f"model/bev_encoder={encoder}", *extra,
+    opts = ["model/det_head=detr", f"model/bev_encoder={encoder}", *extra,
             "model.map_head.bev_segmentation=false", "loss.weights.map_seg=0"]
     module = build_module(compose("train", [*TINY, *opts]))
     module.eval()
@@ -341,7 +340,7 @@ def test_velocity_history_hands_the_aligned_previous_bev_to_the_det_head(encoder
     losses["loss/total"].backward()
     cost_volume = extra is COST_VOLUME
     assert ("loss/det_vel_shift" in losses) == cost_volume  # the shift cross-entropy, from the default weights
-    head = module.model.det_head.velocity_map_head
+    head = module.model.det_head.velocity.map_head
     trained = [head.log_inv_temperature, *head.correction[-1].parameters()] if cost_volume else list(head.parameters())
     assert all(p.grad is not None and p.grad.any() for p in trained)
 

@@ -67,9 +67,10 @@ def test_postprocess_with_nms_returns_only_the_kept_agents_by_score() -> None:
 
 def test_postprocess_options_merge_defaults_options_and_non_null_overrides() -> None:
     assert postprocess_options(None) == {"max_agents": 100, "max_map_elements": 50, "nms_radius_m": 0.0,
-                                         "nms_class_agnostic": False}
+                                         "nms_class_agnostic": False, "heading_from_velocity_mps": None}
     got = postprocess_options({"max_agents": 30, "nms_radius_m": 2}, {"nms_radius_m": None, "max_map_elements": 7})
-    assert got == {"max_agents": 30, "max_map_elements": 7, "nms_radius_m": 2.0, "nms_class_agnostic": False}
+    assert got == {"max_agents": 30, "max_map_elements": 7, "nms_radius_m": 2.0, "nms_class_agnostic": False,
+                   "heading_from_velocity_mps": None}
     assert postprocess_options({"nms_radius_m": 2.0}, {"nms_radius_m": 0})["nms_radius_m"] == 0.0
 
 
@@ -81,10 +82,12 @@ def test_postprocess_options_merge_defaults_options_and_non_null_overrides() -> 
         ({"nms_radius_m": "2m"}, "postprocess.nms_radius_m must be a distance >= 0 (m; 0 = off), got '2m'"),
         ({"max_agents": 0}, "postprocess.max_agents must be an integer >= 1, got 0"),
         ({"nms_class_agnostic": "yes"}, "postprocess.nms_class_agnostic must be true or false, got 'yes'"),
+        ({"heading_from_velocity_mps": -2.0},
+         "postprocess.heading_from_velocity_mps must be in (0, inf), got -2.0"),
         ({"nms": 2.0}, "postprocess has unknown options ['nms']; known: max_agents, max_map_elements, nms_radius_m, "
-                       "nms_class_agnostic"),
+                       "nms_class_agnostic, heading_from_velocity_mps"),
     ],
-    ids=["negative", "inf", "string", "zero-agents", "not-a-bool", "unknown-key"],
+    ids=["negative", "inf", "string", "zero-agents", "not-a-bool", "negative-heading-speed", "unknown-key"],
 )
 def test_bad_postprocess_options_are_one_line_config_errors(options: dict, needle: str) -> None:
     with pytest.raises(ConfigError) as err:

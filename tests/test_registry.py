@@ -29,9 +29,11 @@ class Dec(TrajDecoder):
 
 
 def test_every_kind_has_a_base_and_a_contract() -> None:
-    """The eight kinds of DESIGN.md are declared, each with a base class and a contract text."""
+    """The eight kinds of DESIGN.md and the det head's two parts are declared, each with a base class and a
+    contract text."""
     assert set(KINDS) == {
-        "backbone", "bev_encoder", "det_head", "map_head", "map_encoder", "map_filter", "traj_decoder", "dataset"
+        "backbone", "bev_encoder", "det_head", "det_query_init", "det_velocity", "map_head", "map_encoder",
+        "map_filter", "traj_decoder", "dataset",
     }
     for kind in KINDS.values():
         assert isinstance(kind.base, type)

@@ -12,6 +12,22 @@ defaults:
   # the last layer's boxes the velocity of their track in the previous frame's detections: fast agents
   # 3.6 -> 4.1-4.5 m/s for 6.7 (runs Y1, X2 and the 19:25 make demo in docs/experiments.md)
   - override /model/det_head: detr_tracked
+  # its heatmap queries (model/det_head/queries/heatmap_class_agnostic.yaml). peak_mode class_agnostic,
+  # one query per object: per-class peaks gave the 60 queries ~36 cells, and the look-alike queries on
+  # one box split its class probability (median 0.18-0.19 best, 0.17-0.18 second). Class-agnostic peaks
+  # put a box >= 0.3 on 22-29 % of the GT in the grid against 6-8 %, with the same precision there and
+  # det mAP 0.026-0.030 against 0.031-0.033; but objects within ~4 m of a stronger one get no query, so
+  # half the GT have no box within 2 m, against a quarter (600-step runs A, A1, E6, E6s1 in docs/experiments.md)
+  # peak_score every_class, each class scored by both classifiers: the decoder's class probability times that class's heatmap
+  # probability at the query's cell (geometric mean). After 600 steps the decoder calls 97 % of the trucks
+  # and all buses cars, the heatmap 73 % and 92 % right; det mAP 0.026 -> 0.037 and 0.030 -> 0.046 on the
+  # two class-agnostic checkpoints (E6, E6s1), a box >= 0.3 on 18 % of the GT in the grid against 22 %
+  # (docs/experiments.md, "The decoder does not tell the classes apart")
+  # upsample 2, the heatmap and the queries' start cells on the BEV upsampled twice (1 m cells): neighbours 2-3 m
+  # apart no longer share one NMS window. det mAP 0.037 / 0.046 -> 0.058 / 0.060 (runs E6 / E6s1 against
+  # U1 / U1s1), GT with a detection within 2 m 0.50 -> 0.58, near labels right 59 -> 74-78 %, boxes >= 0.3
+  # elsewhere per sample 0.96 -> 0.4, but a box >= 0.3 on 13-16 % of the GT against 18 % (docs/experiments.md)
+  - override /model/det_head/queries: heatmap_class_agnostic
   # (which, given the anchors below, also reads each mode's anchor relative to the constant-velocity
   # endpoint: fast agents' minFDE 15.1 -> 8.9 m median, all agents' best-scored mode 10.6 -> 7.2 m,
   # run S in docs/experiments.md)
@@ -29,7 +45,7 @@ data:
   num_history_frames: 2
   # the previous frame 1 s back (2 key frames): a 6.7 m/s car moves 3.4 cells of 2 m between the two
   # BEVs instead of 1.7, so the cost volume reads its direction better (fast agents' best-scored mode
-  # 25-29 m -> 22 m from the GT, run K in docs/experiments.md); det_head.frame_interval_s follows the stride
+  # 25-29 m -> 22 m from the GT, run K in docs/experiments.md); the det head's velocity.frame_interval_s follows the stride
   history_stride: 2
   # one sample a step: twice the optimizer steps for 1.2x the cost per sample (0.82 s a step against
   # 1.36 s for two on the Zen 1 machine); 621 steps against 365, val det mAP 0.022 -> 0.032 (run R1).
@@ -79,28 +95,7 @@ model:
   det_head:
     num_layers: 2
     dropout: 0.0
-    query_init: heatmap   # queries start on heatmap peaks: boxes learn within the CPU budget
-    # one query per object: per-class peaks gave the 60 queries ~36 cells, and the look-alike queries on
-    # one box split its class probability (median 0.18-0.19 best, 0.17-0.18 second). Class-agnostic peaks
-    # put a box >= 0.3 on 22-29 % of the GT in the grid against 6-8 %, with the same precision there and
-    # det mAP 0.026-0.030 against 0.031-0.033; but objects within ~4 m of a stronger one get no query, so
-    # half the GT have no box within 2 m, against a quarter (600-step runs A, A1, E6, E6s1 in docs/experiments.md)
-    peak_mode: class_agnostic
-    # each class scored by both classifiers: the decoder's class probability times that class's heatmap
-    # probability at the query's cell (geometric mean). After 600 steps the decoder calls 97 % of the trucks
-    # and all buses cars, the heatmap 73 % and 92 % right; det mAP 0.026 -> 0.037 and 0.030 -> 0.046 on the
-    # two class-agnostic checkpoints (E6, E6s1), a box >= 0.3 on 18 % of the GT in the grid against 22 %
-    # (docs/experiments.md, "The decoder does not tell the classes apart")
-    peak_score: every_class
-    # the heatmap and the queries' start cells on the BEV upsampled twice (1 m cells): neighbours 2-3 m
-    # apart no longer share one NMS window. det mAP 0.037 / 0.046 -> 0.058 / 0.060 (runs E6 / E6s1 against
-    # U1 / U1s1), GT with a detection within 2 m 0.50 -> 0.58, near labels right 59 -> 74-78 %, boxes >= 0.3
-    # elsewhere per sample 0.96 -> 0.4, but a box >= 0.3 on 13-16 % of the GT against 18 % (docs/experiments.md)
-    heatmap_upsample: 2
     heading_along_velocity_mps: 1.0  # a box moving against its (axis-only) heading turns by pi
-    # in eval mode a box moving >= 2 m/s points along its velocity: on the 17:03 checkpoint the heading
-    # error (modulo pi, median) 0.49 -> 0.17 rad for all agents, 0.88 -> 0.17 for the fast ones (docs/experiments.md)
-    heading_from_velocity_mps: 2.0
   map_head:
     num_instances: 20
     num_points: 10
@@ -151,6 +146,12 @@ trainer:
   limit_val_batches: 40   # 40 samples at batch 1
 
 predict_after_fit: true
+
+postprocess:
+  # in eval mode a box moving >= 2 m/s points along its velocity: heading error (modulo pi, median)
+  # 0.49 -> 0.17 rad for all agents, 0.88 -> 0.17 for the fast ones (docs/experiments.md, "Tracks for
+  # the velocity, a heading from it, and smoother dividers")
+  heading_from_velocity_mps: 2.0
 
 callbacks:
   validation_pictures:

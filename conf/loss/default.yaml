@@ -8,9 +8,9 @@ weights:
   mode_cls: 0.5
   map_dir: 0.0     # MapTR's direction loss (MapTR: 0.005); 0 = off
   map_seg: 0.0     # BEV segmentation of the GT map (MapTRv2's auxiliary); needs model.map_head.bev_segmentation=true
-  det_heatmap: 1.0 # BEV centre heatmap; used only with model.det_head.query_init=heatmap
-  det_vel_map: 0.2 # dense BEV velocity at GT centres; used only with model.det_head.dense_velocity=true
-  det_vel_shift: 1.0 # cross-entropy of the velocity shift logits at GT centres; used only with model.det_head.velocity_cost_volume=true
+  det_heatmap: 1.0 # BEV centre heatmap; used only with model/det_head/queries=heatmap
+  det_vel_map: 0.2 # dense BEV velocity at GT centres; used only with a velocity map (model/det_head/velocity=dense_map, cost_volume or track)
+  det_vel_shift: 1.0 # cross-entropy of the velocity shift logits at GT centres; used only with a cost-volume velocity (model/det_head/velocity=cost_volume, or a track over one)
   bev_depth: 0.0   # depth of the lifted image cells against the LIDAR_TOP points (BEVDepth); needs model.bev_encoder.depth_supervision=true (lss) and data.lidar_depth=true
 focal_alpha: 0.25
 focal_gamma: 2.0

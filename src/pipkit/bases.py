@@ -111,6 +111,56 @@ class DetHead(nn.Module):
         (H_bev, W_bev); the model assembler calls it once, before any batch. The base accepts any."""
 
 
+class DetQueryInit(nn.Module):
+    """How a det head's N_A agent queries start (the ``detr`` head's ``queries`` node).
+
+    Built by the head with its ``embed_dims`` (C), ``num_queries`` (N_A) and ``num_classes``.
+    ``forward(bev (B, C, H_bev, W_bev), with_aux: bool) ->``
+    :class:`~pipkit.models.heads.det_queries.QueryStart`: ``pos_embed`` and ``content`` ``(B, Q, C)``,
+    ``reference_uv (B, Q, 2)`` (normalized, ego order) and, for a part with a heatmap, its logits
+    ``(B, num_classes, H, W)`` and the peak scores the post-processing fuses; Q = N_A, plus, with
+    ``with_aux``, the ``num_aux_queries`` one-to-many auxiliary queries after them (H-DETR; the loss
+    matches them to the GT repeated ``aux_repeat`` times). The head calls :meth:`reset_parameters`
+    once all its modules exist and :meth:`check_bev_shape` before any batch.
+    """
+
+    num_aux_queries: int = 0
+    aux_repeat: int = 1
+
+    def reset_parameters(self) -> None:
+        """(Re-)initialize the part's parameters; the base has none to set."""
+
+    def check_bev_shape(self, bev_shape: tuple[int, int]) -> None:
+        """Raise ``ValueError`` naming the option when the part cannot start its queries on a BEV of
+        ``bev_shape`` (H_bev, W_bev). The base accepts any."""
+
+
+class DetVelocity(nn.Module):
+    """Where a det head's box velocity comes from besides each box's own regression (the ``detr``
+    head's ``velocity`` node).
+
+    Built by the head with its ``embed_dims`` (C) and ``bev_range_m``. ``forward(bev (B, C, H_bev,
+    W_bev), history_bev (B, C, H_bev, W_bev) | None) ->``
+    :class:`~pipkit.models.heads.det_velocity.VelocityMap`: a dense velocity map ``(B, 2, H_bev,
+    W_bev)`` (m/s, loss term ``det_vel_map``) and a cost volume's shift logits ``(B, K, H_bev, W_bev)``
+    (``det_vel_shift``), each None where the part has none. ``history_bev`` is the previous frame's BEV
+    aligned to the current ego frame, given exactly when ``needs_history_bev``. With ``from_map`` each
+    box adds the map at its centre to its own velocity; ``shift_window``
+    (:class:`~pipkit.models.heads.det_velocity.ShiftWindow`) is the cost volume's, for the loss.
+    :meth:`refine` may then replace the last layer's velocities, given the BEV of the previous frame
+    and a function that detects in it.
+    """
+
+    needs_history_bev: bool = False
+    from_map: bool = False
+    shift_window = None
+
+    def refine(self, boxes: torch.Tensor, history_bev: torch.Tensor | None, detect) -> torch.Tensor:
+        """``boxes (B, Q, 10)`` with their final velocity; ``detect(history_bev)`` gives the previous frame's
+        :class:`~pipkit.models.heads.det_velocity.PreviousDetections`. The base changes nothing."""
+        return boxes
+
+
 class MapHead(nn.Module):
     """Online vectorized map from the BEV with N_I instance x N_P point queries.
 

@@ -69,6 +69,8 @@ KINDS: dict[str, Kind] = {
         ("backbone", "Backbone"),
         ("bev_encoder", "BEVEncoder"),
         ("det_head", "DetHead"),
+        ("det_query_init", "DetQueryInit"),
+        ("det_velocity", "DetVelocity"),
         ("map_head", "MapHead"),
         ("map_encoder", "MapEncoder"),
         ("map_filter", "MapFilter"),

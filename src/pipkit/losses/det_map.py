@@ -34,7 +34,7 @@ edge and teach it a wrong positive. The returned matches index the GT as given.
 - ``det_heatmap`` (only for heads that pick queries from a BEV heatmap): CenterNet's Gaussian
   focal loss between the heatmap logits and :func:`pipkit.losses.heatmap.center_heatmap_targets`
   / number of in-range GT centres.
-- ``det_vel_map`` (only for heads with ``dense_velocity``): CenterPoint-style dense velocity, L1
+- ``det_vel_map`` (only for heads with a velocity map, ``model.det_head.velocity``): CenterPoint-style dense velocity, L1
   (m/s, summed over vx, vy) at the cell of each in-range GT centre / their number
   (``velocity_map_target="centre"``), or, with ``"gaussian"``, at every cell of each box's
   heatmap Gaussian weighted by it (:func:`pipkit.losses.heatmap.center_velocity_targets`) / the
@@ -42,7 +42,7 @@ edge and teach it a wrong positive. The returned matches index the GT as given.
   ``velocity_map_loss="mse"`` replaces the L1 by half the squared error (summed over vx, vy): the
   L1 learns the median velocity of what looks alike, 0 while most such agents stand; the squared
   error learns the mean, and pushes hardest on the fast agents it is most wrong about.
-- ``det_vel_shift`` (only for heads with ``velocity_cost_volume``): cross-entropy of the shift
+- ``det_vel_shift`` (only for heads with a cost-volume velocity): cross-entropy of the shift
   logits at each in-range GT centre cell against the GT velocity as a soft shift target
   (:func:`pipkit.models.heads.velocity.shift_targets`) / their number.
 - ``map_cls``: sigmoid focal loss over all instances and the 3 classes / num GT elements.

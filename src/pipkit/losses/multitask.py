@@ -8,7 +8,7 @@ decoder may add terms of its own (``TrajDecoder.loss_terms``, e.g. a goal decode
 classification); they belong to the motion task, take their weight from ``loss.weights`` or
 else the decoder's ``default_loss_weights``. ``det_heatmap``
 is produced only by detection heads that pick their queries from a BEV heatmap
-(``model.det_head.query_init=heatmap``); for other heads its weight has no effect. ``bev_depth``
+(``model/det_head/queries=heatmap``); for other heads its weight has no effect. ``bev_depth``
 (:mod:`pipkit.losses.depth`) trains the depth of an encoder that predicts it, on the batch's LIDAR_TOP
 points; it belongs to no task (the encoder serves them all) and needs ``data.lidar_depth``. A task whose
 weights are all 0 is switched off: its terms are neither computed nor logged (the paper's
@@ -225,10 +225,8 @@ def depth_bins(bev_encoder: nn.Module | None, weighted: bool) -> tuple[float, ..
 def _velocity_shift(det_head: nn.Module | None) -> dict[str, float] | None:
     """``{radius, frame_interval_s}`` of a det head whose velocity is a cost volume's expected shift
     (what ``det_vel_shift`` needs to turn GT velocities into shift targets), else None."""
-    if not getattr(det_head, "velocity_cost_volume", False):
-        return None
-    head = det_head.velocity_map_head
-    return {"radius": head.radius, "frame_interval_s": head.frame_interval_s}
+    window = getattr(det_head, "velocity_shift", None)
+    return None if window is None else {"radius": window.radius, "frame_interval_s": window.frame_interval_s}
 
 
 @contextmanager

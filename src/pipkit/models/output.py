@@ -20,14 +20,15 @@ class PIPOutput:
         det_logits: ``(L_det, B, N_A, 10)`` class logits (sigmoid / focal).
         det_boxes: ``(L_det, B, N_A, 10)`` decoded boxes.
         det_heatmap: ``(B, 10, H_bev, W_bev)`` BEV class-heatmap logits of a head that picks its
-            queries from a heatmap (``query_init="heatmap"``); None otherwise.
+            queries from a heatmap (``model/det_head/queries=heatmap``); None otherwise.
         det_query_scores: ``(B, N_A)`` such a head's heatmap probability at each query's peak, or
             ``(B, N_A, 10)`` every class's at the query's cell (``peak_score="every_class"``); no
             gradient; :func:`~pipkit.models.postprocess.postprocess` fuses it into the scores.
         det_velocity_map: ``(B, 2, H_bev, W_bev)`` dense BEV velocity (m/s, ego frame) of a head
-            with ``dense_velocity``, trained at the GT centres (``det_vel_map``); None otherwise.
+            with a velocity map (``model.det_head.velocity``), trained at the GT centres (``det_vel_map``);
+            None otherwise.
         det_velocity_logits: ``(B, K, H_bev, W_bev)`` the shift logits behind that map, of a head
-            with ``velocity_cost_volume`` (``det_vel_shift``); None otherwise.
+            with a cost-volume velocity (``det_vel_shift``); None otherwise.
         det_logits_aux: ``(L_det, B, N_aux, 10)`` logits of a det head's one-to-many auxiliary
             queries (``num_aux_queries`` > 0, training mode only; DetLoss matches them to the GT
             repeated ``aux_repeat`` times); None otherwise. Never used at inference.

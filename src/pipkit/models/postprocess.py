@@ -16,9 +16,10 @@ import torch
 
 from pipkit.errors import ConfigError
 from pipkit.models.output import PIPOutput, cumulate
+from pipkit.validation import check_positive
 
 POSTPROCESS_DEFAULTS: dict[str, Any] = {"max_agents": 100, "max_map_elements": 50, "nms_radius_m": 0.0,
-                                        "nms_class_agnostic": False}
+                                        "nms_class_agnostic": False, "heading_from_velocity_mps": None}
 """The ``postprocess`` options and their defaults (conf/train.yaml)."""
 
 
@@ -40,7 +41,21 @@ def postprocess_options(options: Mapping[str, Any] | None, overrides: Mapping[st
     merged["nms_radius_m"] = float(radius)
     if not isinstance(merged["nms_class_agnostic"], bool):
         raise ConfigError(f"postprocess.nms_class_agnostic must be true or false, got {merged['nms_class_agnostic']!r}")
+    if merged["heading_from_velocity_mps"] is not None:
+        merged["heading_from_velocity_mps"] = check_positive("postprocess.heading_from_velocity_mps",
+                                                             merged["heading_from_velocity_mps"], error=ConfigError)
     return merged
+
+
+def heading_from_velocity(boxes: torch.Tensor, min_speed_mps: float) -> torch.Tensor:
+    """``boxes (..., 10)`` (x, y, z, w, l, h, sin, cos, vx, vy) whose (sin, cos) becomes the unit vector of
+    the velocity, ``(vy, vx) / |v|``, where the box moves at ``>= min_speed_mps``; the rest unchanged. A
+    road user that moves faster than it can slide sideways drives along its heading."""
+    sin_cos, velocity = boxes[..., 6:8], boxes[..., 8:10]
+    speed = velocity.norm(dim=-1, keepdim=True)
+    along = velocity.flip(-1) / speed.clamp_min(1e-6)  # (vy, vx) / |v| = (sin, cos) of the velocity's yaw
+    moving = speed >= min_speed_mps
+    return torch.cat([boxes[..., :6], torch.where(moving, along.to(sin_cos.dtype), sin_cos), velocity], dim=-1)
 
 
 def fused_class_probs(class_probs: torch.Tensor, query_scores: torch.Tensor | None) -> torch.Tensor:
@@ -129,6 +144,7 @@ def postprocess(
     max_map_elements: int = 50,
     nms_radius_m: float = 0.0,
     nms_class_agnostic: bool = False,
+    heading_from_velocity_mps: float | None = None,
 ) -> list[Predictions]:
     """Top ``max_agents`` agents and ``max_map_elements`` map elements of each sample, by score.
 
@@ -138,10 +154,12 @@ def postprocess(
     ``peak_score="every_class"``, with that class's heatmap probability at the query's cell). With
     ``nms_radius_m`` > 0 the agents first go through :func:`circle_nms_keep` (per class, on the
     BEV centres; CenterPoint's circle NMS; with ``nms_class_agnostic`` across classes), so a sample may
-    keep fewer than ``max_agents``.
+    keep fewer than ``max_agents``. With ``heading_from_velocity_mps`` set, a box that moves at least this
+    fast takes its heading from its velocity (:func:`heading_from_velocity`); training scores the head's
+    own heading.
     """
     batch = len(metas)
-    agents = _agents(out, max_agents, batch, nms_radius_m, nms_class_agnostic)
+    agents = _agents(out, max_agents, batch, nms_radius_m, nms_class_agnostic, heading_from_velocity_mps)
     kept = agents.pop("kept")
     agents = _float32(agents)
     maps = _float32(_maps(out, max_map_elements, batch))
@@ -159,7 +177,8 @@ def _float32(fields: dict[str, torch.Tensor | None]) -> dict[str, torch.Tensor |
 
 
 def _agents(
-    out: PIPOutput, max_agents: int, batch: int, nms_radius_m: float = 0.0, nms_class_agnostic: bool = False
+    out: PIPOutput, max_agents: int, batch: int, nms_radius_m: float = 0.0, nms_class_agnostic: bool = False,
+    heading_from_velocity_mps: float | None = None,
 ) -> dict[str, Any]:
     """The top agents' fields ``(B, k, ...)`` and ``kept``: how many of the k lead each sample's list
     (all k without NMS; the boxes NMS dropped are ranked last, at score -1)."""
@@ -177,7 +196,10 @@ def _agents(
     k = min(max_agents, scores.shape[1])
     top_scores, idx = scores.topk(k, dim=1)
     kept = (top_scores >= 0).sum(dim=1).tolist()
-    boxes = decode_boxes(_gather(out.det_boxes[-1], idx))
+    boxes10 = _gather(out.det_boxes[-1], idx)
+    if heading_from_velocity_mps is not None:
+        boxes10 = heading_from_velocity(boxes10, heading_from_velocity_mps)
+    boxes = decode_boxes(boxes10)
     trajs = mode_scores = None
     if out.traj is not None:
         trajs = cumulate(_gather(out.traj, idx), boxes[..., :2])

@@ -60,7 +60,7 @@ class PIPModule(L.LightningModule):
             ``time_budget_s``: when set, the cosine follows elapsed wall time over that budget
             instead of steps (for a demo that trains for a fixed time; pair it with
             ``trainer.max_time``); ``lr_mult``: ``{parameter-name prefix: factor}``, e.g.
-            ``{model.det_head.velocity_map_head: 5}`` trains that module at 5x the lr (BEVFormer's
+            ``{model.det_head.velocity: 5}`` trains that module at 5x the lr (BEVFormer's
             ``paramwise_cfg``); the longest matching prefix wins, and a prefix that names no
             trainable parameter is an error; ``fused``: PyTorch's fused AdamW kernel (one kernel
             over all parameters instead of a Python loop over 324 tensors: 76 -> 11 ms a step on the
@@ -340,7 +340,7 @@ def optimizer_param_groups(
     if unused:
         raise ConfigError(
             f"optim.lr_mult.{unused[0]}: names no trainable parameter (keys are dotted parameter-name "
-            "prefixes such as model.det_head.velocity_map_head)"
+            "prefixes such as model.det_head.velocity)"
         )
     return [
         {"params": params, "lr": lr * factor, "weight_decay": weight_decay if decay else 0.0}

@@ -1,6 +1,7 @@
-"""Query-based heads on the BEV: the ``detr`` det_head and the ``maptr`` map_head.
+"""Query-based heads on the BEV: the ``detr`` det_head (with its ``det_query_init`` and ``det_velocity``
+parts) and the ``maptr`` map_head.
 
-Importing this package registers both (``pipkit.registry``).
+Importing this package registers them (``pipkit.registry``).
 """
 
 from pipkit.models.heads.det import DETRDetHead

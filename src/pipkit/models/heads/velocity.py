@@ -39,12 +39,6 @@ def dilated_conv_head(in_channels: int, channels: int, num_convs: int, out_chann
     return nn.Sequential(*layers, nn.Conv2d(channels, out_channels, 1))
 
 
-READOUTS = ("expectation", "peak")
-"""How :class:`CostVolumeVelocity` reads a velocity from its shift logits."""
-CORRECTIONS = ("full", "gate")
-"""What the learnt correction of :class:`CostVolumeVelocity` may change in the cosines' logits."""
-
-
 class CostVolumeVelocity(nn.Module):
     """``(bev, history_bev)`` -> velocity map ``(B, 2, H, W)`` (m/s, ego x / y).
 
@@ -56,12 +50,6 @@ class CostVolumeVelocity(nn.Module):
         bev_range_m: ``(x_min, x_max, y_min, y_max)`` of the grid (rows: ego x, columns: ego y).
         num_convs: 3x3 convs (dilations 1, 2, 4, ...) of the logit correction.
         temperature: the initial softmax temperature of the cosines.
-        correction: one of :data:`CORRECTIONS`. ``"full"``: the convs add one logit per shift.
-            ``"gate"``: they output two maps only, a boost of the zero shift and a log-factor of
-            each cell's inverse temperature, so they can tell standing from moving and make the
-            cosines sharper or flatter, but cannot move the cosines' peak: where an object moved
-            is left to the cost volume. (On a demo run the full correction moved the peak at fast
-            agents' GT centres from the cosines' 6.11 m/s to 4.44, GT 7.06, mean; docs/experiments.md.)
     """
 
     def __init__(
@@ -72,24 +60,16 @@ class CostVolumeVelocity(nn.Module):
         bev_range_m: Sequence[float],
         num_convs: int = 3,
         temperature: float = 0.05,
-        correction: str = "full",
-        readout: str = "expectation",
     ) -> None:
         super().__init__()
-        if correction not in CORRECTIONS:
-            raise ValueError(f"velocity_correction must be one of {', '.join(CORRECTIONS)}, got {correction!r}")
-        self.correction_kind = correction
-        if readout not in READOUTS:
-            raise ValueError(f"velocity_readout must be one of {', '.join(READOUTS)}, got {readout!r}")
-        self.readout = readout
         if radius < 1:
-            raise ValueError(f"the cost-volume velocity needs velocity_correlation_radius >= 1, got {radius}")
+            raise ValueError(f"the cost-volume velocity needs radius >= 1, got {radius}")
         if not frame_interval_s > 0:
             raise ValueError(f"frame_interval_s must be positive, got {frame_interval_s}")
         self.radius, self.frame_interval_s = int(radius), float(frame_interval_s)
         self.bev_range_m = tuple(float(v) for v in bev_range_m)
         k, c = (2 * self.radius + 1) ** 2, embed_dims
-        self.correction = dilated_conv_head(2 * c + k, c, num_convs, k if correction == "full" else 2)
+        self.correction = dilated_conv_head(2 * c + k, c, num_convs, k)
         nn.init.zeros_(self.correction[-1].weight)
         nn.init.zeros_(self.correction[-1].bias)
         self.log_inv_temperature = nn.Parameter(torch.tensor(-math.log(temperature)))
@@ -104,41 +84,11 @@ class CostVolumeVelocity(nn.Module):
         the velocity terms do not reshape the BEV that detection and the map read."""
         bev, history_bev = bev.detach(), history_bev.detach()
         corr = local_correlation(bev, history_bev, self.radius).to(bev.dtype)  # (B, K, H, W)
-        fix = self.correction(torch.cat([bev, history_bev, corr], dim=1))
-        if self.correction_kind == "full":
-            logits = corr * self.log_inv_temperature.exp() + fix
-        else:
-            zero_shift = zero_shift_mask(self.radius).to(corr)  # (K,) one-hot
-            # the per-cell log-factor is bounded so an untrained or diverging conv cannot overflow exp()
-            sharpness = (self.log_inv_temperature + fix[:, 1:2].clamp(-10.0, 10.0)).exp()
-            logits = corr * sharpness + fix[:, :1] * zero_shift.view(1, -1, 1, 1)
+        logits = corr * self.log_inv_temperature.exp() + self.correction(torch.cat([bev, history_bev, corr], dim=1))
         shift_mps = self.shift_velocities_mps(bev.shape[-2:]).to(corr.device)
-        if self.readout == "peak":
-            return peak_velocity(logits.float(), self.radius, shift_mps).to(bev.dtype), logits
         prob = logits.float().softmax(dim=1)
         velocity = torch.einsum("bkhw,kd->bdhw", prob, shift_mps)
         return velocity.to(bev.dtype), logits
-
-
-def zero_shift_mask(radius: int) -> torch.Tensor:
-    """``(K,)`` bool, true at the zero shift of :func:`~pipkit.models.ops.correlation_shifts` (standing)."""
-    return (correlation_shifts(radius) == 0).all(dim=1)
-
-
-def peak_velocity(logits: torch.Tensor, radius: int, shift_mps: torch.Tensor) -> torch.Tensor:
-    """The ``"peak"`` read-out of :class:`CostVolumeVelocity`: shift logits ``(B, K, H, W)`` and the
-    shifts' velocities ``shift_mps (K, 2)`` -> velocity ``(B, 2, H, W)``: 0 where the zero shift's
-    softmax probability is >= 0.5, else the softmax-expected velocity over the moving shifts within
-    one cell (per axis) of the most likely moving shift."""
-    shifts = correlation_shifts(radius).to(logits.device)  # (K, 2)
-    zero = zero_shift_mask(radius).to(logits.device)  # (K,)
-    p_zero = logits.softmax(dim=1)[:, zero].sum(dim=1, keepdim=True)  # (B, 1, H, W)
-    peak = logits.masked_fill(zero.view(1, -1, 1, 1), float("-inf")).argmax(dim=1)  # (B, H, W)
-    near = (shifts[:, None] - shifts[None]).abs().amax(dim=-1).le(1) & ~zero[None]  # (K peak, K) window
-    window = near[peak].permute(0, 3, 1, 2)  # (B, K, H, W)
-    weights = logits.masked_fill(~window, float("-inf")).softmax(dim=1)
-    velocity = torch.einsum("bkhw,kd->bdhw", weights, shift_mps.to(logits))
-    return velocity * (p_zero < 0.5).to(velocity)
 
 
 def _cell_m(grid_hw: Sequence[int], bev_range_m: Sequence[float]) -> torch.Tensor:
@@ -181,5 +131,4 @@ def shift_targets(
     return target
 
 
-__all__ = ["CORRECTIONS", "READOUTS", "CostVolumeVelocity", "peak_velocity", "dilated_conv_head", "shift_targets", "shift_velocities_mps",
-           "zero_shift_mask"]
+__all__ = ["CostVolumeVelocity", "dilated_conv_head", "shift_targets", "shift_velocities_mps"]

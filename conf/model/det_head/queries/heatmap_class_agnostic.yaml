@@ -1,0 +1,10 @@
+# Heatmap queries, one per object (the demo's): class-agnostic peaks on the BEV upsampled twice (1 m
+# cells on a 2 m BEV, so neighbours 2-3 m apart get a query each), each class scored by the decoder
+# and the heatmap together.
+defaults:
+  - heatmap
+  - _self_
+
+upsample: 2
+peak_mode: class_agnostic
+peak_score: every_class

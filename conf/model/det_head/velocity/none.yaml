@@ -1,0 +1,2 @@
+# Each box's velocity is its own regression (BEVFormer).
+name: none
