@@ -1,13 +1,12 @@
-"""Cost of the detection head's finer heatmap (``model.det_head.heatmap_upsample``) by how it is made.
+"""Cost of the detection head's finer heatmap (``model.det_head.queries.upsample``).
 
     python bench/bench_det_heatmap.py                # experiment=demo's det head, 40 repeats
     python bench/bench_det_heatmap.py --repeats 100 --threads 2
 
-Builds ``experiment=demo``'s det head three times, with the heatmap on the BEV's own cells
-(``heatmap_upsample=1``), upsampled 2x by interpolating the BEV (``heatmap_upsample_mode=bev``) and
-by a sub-pixel convolution (``heatmap_upsample_mode=subpixel``), and times it on a random BEV of the
-demo's shape: a training call (forward and backward of every output) and an inference call (no
-gradient), the three heads in turn in every round so that the machine's drift reaches them alike.
+Builds ``experiment=demo``'s det head twice, with the heatmap on the BEV's own cells (``upsample=1``)
+and on the BEV interpolated 2x (``upsample=2``), and times it on a random BEV of the demo's shape: a
+training call (forward and backward of every output) and an inference call (no gradient), the heads
+in turn in every round so that the machine's drift reaches them alike.
 Prints the median milliseconds of each. The demo calls the head twice a step (its track
 also detects in the previous frame's BEV, without gradient). Nothing is trained or written.
 """
@@ -37,14 +36,13 @@ def main() -> None:
     bev_range = tuple(enc.bev_range_m)
     shape = (1, int(cfg.model.embed_dims), *enc.bev_shape)
     print(f"det head of experiment=demo on a {shape[2]}x{shape[3]} BEV of {shape[1]} channels, "
-          f"{args.threads} threads, median of {args.repeats} rounds (the three heads in turn each round)\n")
+          f"{args.threads} threads, median of {args.repeats} rounds (the heads in turn each round)\n")
     history = torch.randn(shape)
     rows = []
-    for label, extra in (("upsample 1", {"heatmap_upsample": 1}),
-                         ("upsample 2, bev", {"heatmap_upsample": 2, "heatmap_upsample_mode": "bev"}),
-                         ("upsample 2, subpixel", {"heatmap_upsample": 2, "heatmap_upsample_mode": "subpixel"})):
+    for label, upsample in (("upsample 1", 1), ("upsample 2", 2)):
         torch.manual_seed(0)
-        head = registry.build("det_head", {**node, **extra}, bev_range_m=bev_range)
+        head = registry.build("det_head", {**node, "queries": {**node["queries"], "upsample": upsample}},
+                              bev_range_m=bev_range)
         rows.append((label, head, torch.randn(shape, requires_grad=True), history if head.needs_history_bev else None))
 
     def call(head, bev, hist) -> dict[str, torch.Tensor]:

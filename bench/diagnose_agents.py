@@ -3,7 +3,7 @@
     python bench/diagnose_agents.py CKPT                        # val split, 40 samples
     python bench/diagnose_agents.py CKPT --split train --samples 80
     python bench/diagnose_agents.py CKPT --override data.num_history_frames=3
-    python bench/diagnose_agents.py CKPT --head heading_from_velocity_mps=2 --head track_velocity=true
+    python bench/diagnose_agents.py CKPT --head heading_from_velocity_mps=2 --head track_min_score=0.1
 
 Every sample's last-layer detections are Hungarian-matched to its GT centred inside the model's
 BEV range (the loss's matching, no score threshold; the model cannot see farther), and the matched *dynamic* agents (every class but barrier and
@@ -27,9 +27,10 @@ perceived but not the magnitude (an L1 loss predicts the median speed, 0 when mo
 agents stand); ``|sin,cos|`` near 0 means the heading is not perceived at all.
 The data config is composed from ``experiment=demo`` with the checkpoint's history length and
 stride (a checkpoint from before 2026-12-17 14:30 UTC records no stride: 1), plus ``--override``;
-the model comes from the checkpoint. ``--head KEY=VALUE`` sets one of the det head's read-out
-rules (``HEAD_RULES``: the eval-mode heading from the velocity, the tracked velocity) on it before
-the run, so a checkpoint trained without a rule can be diagnosed with it. It also prints how many of the GT boxes it read lie inside the grid. A fixed seed picks the samples, so two checkpoints see the same ones.
+the model comes from the checkpoint. ``--head KEY=VALUE`` sets a read-out rule (``HEAD_RULES``: the
+post-processing's heading from the velocity, applied here to the head's boxes, which otherwise keep
+the head's own heading; the pairing options of a head whose velocity part is a ``track``) before the
+run, so a checkpoint can be diagnosed with another rule than it was trained or post-processed with. It also prints how many of the GT boxes it read lie inside the grid. A fixed seed picks the samples, so two checkpoints see the same ones.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from pipkit.losses.motion import FRAME_YAW_KEY, anchor_winner
 from pipkit.models.bev.grid import inside_bev_range
 from pipkit.models.motion.frame import rotate_xy
 from pipkit.models.output import cumulate
+from pipkit.models.postprocess import heading_from_velocity
 from pipkit.tasks import build_datamodule, load_checkpoint_model
 
 FAST_MPS = 5.0
@@ -151,30 +153,32 @@ def table(rows: dict[str, list[torch.Tensor]], title: str) -> str:
     return "\n".join(lines)
 
 
-# the det head's read-out rules that a trained checkpoint can be diagnosed with, and their types
-HEAD_RULES = {"heading_from_velocity_mps": float, "track_velocity": bool, "track_gate_m": float,
-              "track_min_score": float, "track_min_speed_mps": float}
+# the read-out rules that a trained checkpoint can be diagnosed with, and their types
+HEAD_RULES = {"heading_from_velocity_mps": float, "track_gate_m": float, "track_min_score": float,
+              "track_min_speed_mps": float}
 
 
-def apply_head_rules(head, items: list[str]) -> None:
-    """Set ``--head KEY=VALUE`` read-out rules on a loaded det head (see HEAD_RULES); an unknown key
-    or a bad value exits with a one-line error."""
+def apply_head_rules(head, items: list[str]) -> float | None:
+    """Set ``--head KEY=VALUE`` read-out rules on a loaded det head (see HEAD_RULES) and return the
+    ``heading_from_velocity_mps`` to apply to its boxes (None: off); an unknown key or a bad value exits
+    with a one-line error."""
+    heading_mps = None
     for item in items:
         key, _, value = item.partition("=")
         kind = HEAD_RULES.get(key)
         if kind is None or not value:
             raise SystemExit(f"diagnose_agents: --head {item!r}: expected KEY=VALUE with KEY one of {', '.join(HEAD_RULES)}")
         try:
-            parsed = value.lower() in ("1", "true", "yes") if kind is bool else (
-                None if value.lower() in ("null", "none") else float(value))
+            parsed = None if value.lower() in ("null", "none") else kind(value)
         except ValueError:
             raise SystemExit(f"diagnose_agents: --head {item!r}: {value!r} is not a number") from None
-        if key.startswith("track_") and key != "track_velocity":
-            head.track[key.removeprefix("track_")] = parsed
+        if key == "heading_from_velocity_mps":
+            heading_mps = parsed
+        elif not hasattr(head.velocity, "track"):
+            raise SystemExit(f"diagnose_agents: --head {item!r} needs a det head whose velocity part is a track")
         else:
-            setattr(head, key, parsed)
-    if getattr(head, "track_velocity", False) and not getattr(head, "needs_history_bev", False):
-        raise SystemExit("diagnose_agents: --head track_velocity=true needs a det head with velocity_history")
+            head.velocity.track[key.removeprefix("track_")] = parsed
+    return heading_mps
 
 
 def checkpoint_and_data(ckpt: str, overrides: list[str], batch_size: int):
@@ -205,7 +209,7 @@ def main() -> None:
                         help=f"a det-head read-out rule to diagnose the checkpoint with (repeatable): {', '.join(HEAD_RULES)}")
     args = parser.parse_args()
     model, dm, anchors = checkpoint_and_data(args.ckpt, args.override, batch_size=2)
-    apply_head_rules(model.det_head, args.head)
+    heading_mps = apply_head_rules(model.det_head, args.head)
     loader = dm.dataloader(args.split, shuffle=True)
     step_s = 0.5
     every: dict[str, list[torch.Tensor]] = {}
@@ -214,6 +218,8 @@ def main() -> None:
     with torch.no_grad():
         for batch in loader:
             out = model(batch)
+            if heading_mps is not None:
+                out.det_boxes = heading_from_velocity(out.det_boxes, heading_mps)
             for b in range(len(batch.gt_boxes)):
                 rows = agent_rows(out, batch, b, step_s, model.det_head.bev_range_m, anchors)
                 if rows is None:

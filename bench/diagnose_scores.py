@@ -10,10 +10,10 @@ detection within ``--near-m`` of a GT centre (centre distance, any class) is *ne
 detection at or above it (what a picture shows on the GT) and the far detections per sample at or
 above it (what it shows elsewhere). Below it: quantiles of each GT's best near score, of the far
 scores, of the class probability of the near detections and, where the head returns its heatmap
-peak scores (heatmap-initialized queries without ``class_from_heatmap``), of their peaks: the score
+peak scores (heatmap-initialized queries), of their peaks: the score
 is then the geometric mean of the two. Last, the look-alikes: how many detections lie near each
 GT box, the class probability of its best and its second-best near detection, and, for a heatmap
-head, how many distinct cells its queries start from (``model.det_head.peak_mode``); and the GT
+head, how many distinct cells its queries start from (``model.det_head.queries.peak_mode``); and the GT
 boxes without any near detection, by class and by the distance to their nearest neighbour; and the
 classes of the near detections: how often their post-processed label and the decoder's most probable
 class are that of the nearest GT, the
@@ -125,7 +125,8 @@ def collect(model: PIP, dm: PIPDataModule, args: argparse.Namespace) -> tuple[di
                         pred, gt_xy, batch.gt_labels[b][inside], near, class_probs[b]), strict=True):
                     acc[key].append(value)
             if out.det_heatmap is not None:
-                picked, _ = heatmap_peaks(out.det_heatmap, head.num_queries, head.nms_kernel, head.peak_mode)
+                picked, _ = heatmap_peaks(out.det_heatmap, head.num_queries, head.queries.nms_kernel,
+                                          head.queries.peak_mode)
                 acc["cells"].extend(len(set(row.tolist())) for row in picked)
             seen += len(batch.gt_boxes)
             if seen >= args.samples:
@@ -167,7 +168,7 @@ def report(acc: dict[str, list], args: argparse.Namespace, seen: int, head: DETR
           f"sum over the classes {quantiles(torch.cat(acc['p_sum']))}")
     if acc["cells"]:
         cells = acc["cells"]
-        print(f"distinct cells of the {head.num_queries} queries (peak_mode {head.peak_mode}): "
+        print(f"distinct cells of the {head.num_queries} queries (peak_mode {head.queries.peak_mode}): "
               f"mean {sum(cells) / len(cells):.1f}, min {min(cells)}, max {max(cells)}")
 
 

@@ -48,7 +48,9 @@ def collect(model, loader, samples: int) -> dict[str, torch.Tensor]:
     post = enc.layers[-1].register_forward_hook(lambda m, args, out: seen.__setitem__("layer", out))
     h, w = enc.bev_shape
     cur, lay, prv, idx, vel, own = [], [], [], [], [], []
-    head = getattr(model.det_head, "velocity_map_head", None)
+    velocity = getattr(model.det_head, "velocity", None)
+    # the conv head of a dense velocity map (a cost volume's is no conv over the BEVs)
+    head = getattr(velocity, "map_head", None) if type(velocity).__name__ == "DenseVelocityMap" else None
     n = 0
     try:
         with torch.no_grad():
@@ -59,8 +61,7 @@ def collect(model, loader, samples: int) -> dict[str, torch.Tensor]:
                 prev = seen.get("prev")
                 prev = layer if prev is None else prev.transpose(1, 2).reshape(bev.shape)
                 if head is not None:
-                    vel_in = bev if history is None else torch.cat([bev, history], dim=1)
-                    own.append(head(vel_in) * model.det_head.velocity_scale_mps)
+                    own.append(velocity(bev, history if velocity.needs_history_bev else None).velocity_mps)
                 for b in range(bev.shape[0]):
                     boxes, labels = batch.gt_boxes[b], batch.gt_labels[b]
                     cell, inside = centre_cells(boxes[:, :2], (h, w), enc.bev_range_m)

@@ -10,9 +10,9 @@ current BEV and the aligned previous one at the agent's GT centre cell
 at a few temperatures, into a velocity (shift x cell / (0.5 s x the checkpoint's history stride), the sign of
 :func:`pipkit.models.heads.velocity.shift_velocities_mps`). It prints, for agents faster than
 5 m/s and for standing ones (< 0.5 m/s), the mean speed read, the cosine to the GT velocity and
-the median error. The model must compare two frames (``velocity_history``).
+the median error. The model must compare two frames (a det head velocity part that reads the history).
 
-Where the det head reads velocity from a cost volume of its own (``velocity_cost_volume``), two
+Where the det head reads velocity from a cost volume of its own (``velocity=cost_volume``, or a track over one), two
 more rows read its shift logits at the same cells: their argmax and their softmax expectation
 (the velocity map the head outputs), so the raw cosines' argmax against the head's argmax shows
 what the learnt correction does to the peak (a demo run of 2026-12-17 23:44 UTC, fast agents'
@@ -43,11 +43,10 @@ def main() -> None:
     args = parser.parse_args()
     model, dm, _ = checkpoint_and_data(args.ckpt, [], batch_size=2)
     if not getattr(model, "wants_history_bev", False):
-        raise SystemExit(f"{args.ckpt}: the model does not compare two frames (det_head.velocity_history=false)")
+        raise SystemExit(f"{args.ckpt}: the model does not compare two frames (its det head's velocity part reads no history)")
     bev_range = model.det_head.bev_range_m
     dynamic = torch.tensor(sorted(DYNAMIC_LABELS))
-    own = model.det_head.velocity_map_head if isinstance(
-        getattr(model.det_head, "velocity_map_head", None), CostVolumeVelocity) else None
+    own = next((m for m in model.det_head.velocity.modules() if isinstance(m, CostVolumeVelocity)), None)
     readers: list[object] = [*READERS, *(("head argmax", "head expectation") if own is not None else ())]
     read: dict[object, list[torch.Tensor]] = {r: [] for r in readers}
     gts: list[torch.Tensor] = []
