@@ -152,8 +152,6 @@ def test_zero_weight_switches_a_task_off_and_missing_head_is_an_error() -> None:
          "loss.motion.anchor_frame=ego but the trajectory decoder predicts in the agent frame"),
         (["loss.motion.assignment=fde", "loss.motion.anchor_frame=agent"],
          "loss.motion.anchor_frame=agent needs loss.motion.assignment=anchor"),
-        (["loss.det.velocity_shift_moving_weight=0"], "loss.det.velocity_shift_moving_weight must be a number > 0"),
-        (["loss.det.velocity_shift_moving_weight=heavy"], "config key 'loss.det.velocity_shift_moving_weight' expects a number, got 'heavy'"),
         (["loss.det.velocity_shift_window=-1"], "loss.det.velocity_shift_window must be an integer >= 0"),
         (["+loss.det.moving_weight=2"], "loss.det: "),
         (["+loss.map.point_weight=2"], "loss.map: "),
@@ -161,7 +159,7 @@ def test_zero_weight_switches_a_task_off_and_missing_head_is_an_error() -> None:
     ],
     ids=["bad-assignment", "no-anchors", "too-few-anchors", "inf-anchor", "unknown-key", "bad-frame",
          "agent-anchors-ego-decoder", "ego-anchors-agent-decoder", "agent-frame-without-anchors",
-         "det-moving-weight", "det-moving-weight-text", "det-shift-window", "unknown-det-key", "unknown-map-key",
+         "det-shift-window", "unknown-det-key", "unknown-map-key",
          "map-seg-without-head"],
 )
 def test_bad_loss_options_fail_when_the_module_is_built(overrides: list[str], message: str) -> None:

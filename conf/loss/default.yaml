@@ -24,7 +24,6 @@ det:                 # options of the detection loss (pipkit.losses.det_map.DetL
   velocity_map_target: centre  # where det_vel_map trains the dense velocity map: centre (CenterPoint) | gaussian (each box's heatmap window)
   velocity_map_loss: l1        # det_vel_map: l1 (CenterPoint; the median) | mse (half the squared error; the mean)
   velocity_shift_window: 0     # det_vel_shift: w > 0 also scores the cells within w of each GT centre against its shift target
-  velocity_shift_moving_weight: 1.0  # det_vel_shift: the weight of a GT moving at >= 1 m/s against 1 for the others (weighted mean over the GT)
   heading_symmetric: false     # true: (sin, cos) scored against the nearer of yaw and yaw + pi (the box axis without its front)
   gt_in_bev_range: true        # drop GT boxes centred outside the det head's BEV range before matching (BEVFormer's ObjectRangeFilter)
   cls_target: onehot           # det_cls: onehot (focal loss, target 1) | varifocal (target = the box's quality, VarifocalNet's loss)

@@ -95,8 +95,6 @@ from pipkit.models.bev.grid import inside_bev_range
 from pipkit.models.heads.velocity import shift_targets
 
 VELOCITY_MAP_TARGETS: tuple[str, ...] = ("centre", "gaussian")
-MOVING_MPS = 1.0
-"""From this GT speed on, ``loss.det.velocity_shift_moving_weight`` weighs a GT in ``det_vel_shift``."""
 VELOCITY_MAP_LOSSES: tuple[str, ...] = ("l1", "mse")
 DEFAULT_CODE_WEIGHTS: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2)
 CLS_TARGETS = ("onehot", "varifocal")
@@ -230,9 +228,6 @@ class DetLoss(nn.Module):
         velocity_shift_window: w >= 0: ``det_vel_shift`` scores every cell within w cells of
             each GT centre (a (2w + 1)^2 window, cut at the grid's edge) against that GT's shift
             target, averaged per GT; 0 scores the centre cell only.
-        velocity_shift_moving_weight: in ``det_vel_shift``, the weight of a GT moving at
-            ``MOVING_MPS`` or faster against 1 for the others (a weighted mean over the GT), so
-            the few moving agents are not outvoted by the standing objects. 1: all alike.
         heading_symmetric: score (sin, cos) against the nearer of yaw and yaw + pi.
         gt_in_bev_range: drop GT boxes centred outside ``bev_range_m`` before matching.
         cls_target: ``"onehot"`` (a matched query's class target is 1, sigmoid focal loss) or
@@ -262,7 +257,6 @@ class DetLoss(nn.Module):
         velocity_map_loss: str = "l1",
         velocity_shift: Mapping[str, float] | None = None,
         velocity_shift_window: int = 0,
-        velocity_shift_moving_weight: float = 1.0,
         heading_symmetric: bool = False,
         gt_in_bev_range: bool = True,
         cls_target: str = "onehot",
@@ -288,8 +282,6 @@ class DetLoss(nn.Module):
                 or velocity_shift_window < 0:
             raise ValueError(f"loss.det.velocity_shift_window must be an integer >= 0, got {velocity_shift_window!r}")
         self.velocity_shift_window = velocity_shift_window
-        self.velocity_shift_moving_weight = _number("velocity_shift_moving_weight", velocity_shift_moving_weight,
-                                                    0.0, strict=True)
         self.heading_symmetric = bool(heading_symmetric)
         self.gt_in_bev_range = bool(gt_in_bev_range)
         if len(code_weights) != 10:
@@ -357,10 +349,7 @@ class DetLoss(nn.Module):
         logits = shift_logits.permute(0, 2, 3, 1)[sample[:, None], cells[..., 0], cells[..., 1]].float()  # (N, M, K)
         cross_entropy = -(target[:, None, :] * logits.log_softmax(dim=-1)).sum(dim=-1)  # (N, M)
         per_gt = (cross_entropy * inside).sum(dim=1) / inside.sum(dim=1).clamp_min(1)
-        moving = boxes[:, 7:9].norm(dim=-1) >= MOVING_MPS
-        weight = torch.where(moving, self.velocity_shift_moving_weight, 1.0).to(per_gt)
-        total = global_count(weight.sum(), shift_logits.device)
-        return (weight * per_gt).sum() / total + 0.0 * shift_logits.sum()
+        return per_gt.sum() / global_count(per_gt.shape[0], shift_logits.device) + 0.0 * shift_logits.sum()
 
     def _velocity_error(self, diff: torch.Tensor) -> torch.Tensor:
         """Elementwise error of a velocity difference (m/s): ``|d|`` or ``d**2 / 2``."""

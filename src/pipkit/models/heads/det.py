@@ -103,7 +103,7 @@ def decode_boxes(
     centre_uv = (reg[..., :2] + inverse_sigmoid(reference_uv)).sigmoid()
     xy = normalized_to_metres(centre_uv, bev_range_m)
     sizes = reg[..., 3:6].clamp(-LOG_SIZE_CLAMP, LOG_SIZE_CLAMP).exp()
-    boxes = torch.cat([xy, reg[..., 2:3], sizes, reg[..., 6:8], reg[..., 8:10]], dim=-1)
+    boxes = torch.cat([xy, reg[..., 2:3], sizes, reg[..., 6:10]], dim=-1)
     return boxes, centre_uv
 
 
