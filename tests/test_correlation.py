@@ -141,3 +141,19 @@ def test_det_vel_shift_window_scores_the_cells_around_each_gt_centre() -> None:
     for bad in (-1, 1.5):
         with pytest.raises(ValueError, match="loss.det.velocity_shift_window"):
             DetLoss(bev_range_m=(-32.0, 32.0, -16.0, 16.0), velocity_shift_window=bad)
+
+
+def test_det_vel_shift_is_the_mean_over_the_gt() -> None:
+    """Two GT: one moving at 4 m/s whose shift logit is 30 on a wrong shift (cross-entropy ~30), one standing
+    whose zero shift has logit 30 (~0): the term is their mean, 15."""
+    from pipkit.losses.det_map import DetLoss
+
+    loss = DetLoss(bev_range_m=(-32.0, 32.0, -16.0, 16.0), velocity_shift={"radius": 2, "frame_interval_s": 0.5})
+    shifts = correlation_shifts(2).tolist()
+    cell_m = lambda i, j: (-32.0 + (i + 0.5) * 2.0, -16.0 + (j + 0.5) * 2.0)  # noqa: E731
+    (xm, ym), (xs, ys) = cell_m(20, 10), cell_m(5, 5)
+    gt = [torch.tensor([[xm, ym, 0.0, 2.0, 4.0, 1.5, 0.0, -4.0, 0.0], [xs, ys, 0.0, 2.0, 4.0, 1.5, 0.0, 0.0, 0.0]])]
+    logits = torch.zeros(1, 25, 32, 16)
+    logits[0, shifts.index([-1, 0]), 20, 10] = 30.0  # the moving GT's shift is (1, 0): this is wrong
+    logits[0, shifts.index([0, 0]), 5, 5] = 30.0  # the standing GT's zero shift: right
+    assert loss.velocity_shift_loss(logits, gt).item() == pytest.approx(15.0, abs=1e-3)
