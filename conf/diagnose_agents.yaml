@@ -19,9 +19,8 @@ split: val               # train | val
 samples: 40              # samples read (at least; whole batches)
 data:
   batch_size: 2
-head:                    # the det head's read-out rules set on the checkpoint before the run; null: as trained
-  heading_from_velocity_mps: null  # m/s: above it the eval-mode heading follows the predicted velocity
-  track_velocity: null   # true: the last layer's boxes take the velocity of their track in the previous frame
-  track_gate_m: null     # m: the track's association gate
+head:                    # read-out rules set on the checkpoint before the run; null: as trained
+  heading_from_velocity_mps: null  # m/s: above it a box's heading follows its predicted velocity (postprocess's rule)
+  track_gate_m: null     # m: the track's association gate (a det head whose velocity is a track)
   track_min_score: null  # the previous frame's detections the track reads from this score
   track_min_speed_mps: null  # m/s: a track slower than this keeps the box's own velocity

@@ -8,6 +8,9 @@ defaults:
   - override /model/bev_encoder: bevformer_fusion
   # box velocity from the two BEVs' cost volume, then from each box's track in the previous frame
   - override /model/det_head: detr_tracked
+  # the heatmap queries with one query per object (class-agnostic peaks), each class scored by both
+  # classifiers, on the BEV upsampled twice (model/det_head/queries/heatmap_class_agnostic.yaml)
+  - override /model/det_head/queries: heatmap_class_agnostic
   # modes as residuals from the constant-velocity path, each reading its endpoint anchor
   - override /model/traj_decoder: regression_cv
   # a narrow residual trunk sized for a CPU step
@@ -16,7 +19,7 @@ defaults:
 data:
   image_size: [96, 176]
   num_history_frames: 2   # T_h: the current frame and one previous frame
-  # the previous frame 1 s back (2 key frames of 0.5 s); det_head.frame_interval_s follows the stride
+  # the previous frame 1 s back (2 key frames of 0.5 s); the det head's velocity.frame_interval_s follows the stride
   history_stride: 2
   batch_size: 1           # one sample a step: more optimizer steps in the CPU budget
   num_workers: 1          # one loader process: on 2 cores a second one takes CPU from the step
@@ -46,16 +49,7 @@ model:
   det_head:
     num_layers: 2
     dropout: 0.0
-    query_init: heatmap   # queries start on heatmap peaks: boxes learn within the CPU budget
-    peak_mode: class_agnostic   # one query per object: NMS on the max over classes
-    # each class scored by both classifiers: the decoder's class probability and that class's
-    # heatmap probability at the query's cell (geometric mean)
-    peak_score: every_class
-    # the heatmap and the queries' start cells on the BEV upsampled twice (1 m cells), so that
-    # neighbours 2-3 m apart do not share one NMS window
-    heatmap_upsample: 2
     heading_along_velocity_mps: 1.0  # m/s: a box moving against its (axis-only) heading turns by pi
-    heading_from_velocity_mps: 2.0   # m/s: in eval mode a box moving this fast points along its velocity
   map_head:
     num_instances: 20
     num_points: 10
@@ -94,6 +88,9 @@ trainer:
   limit_val_batches: 40   # 40 samples at batch 1
 
 predict_after_fit: true
+
+postprocess:
+  heading_from_velocity_mps: 2.0   # m/s: a box moving this fast points along its velocity
 
 callbacks:
   validation_pictures:

@@ -20,9 +20,10 @@ is high means the direction is perceived but not the magnitude; ``|sin,cos|`` ne
 is not perceived at all.
 
 The data is the command's config (``experiment=demo`` unless overridden) with the checkpoint's history
-length and stride; the model comes from the checkpoint. ``head.<rule>=VALUE`` sets one of the det
-head's read-out rules (:data:`HEAD_RULES`) on it before the run, so a checkpoint trained without a rule
-can be diagnosed with it. A fixed seed picks the samples (:func:`pipkit.diagnostics.checkpoint_and_data`),
+length and stride; the model comes from the checkpoint. ``head.<rule>=VALUE`` sets a read-out rule
+(:data:`HEAD_RULES`: the post-processing's heading from the velocity, applied here to the head's boxes,
+or the pairing options of a track velocity) before the run, so a checkpoint can be diagnosed with
+another rule than it was trained or post-processed with. A fixed seed picks the samples (:func:`pipkit.diagnostics.checkpoint_and_data`),
 so two checkpoints see the same ones.
 """
 
@@ -40,9 +41,9 @@ from pipkit.validation import check_choice, check_finite, check_positive_int
 
 FAST_MPS = 5.0
 SPLITS = ("train", "val")
-HEAD_RULES = {"heading_from_velocity_mps": float, "track_velocity": bool, "track_gate_m": float,
-              "track_min_score": float, "track_min_speed_mps": float}
-"""The det head's read-out rules a trained checkpoint can be diagnosed with (``head.<rule>``), and their types."""
+HEAD_RULES = ("heading_from_velocity_mps", "track_gate_m", "track_min_score", "track_min_speed_mps")
+"""The read-out rules a trained checkpoint can be diagnosed with (``head.<rule>``, numbers): the
+post-processing's heading from the velocity, and the pairing options of a head whose velocity is a track."""
 
 
 def _wrap(angle: torch.Tensor) -> torch.Tensor:
@@ -156,35 +157,32 @@ def table(rows: dict[str, list[torch.Tensor]], title: str) -> str:
     return "\n".join(lines)
 
 
-def apply_head_rules(head, rules: dict) -> None:
-    """Set the non-null ``rules`` (``{rule: value}`` of :data:`HEAD_RULES`) on a loaded det head; an unknown
-    rule, a bad value or a rule the head does not have is a one-line ConfigError naming ``head.<rule>``."""
+def apply_head_rules(head, rules: dict) -> float | None:
+    """Set the non-null ``rules`` (``{rule: value}`` of :data:`HEAD_RULES`) on a loaded det head and return
+    the ``heading_from_velocity_mps`` to apply to its boxes (None: off; the post-processing's rule, which
+    the head's own boxes do not follow). An unknown rule, a bad value or a pairing rule for a head whose
+    velocity part is no ``track`` is a one-line ConfigError naming ``head.<rule>``."""
+    heading_mps = None
     for key, value in rules.items():
         if value is None:
             continue
         check_choice("head", key, HEAD_RULES, error=ConfigError)
         name = f"head.{key}"
-        if HEAD_RULES[key] is bool:
-            if not isinstance(value, bool):
-                raise ConfigError(f"{name} must be true or false, got {value!r}")
-        else:
-            value = check_finite(name, value, error=ConfigError)
-        track = getattr(head, "track", None)
-        if key.startswith("track_") and key != "track_velocity":
-            if not isinstance(track, dict):
-                raise ConfigError(f"{name}: the checkpoint's det head has no track to set it on")
-            track[key.removeprefix("track_")] = value
-        elif hasattr(head, key):
-            setattr(head, key, value)
-        else:
-            raise ConfigError(f"{name}: the checkpoint's det head ({type(head).__name__}) has no such rule")
-    if getattr(head, "track_velocity", False) and not getattr(head, "needs_history_bev", False):
-        raise ConfigError("head.track_velocity=true needs a det head with velocity_history")
+        value = check_finite(name, value, error=ConfigError)
+        if key == "heading_from_velocity_mps":
+            heading_mps = value
+            continue
+        track = getattr(head.velocity, "track", None)
+        if not isinstance(track, dict):
+            raise ConfigError(f"{name}: the checkpoint's det head has no track velocity to set it on")
+        track[key.removeprefix("track_")] = value
+    return heading_mps
 
 
-def _collect(model, loader, samples: int, anchors_m: torch.Tensor | None):
+def _collect(model, loader, samples: int, anchors_m: torch.Tensor | None, heading_mps: float | None):
     """(rows of every matched agent, rows of the fast ones, samples seen, GT boxes, GT boxes inside the grid)."""
     from pipkit.models.bev.grid import inside_bev_range
+    from pipkit.models.postprocess import heading_from_velocity
 
     bev_range_m = model.det_head.bev_range_m
     every: dict[str, list[torch.Tensor]] = {}
@@ -193,6 +191,8 @@ def _collect(model, loader, samples: int, anchors_m: torch.Tensor | None):
     with torch.no_grad():
         for batch in loader:
             out = model(batch)
+            if heading_mps is not None:
+                out.det_boxes = heading_from_velocity(out.det_boxes, heading_mps)
             for b in range(len(batch.gt_boxes)):
                 rows = agent_rows(out, batch, b, KEY_FRAME_INTERVAL_S, bev_range_m, anchors_m)
                 if rows is None:
@@ -221,9 +221,9 @@ def diagnose_agents(cfg: DictConfig) -> None:
     ckpt = resolve_ckpt(cfg.ckpt_path, cfg)
     run = checkpoint_and_data(ckpt, batch_size=int(cfg.data.batch_size), cfg=cfg, seed=int(cfg.seed))
     check_overrides_match_checkpoint(run.hparams, cfg, ckpt)
-    apply_head_rules(run.model.det_head, dict(cfg.head or {}))
+    heading_mps = apply_head_rules(run.model.det_head, dict(cfg.head or {}))
     every, fast, seen, gt_total, gt_inside = _collect(run.model, run.datamodule.dataloader(split, shuffle=True),
-                                                      samples, run.anchors_m)
+                                                      samples, run.anchors_m, heading_mps)
     if not every:
         raise ConfigError(f"split={split}: no matched dynamic agent with a complete future in {seen} samples")
     print(f"GT boxes centred inside the BEV grid: {gt_inside} of {gt_total} ({100 * gt_inside / max(1, gt_total):.0f} %)")
