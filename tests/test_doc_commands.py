@@ -25,7 +25,7 @@ PAGES = [ROOT / "README.md", *sorted(p for p in (ROOT / "docs").glob("*.md") if 
 
 _SPAN = re.compile(r"`(pipkit [^`]+)`")
 _FENCE_LINE = re.compile(r"^\s*(pipkit .+?)\s*(#.*)?$")
-_NUMERIC = {"N", "K"}
+_NUMERIC = {"N", "K", "A"}
 """Placeholders that stand for a number; every other upper-case word stands for a path or a name."""
 
 
@@ -75,7 +75,7 @@ def _expand(command: str) -> list[str]:
         value = re.sub(r"<[^>]+>", "x", value)
         if sep and value in _NUMERIC:
             value = "1"
-        if value == "...":  # `experiment=...`: any option; the page shows the key only
+        if value == "..." or "<" in key:  # `experiment=...`, `head.<rule>=VALUE`: a form, not a value
             continue
         words.append(f"{key}={value}" if sep else word)
     return words

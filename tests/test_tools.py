@@ -145,6 +145,21 @@ def test_anchors_prints_k_anchors_and_their_override(tiny_synth_root: Path, work
     assert len(re.findall(r"\[-?[\d.]+,-?[\d.]+\]", pairs)) == 3
 
 
+def test_anchors_in_the_agent_frame_name_the_agent_frame_options(tiny_synth_root: Path, work: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """``frame=agent`` clusters the endpoints in each agent's frame, where moving agents end ahead (x > 0),
+    and its override switches the loss and the decoder to that frame."""
+    out = pipkit_in_process("anchors", *_data(tiny_synth_root), *HORIZON, "k=2", "symmetry=none", "frame=agent",
+                            cwd=work, monkeypatch=monkeypatch, capsys=capsys)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "none, agent frame" in out.stdout
+    (line,) = re.findall(r"^loss.motion.assignment=anchor .*$", out.stdout, flags=re.M)
+    assert line.endswith("loss.motion.anchor_frame=agent model.traj_decoder.agent_frame=true")
+    xs = [float(x) for x, _ in re.findall(r"\[(-?[\d.]+),(-?[\d.]+)\]", line)]
+    assert max(xs) > 0.0 and min(xs) > -1.0, line  # nobody's endpoint lies behind it in its own frame
+
+
 def test_anchors_a_bad_option_is_one_line(tiny_synth_root: Path, work: Path, monkeypatch: pytest.MonkeyPatch,
                                           capsys: pytest.CaptureFixture[str]) -> None:
     """An unknown symmetry is named with the choices, before any data is read."""

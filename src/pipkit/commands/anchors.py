@@ -2,8 +2,10 @@
 
 Takes every GT agent of a dynamic class (every class but barrier and traffic_cone) centred inside the
 model's BEV range (``model.bev_encoder.bev_range_m``: the agents the loss trains) with a complete
-future, and its displacement from the box centre at the last future step (metres, ego-frame axes,
-:func:`~pipkit.losses.anchors.endpoint_displacements`). ``symmetry=mirror`` adds each endpoint's
+future, and its displacement from the box centre at the last future step (metres,
+:func:`~pipkit.losses.anchors.endpoint_displacements`): along the ego-frame axes, or with
+``frame=agent`` in each agent's frame (x along its GT velocity, or its box yaw below
+``model.traj_decoder.frame_min_speed_mps``), the anchors of ``loss.motion.anchor_frame=agent``. ``symmetry=mirror`` adds each endpoint's
 left-right mirror, ``rot4`` (the default: the demo's anchors) its three quarter turns
 (:func:`~pipkit.losses.anchors.symmetric_copies`). Seeded k-means
 (:func:`~pipkit.losses.anchors.kmeans_anchors`) clusters them. Printed: a table (anchor, share of the
@@ -47,10 +49,11 @@ class AnchorFit:
         p = self.shares[self.shares > 0]
         return float(-(p * np.log(p)).sum())
 
-    def override(self) -> str:
-        """The command-line override that trains with these anchors."""
+    def override(self, frame: str = "ego") -> str:
+        """The command-line override that trains with these anchors (in ``frame``'s axes)."""
         pairs = ",".join(f"[{x:.1f},{y:.1f}]" for x, y in self.anchors_m)
-        return f"loss.motion.assignment=anchor 'loss.motion.anchors_m=[{pairs}]'"
+        agent = " loss.motion.anchor_frame=agent model.traj_decoder.agent_frame=true" if frame == "agent" else ""
+        return f"loss.motion.assignment=anchor 'loss.motion.anchors_m=[{pairs}]'{agent}"
 
 
 def fit_anchors(points_m: np.ndarray, k: int, symmetry: str, horizon_s: float, seed: int = 0) -> AnchorFit:
@@ -76,21 +79,25 @@ def direction_counts(points_m: np.ndarray, min_m: float = FAR_M) -> dict[str, in
 
 
 def anchors(cfg: DictConfig) -> None:
-    """``pipkit anchors [k=6] [split=train] [symmetry=rot4] [seed=0]``: see the module docstring."""
+    """``pipkit anchors [k=6] [split=train] [symmetry=rot4] [frame=ego] [seed=0]``: see the module docstring."""
     from pipkit.losses.anchors import SYMMETRIES, endpoint_displacements
+    from pipkit.models.motion.frame import FRAMES
 
     k = check_positive_int("k", cfg.k, error=ConfigError)
     split = check_choice("split", cfg.split, SPLITS, error=ConfigError)
     symmetry = check_choice("symmetry", cfg.symmetry, SYMMETRIES, error=ConfigError)
+    frame = check_choice("frame", cfg.frame, FRAMES, error=ConfigError)
     dm = build_datamodule(cfg, lightning=False)
     dm.setup("fit")
     bev_range_m = list(cfg.model.bev_encoder.bev_range_m)
-    points = {s: endpoint_displacements(dm.index.split(s), bev_range_m) for s in SPLITS}
+    min_speed_mps = float(cfg.model.traj_decoder.get("frame_min_speed_mps", 1.0))
+    points = {s: endpoint_displacements(dm.index.split(s), bev_range_m, frame=frame, min_speed_mps=min_speed_mps)
+              for s in SPLITS}
     if len(points[split]) < k:
         raise ConfigError(f"k={k}: split '{split}' has only {len(points[split])} agents with a complete future")
     horizon_s = KEY_FRAME_INTERVAL_S * int(cfg.data.num_future_steps)
     fit = fit_anchors(points[split], k, symmetry, horizon_s, seed=int(cfg.seed))
-    print(f"{len(points[split])} agents ({split}), K = {k}, horizon {horizon_s:g} s, symmetry {symmetry}\n")
+    print(f"{len(points[split])} agents ({split}), K = {k}, horizon {horizon_s:g} s, symmetry {symmetry}, {frame} frame\n")
     print("| anchor | x (m) | y (m) | share | mean speed (m/s) |\n|---|---|---|---|---|")
     for j, (x, y) in enumerate(fit.anchors_m):
         print(f"| {j} | {x:.1f} | {y:.1f} | {fit.shares[j]:.2f} | {fit.mean_speed_mps[j]:.2f} |")
@@ -103,4 +110,4 @@ def anchors(cfg: DictConfig) -> None:
         far = sum(direction_counts(pts).values())
         print(f"{s}: mean distance of the {len(pts)} endpoints to their nearest anchor {gap:.1f} m; "
               f"of the {far} beyond {FAR_M:g} m: {counts}")
-    print(f"\n{fit.override()}")
+    print(f"\n{fit.override(frame)}")

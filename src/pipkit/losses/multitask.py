@@ -253,7 +253,7 @@ def _anchor_frame(motion: dict[str, Any], decoder: nn.Module | None) -> str:
         raise ConfigError(
             f"loss.motion.anchor_frame={frame} but the trajectory decoder predicts in the {decoder_frame} frame "
             f"(model.traj_decoder.agent_frame={decoder_frame == 'agent'}); the anchors must be in the decoder's "
-            "frame (`python bench/endpoint_anchors.py --frame agent` clusters agent-frame anchors)"
+            "frame (`pipkit anchors frame=agent` clusters agent-frame anchors)"
         )
     return frame
 

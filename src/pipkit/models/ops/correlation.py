@@ -49,7 +49,6 @@ def local_correlation(current: torch.Tensor, previous: torch.Tensor, radius: int
     out = cur.new_empty(b, n, n, h, w)
     # One window row (dy) at a time, its n column shifts a strided view of the padded rows: each
     # (B, C, H, W, n) product is 1/n of what one F.unfold of all n^2 shifts made, and stays in cache.
-    # bench/bench_correlation.py times this against the single unfold.
     for row in range(n):
         window = padded[:, :, row:row + h, :].unfold(3, n, 1)  # (B, C, H, W, n): dx = -r .. r
         out[:, row] = (cur * window).sum(dim=1).permute(0, 3, 1, 2)
