@@ -5,5 +5,5 @@ defaults:
   - _self_
 
 root: ???               # required: the directory that holds v1.0-*/ samples/ maps/
-version: v1.0-trainval
-synthetic: null
+version: v1.0-trainval  # v1.0-trainval | v1.0-mini | another version folder of the root
+synthetic: null         # no synthetic world: the root is read as it is

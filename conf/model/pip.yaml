@@ -15,12 +15,12 @@ embed_dims: 256          # C, shared by the queries
 num_agent_queries: 300   # N_A
 num_modes: 6             # K (= N_mode)
 num_future_steps: ${data.num_future_steps}   # T_f
-num_history_frames: ${data.num_history_frames}
+num_history_frames: ${data.num_history_frames} # T_h, from the data
 history_stride: ${data.history_stride}       # recorded: predicting from a checkpoint checks the data against it
 num_cameras: 6           # N_v
-map_range_m: ${data.map_range_m}
-num_heads: 8
+map_range_m: ${data.map_range_m} # the map heads' range, from the data
+num_heads: 8            # attention heads of the Motion Interactor
 agent_wise_normalization: true   # PE input p_M - p_A; with map_source=gt also VectorNet's input, per agent, in its frame (table: pipkit.models.motion.interactor)
-motion_map_interaction: true
-interaction_pe: true
+motion_map_interaction: true # the motion-map cross-attention (false: the paper's "w/o interaction" row)
+interaction_pe: true    # the interaction positional encoding of p_M - p_A (false: the "interaction" row)
 map_source: predicted    # predicted | gt (the HD-map row of the paper's Table 2: the GT map, normalized and filtered per agent, into VectorNet)

@@ -4,4 +4,4 @@ defaults:
   - bevformer
   - _self_
 
-temporal_conv_layers: 3
+temporal_conv_layers: 3 # dilated 3x3 convs over concat(current, aligned previous BEV); 0: no fusion

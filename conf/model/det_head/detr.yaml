@@ -10,9 +10,9 @@ defaults:
 name: detr
 embed_dims: ${model.embed_dims}          # C
 num_queries: ${model.num_agent_queries}  # N_A (paper: 300)
-num_layers: 6
-num_heads: ${model.num_heads}
+num_layers: 6           # decoder layers (each refines the reference points)
+num_heads: ${model.num_heads} # attention heads
 num_points: 4            # deformable sampling points per head
-num_classes: 10
-dropout: 0.1
+num_classes: 10         # the 10 nuScenes detection classes
+dropout: 0.1            # dropout in the decoder layers
 heading_along_velocity_mps: null  # m/s: a box moving at least this fast against its heading turns by pi (pair with loss.det.heading_symmetric)

@@ -1,3 +1,3 @@
 # Keep the k instances nearest to each agent (closest-point distance).
 name: topk_nearest
-k: 16
+k: 16                   # instances kept per agent

@@ -5,9 +5,9 @@ name: maptr
 embed_dims: ${model.embed_dims}   # C
 num_instances: 100       # N_I
 num_points: 20           # N_P (MapTR: 20; the PIP paper uses 100 x 10)
-num_layers: 6
-num_heads: ${model.num_heads}
+num_layers: 6            # decoder layers (each refines the points)
+num_heads: ${model.num_heads} # attention heads
 num_cross_points: 4      # deformable sampling points per head
-num_classes: 3
-dropout: 0.1
+num_classes: 3           # map classes: divider, ped_crossing, boundary
+dropout: 0.1             # dropout in the decoder layers
 bev_segmentation: false  # also a BEV segmentation of the map (logits map_bev_seg, loss term map_seg)

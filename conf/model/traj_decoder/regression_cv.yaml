@@ -5,6 +5,6 @@ defaults:
   - regression
   - _self_
 
-velocity_prior: true
-velocity_input: true
+velocity_prior: true    # modes are residuals from the constant-velocity path
+velocity_input: true    # the MLPs also read the box velocity
 anchors_m: ${loss.motion.anchors_m}  # null unless loss.motion.anchors_m is set

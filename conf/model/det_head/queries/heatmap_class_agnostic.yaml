@@ -5,6 +5,6 @@ defaults:
   - heatmap
   - _self_
 
-upsample: 2
-peak_mode: class_agnostic
-peak_score: every_class
+upsample: 2             # the heatmap on the BEV upsampled this many times (1 m cells)
+peak_mode: class_agnostic # NMS on the max over classes: one query per object
+peak_score: every_class # each class scored by the decoder and that class's heatmap at the cell

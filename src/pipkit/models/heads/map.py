@@ -135,9 +135,12 @@ class MapTRHead(MapHead):
             (last layer) and, with ``bev_segmentation``, ``map_bev_seg (B, num_classes, H_bev, W_bev)``;
             a subclass's :meth:`decode` may add more.
         """
+        # the segmentation first: the order the autograd graph sums the BEV's two gradients in (under
+        # bf16 that order changes the update, so keeping it keeps a trained demo reproducible)
+        seg = self.seg_head(bev) if self.seg_head is not None else None
         out = self.decode(bev)
-        if self.seg_head is not None:
-            out["map_bev_seg"] = self.seg_head(bev)
+        if seg is not None:
+            out["map_bev_seg"] = seg
         return out
 
     def decode(self, bev: torch.Tensor) -> dict[str, torch.Tensor]:
