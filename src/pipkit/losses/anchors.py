@@ -16,6 +16,7 @@ import torch
 from pipkit.data.classes import DYNAMIC_LABELS
 from pipkit.models.bev.grid import inside_bev_range
 from pipkit.models.motion.frame import FRAMES, agent_frame_yaw, rotate_xy
+from pipkit.validation import check_choice
 
 
 def kmeans_anchors(points_m: np.ndarray, k: int, seed: int = 0, iterations: int = 100) -> np.ndarray:
@@ -81,7 +82,8 @@ def symmetric_copies(points_m: np.ndarray, symmetry: str = "none") -> np.ndarray
     if symmetry == "rot4":
         x, y = pts[:, 0], pts[:, 1]
         return np.concatenate([pts, np.stack([-y, x], 1), -pts, np.stack([y, -x], 1)])
-    raise ValueError(f"symmetric_copies: symmetry must be one of {', '.join(SYMMETRIES)}, got {symmetry!r}")
+    check_choice("symmetric_copies: symmetry", symmetry, SYMMETRIES)
+    raise AssertionError(f"symmetry {symmetry!r} is in SYMMETRIES but has no copies")
 
 
 def endpoint_displacements(

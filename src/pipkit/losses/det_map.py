@@ -93,6 +93,7 @@ from pipkit.losses.matching import (
 from pipkit.losses.normalize import global_count
 from pipkit.models.bev.grid import inside_bev_range
 from pipkit.models.heads.velocity import shift_targets
+from pipkit.validation import check_choice
 
 VELOCITY_MAP_TARGETS: tuple[str, ...] = ("centre", "gaussian")
 VELOCITY_MAP_LOSSES: tuple[str, ...] = ("l1", "mse")
@@ -126,9 +127,7 @@ def _with_layers(x: torch.Tensor, ndim_per_layer: int) -> torch.Tensor:
 
 
 def _one_of(name: str, value: str, choices: Sequence[str]) -> str:
-    if value not in choices:
-        raise ValueError(f"{name} must be one of {', '.join(choices)}, got {value!r}")
-    return value
+    return check_choice(name, value, choices)
 
 
 def _positive_numbers(name: str, values: Sequence[float]) -> tuple[float, ...]:

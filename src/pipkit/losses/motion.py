@@ -42,6 +42,7 @@ from pipkit.data.classes import DYNAMIC_LABELS
 from pipkit.data.types import Batch
 from pipkit.losses.normalize import global_count
 from pipkit.models.motion.frame import FRAMES, rotate_xy
+from pipkit.validation import check_choice
 
 
 @dataclass
@@ -206,8 +207,7 @@ FRAME_YAW_KEY = "agent_frame_yaw_rad"
 def check_mode_assignment(mode_assignment: str, anchors_m: torch.Tensor | None, num_modes: int) -> None:
     """ValueError unless ``mode_assignment`` is one of :data:`ASSIGNMENTS` and, for ``"anchor"``,
     ``anchors_m`` is ``(num_modes, 2)`` and finite."""
-    if mode_assignment not in ASSIGNMENTS:
-        raise ValueError(f"mode_assignment must be one of {', '.join(ASSIGNMENTS)}, got {mode_assignment!r}")
+    check_choice("mode_assignment", mode_assignment, ASSIGNMENTS)
     if mode_assignment == "anchor":
         shape = None if anchors_m is None else tuple(anchors_m.shape)
         if shape != (num_modes, 2) or not bool(torch.isfinite(anchors_m).all()):
@@ -276,8 +276,7 @@ def motion_loss(
         anchor_frame: one of :data:`ANCHOR_FRAMES`; ``"agent"`` reads the frame from
             ``extras[FRAME_YAW_KEY]`` (a decoder with ``agent_frame``).
     """
-    if anchor_frame not in ANCHOR_FRAMES:
-        raise ValueError(f"anchor_frame must be one of {', '.join(ANCHOR_FRAMES)}, got {anchor_frame!r}")
+    check_choice("anchor_frame", anchor_frame, ANCHOR_FRAMES)
     frame_yaw = None
     if anchor_frame == "agent":
         if extras is None or FRAME_YAW_KEY not in extras:

@@ -44,6 +44,7 @@ from pipkit.losses.det_map import LAYER_REDUCTIONS, DetLoss, MapLoss
 from pipkit.losses.map_raster import map_segmentation_loss
 from pipkit.losses.motion import ANCHOR_FRAMES, ASSIGNMENTS, check_mode_assignment, motion_loss
 from pipkit.models.output import PIPOutput
+from pipkit.validation import check_choice
 
 TASK_TERMS: dict[str, tuple[str, ...]] = {
     "det": ("det_cls", "det_reg", "det_heatmap", "det_vel_map", "det_vel_shift"),
@@ -195,9 +196,7 @@ class MultiTaskLoss(nn.Module):
 def _check_layer_reduction(value: object) -> str:
     """``loss.layer_reduction`` if it is one of :data:`~pipkit.losses.det_map.LAYER_REDUCTIONS`, else a
     one-line ConfigError naming it."""
-    if value not in LAYER_REDUCTIONS:
-        raise ConfigError(f"loss.layer_reduction must be one of {', '.join(LAYER_REDUCTIONS)}, got {value!r}")
-    return str(value)
+    return str(check_choice("loss.layer_reduction", value, LAYER_REDUCTIONS, error=ConfigError))
 
 
 def _map_segmentation_range(map_head: nn.Module | None, weighted: bool) -> tuple[float, ...] | None:
@@ -242,8 +241,7 @@ def _named_options(group: str) -> Iterator[None]:
 def _anchor_frame(motion: dict[str, Any], decoder: nn.Module | None) -> str:
     """``loss.motion.anchor_frame``, checked against the decoder's frame; a mismatch is a ConfigError."""
     frame = motion.get("anchor_frame", "ego")
-    if frame not in ANCHOR_FRAMES:
-        raise ConfigError(f"loss.motion.anchor_frame must be one of {', '.join(ANCHOR_FRAMES)}, got {frame!r}")
+    check_choice("loss.motion.anchor_frame", frame, ANCHOR_FRAMES, error=ConfigError)
     if motion.get("assignment", "fde") != "anchor":
         if frame != "ego":
             raise ConfigError("loss.motion.anchor_frame=agent needs loss.motion.assignment=anchor")
@@ -268,8 +266,7 @@ def check_motion_options(motion: dict[str, Any], num_modes: int) -> tuple[str, t
     if unknown:
         raise ConfigError(f"loss.motion has unknown keys {unknown}; known: {', '.join(known)}")
     mode = motion.get("assignment", "fde")
-    if mode not in ASSIGNMENTS:
-        raise ConfigError(f"loss.motion.assignment must be one of {', '.join(ASSIGNMENTS)}, got {mode!r}")
+    check_choice("loss.motion.assignment", mode, ASSIGNMENTS, error=ConfigError)
     raw = motion.get("anchors_m")
     if mode != "anchor":
         return mode, None

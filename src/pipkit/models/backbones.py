@@ -39,6 +39,7 @@ from torch import nn
 from pipkit.bases import Backbone
 from pipkit.errors import ConfigError
 from pipkit.registry import register
+from pipkit.validation import check_choice
 
 STAGE_STRIDES: dict[str, int] = {"layer1": 4, "layer2": 8, "layer3": 16, "layer4": 32}
 """Output stride of each ResNet stage."""
@@ -165,8 +166,7 @@ def _fpn_top_down(lateral: nn.ModuleList, smooth: nn.ModuleList, stage_feats: li
 
 
 def _level_strides(num_levels: int, max_stride: int) -> tuple[int, ...]:
-    if max_stride not in STAGE_STRIDES.values():
-        raise ConfigError(f"backbone max_stride must be one of 4, 8, 16, 32, got {max_stride}")
+    check_choice("backbone max_stride", max_stride, sorted(STAGE_STRIDES.values()), error=ConfigError)
     strides = tuple(max_stride // 2**k for k in range(num_levels - 1, -1, -1))
     if num_levels < 1 or strides[0] < 4:
         raise ConfigError(

@@ -23,6 +23,7 @@ from pipkit.data.types import Batch
 from pipkit.errors import ConfigError, DataError
 from pipkit.models.motion.interactor import MAP_SOURCES
 from pipkit.models.output import MotionContext, PIPOutput
+from pipkit.validation import check_choice
 
 MODEL_SIZES = ("num_cameras", "num_history_frames", "history_stride", "num_modes", "num_future_steps")
 
@@ -87,8 +88,7 @@ class PIP(nn.Module):
         num_heads: int = 8,
     ) -> None:
         super().__init__()
-        if map_source not in MAP_SOURCES:
-            raise ConfigError(f"model.map_source must be one of {', '.join(MAP_SOURCES)}, got '{map_source}'")
+        check_choice("model.map_source", map_source, MAP_SOURCES, error=ConfigError)
         check_model_sizes({"num_cameras": num_cameras, "num_history_frames": num_history_frames,
                            "history_stride": history_stride, "num_modes": num_modes,
                            "num_future_steps": num_future_steps})

@@ -18,6 +18,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from pipkit.validation import check_choice
+
 
 def first_samples(complete_history: Sequence[bool], num: int) -> list[int]:
     """The first ``num`` indices of the split, whatever their history."""
@@ -54,8 +56,7 @@ PICTURE_SAMPLES: dict[str, Callable[[Sequence[bool], int], list[int]]] = {
 def picture_samples(rule: str, complete_history: Sequence[bool], num: int) -> list[int]:
     """The indices that ``rule`` (a key of :data:`PICTURE_SAMPLES`) picks; an unknown rule is a
     ValueError naming the options."""
-    if rule not in PICTURE_SAMPLES:
-        raise ValueError(f"picture_samples must be one of {', '.join(PICTURE_SAMPLES)}, got {rule!r}")
+    check_choice("picture_samples", rule, PICTURE_SAMPLES)
     return PICTURE_SAMPLES[rule](complete_history, num)
 
 

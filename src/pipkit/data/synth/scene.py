@@ -3,6 +3,7 @@ write the sensor files and return the scene's table rows (nuScenes schema)."""
 
 from __future__ import annotations
 
+import datetime
 import functools
 import math
 from dataclasses import dataclass
@@ -41,6 +42,9 @@ from pipkit.geometry import quat_from_yaw, se3
 BASE_TIMESTAMP_US = 1_533_000_000_000_000
 SCENE_SPACING_US = 1_000_000_000
 VISIBILITY_LEVELS = (("1", "v0-40", 0.4), ("2", "v40-60", 0.6), ("3", "v60-80", 0.8), ("4", "v80-100", 1.01))
+
+LOG_DATE = datetime.date(2018, 8, 1)
+"""The ``date_captured`` of every synthetic log (the devkit reads it; any fixed date would do)."""
 
 
 @dataclass(frozen=True)
@@ -260,7 +264,7 @@ def generate_scene(cfg: SynthConfig, plan: ScenePlan, root: str) -> dict[str, li
         _frame(rows, cfg, plan, tracks, k, ctx)
     rows.link_annotations(cfg, plan, tracks)
     rows.tables["log"].append({"token": log_tok, "logfile": f"synth-{cfg.seed}-{plan.name}", "vehicle": "synth-ego",
-                               "date_captured": "2018-08-01", "location": plan.location})
+                               "date_captured": LOG_DATE.isoformat(), "location": plan.location})
     heading = np.unwrap(tracks.yaw[0])
     turn = math.degrees(float(heading[-1] - heading[0]))
     rows.tables["scene"].append({

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from pipkit.errors import DataError
+from pipkit.validation import check_choice
 
 ABSENT_CLASS_MODES: tuple[str, ...] = ("zero", "skip")
 """What a class without any GT gets: ``"zero"``, AP 0 counted in the means (MapTR's reported
@@ -147,9 +148,7 @@ def curve_from_records(tp: np.ndarray, order: np.ndarray) -> tuple[np.ndarray, n
 
 
 def check_absent_mode(mode: str) -> str:
-    if mode not in ABSENT_CLASS_MODES:
-        raise ValueError(f"absent_classes must be one of {ABSENT_CLASS_MODES}, got {mode!r}")
-    return mode
+    return check_choice("absent_classes", mode, ABSENT_CLASS_MODES)
 
 
 def mark_absent(ap: np.ndarray, num_gt: np.ndarray, mode: str) -> np.ndarray:

@@ -74,6 +74,7 @@ from torch import nn
 from pipkit.bases import MapEncoder, MapFilter
 from pipkit.errors import ConfigError
 from pipkit.models.motion.frame import to_agent_frame
+from pipkit.validation import check_choice
 
 MAP_SOURCES = ("predicted", "gt")
 """What the interactor reads: the map head's instances, or the batch's GT (HD) map elements."""
@@ -204,8 +205,7 @@ class MotionInteractor(nn.Module):
         dropout: float = 0.0,
     ) -> None:
         super().__init__()
-        if map_source not in MAP_SOURCES:
-            raise ConfigError(f"model.map_source must be one of {', '.join(MAP_SOURCES)}, got '{map_source}'")
+        check_choice("model.map_source", map_source, MAP_SOURCES, error=ConfigError)
         c = int(embed_dims)
         self.embed_dims, self.num_modes = c, int(num_modes)
         self.agent_wise_normalization = bool(agent_wise_normalization)
