@@ -7,7 +7,15 @@ import math
 import pytest
 
 from pipkit.errors import ConfigError
-from pipkit.validation import check_choice, check_finite, check_positive, check_positive_int, check_range
+from pipkit.validation import (
+    check_bool,
+    check_choice,
+    check_finite,
+    check_nonnegative_int,
+    check_positive,
+    check_positive_int,
+    check_range,
+)
 
 
 def test_choice_returns_the_value_and_names_option_choices_and_value_when_refused() -> None:
@@ -61,3 +69,23 @@ def test_positive_int_refuses(value: object) -> None:
 
 def test_positive_int_accepts_an_integral_float() -> None:
     assert check_positive_int("n", 4.0) == 4
+
+
+@pytest.mark.parametrize("value", [1, "true", None], ids=["int", "string", "none"])
+def test_bool_refuses_what_is_not_a_bool(value: object) -> None:
+    with pytest.raises(ValueError, match=r"^data.lidar_depth must be true or false, got "):
+        check_bool("data.lidar_depth", value)
+
+
+def test_bool_returns_the_bool() -> None:
+    assert check_bool("x", False) is False
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, True, "0"], ids=["negative", "fraction", "bool", "string"])
+def test_nonnegative_int_refuses(value: object) -> None:
+    with pytest.raises(ValueError, match="n must be an integer >= 0"):
+        check_nonnegative_int("n", value)
+
+
+def test_nonnegative_int_accepts_zero() -> None:
+    assert check_nonnegative_int("n", 0) == 0

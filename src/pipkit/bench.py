@@ -37,7 +37,7 @@ from pipkit.errors import ConfigError, PipkitError
 from pipkit.geometry import rig_img_from_ego
 from pipkit.models.output import PIPOutput
 from pipkit.models.postprocess import postprocess
-from pipkit.validation import check_positive_int, check_range
+from pipkit.validation import check_nonnegative_int, check_positive_int
 
 STAGES = ("backbone", "bev_encoder", "det_head", "map_head", "motion", "postprocess")
 """The timed stages, in the order PIP.forward runs them; ``total`` is their end-to-end sum."""
@@ -163,8 +163,7 @@ def run_bench(model, batch: Batch, post_cfg: Mapping[str, Any], device: torch.de
               warmup: int) -> BenchResult:
     """Time ``repeats`` staged passes and ``repeats`` plain passes (after ``warmup`` of each)."""
     check_positive_int("repeats", repeats, error=ConfigError)
-    if int(check_range("warmup", warmup, 0.0, error=ConfigError)) != warmup:
-        raise ConfigError(f"warmup must be an integer >= 0, got {warmup!r}")
+    check_nonnegative_int("warmup", warmup, error=ConfigError)
     model.eval()
     runs: dict[str, list[float]] = {name: [] for name in (*STAGES, "total")}
     plain: list[float] = []

@@ -66,6 +66,20 @@ def check_positive(name: str, value: object, error: type[Exception] = ValueError
     return check_range(name, value, 0.0, None, low_open=True, error=error)
 
 
+def check_bool(name: str, value: object, error: type[Exception] = ValueError) -> bool:
+    """``value`` if it is a bool (``true`` / ``false`` in a config), else one line naming the option."""
+    if not isinstance(value, bool):
+        raise error(f"{name} must be true or false, got {value!r}")
+    return value
+
+
+def check_nonnegative_int(name: str, value: object, error: type[Exception] = ValueError) -> int:
+    """``value`` if it is an integer >= 0 (a bool or a float with a fraction is not)."""
+    if isinstance(value, bool) or not isinstance(value, Real) or int(value) != value or value < 0:
+        raise error(f"{name} must be an integer >= 0, got {value!r}")
+    return int(value)
+
+
 def check_positive_int(name: str, value: object, error: type[Exception] = ValueError) -> int:
     """``value`` if it is an integer > 0 (a bool or a float with a fraction is not)."""
     if isinstance(value, bool) or not isinstance(value, Real) or int(value) != value or value <= 0:

@@ -11,7 +11,7 @@ from pipkit.commands.build import build_datamodule, build_module, build_trainer
 from pipkit.commands.checkpoint import resolve_ckpt
 from pipkit.commands.common import container, original_cwd, task_overrides, write_json_atomic
 from pipkit.errors import ConfigError, PipkitError
-from pipkit.validation import check_choice
+from pipkit.validation import check_choice, check_nonnegative_int
 
 
 def train(cfg: DictConfig) -> None:
@@ -107,8 +107,7 @@ def _check_picture_options(cfg: DictConfig) -> None:
     if not cfg.predict_after_fit:
         return
     check_choice("picture_samples", cfg.picture_samples, PICTURE_SAMPLES, error=ConfigError)
-    if not (isinstance(cfg.num_pictures, int) and cfg.num_pictures >= 0):
-        raise ConfigError(f"num_pictures must be an integer >= 0, got {cfg.num_pictures}")
+    check_nonnegative_int("num_pictures", cfg.num_pictures, error=ConfigError)
 
 
 def _check_depth_options(cfg: DictConfig) -> None:

@@ -38,6 +38,7 @@ import numpy as np
 from pipkit.config import dataclass_from_node, is_finite_number
 from pipkit.errors import ConfigError
 from pipkit.geometry import wrap_angle
+from pipkit.validation import check_bool
 
 
 def yaw_se3(yaw_rad: float) -> np.ndarray:
@@ -97,8 +98,7 @@ class BevRotation:
             if not ok:
                 raise ConfigError(f"data.bev_rotation.{name} must be a number in [0, {high:g}], got {value!r}")
             object.__setattr__(self, name, float(value))
-        if not isinstance(self.warp_images, bool):
-            raise ConfigError(f"data.bev_rotation.warp_images must be true or false, got {self.warp_images!r}")
+        check_bool("data.bev_rotation.warp_images", self.warp_images, error=ConfigError)
 
     @classmethod
     def from_config(cls, value: BevRotation | Mapping[str, Any] | None) -> BevRotation:

@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from pipkit.errors import ConfigError, DataFileError
+from pipkit.validation import check_bool
 
 LIDAR_POINT_FIELDS = 5
 """Floats per point of a nuScenes LIDAR_TOP ``.pcd.bin``: x, y, z, intensity, ring."""
@@ -31,9 +32,7 @@ DEPTH_UVD_COLUMNS: tuple[str, ...] = ("camera", "u_px", "v_px", "depth_m")
 
 def check_lidar_depth(value: object) -> bool:
     """``data.lidar_depth`` checked: a bool, else a ConfigError naming the key."""
-    if not isinstance(value, bool):
-        raise ConfigError(f"data.lidar_depth must be true or false, got {value!r}")
-    return value
+    return check_bool("data.lidar_depth", value, error=ConfigError)
 
 
 def read_lidar_points(path: str | Path) -> np.ndarray:

@@ -93,7 +93,7 @@ from pipkit.losses.matching import (
 from pipkit.losses.normalize import global_count
 from pipkit.models.bev.grid import inside_bev_range
 from pipkit.models.heads.velocity import shift_targets
-from pipkit.validation import check_choice
+from pipkit.validation import check_choice, check_nonnegative_int
 
 VELOCITY_MAP_TARGETS: tuple[str, ...] = ("centre", "gaussian")
 VELOCITY_MAP_LOSSES: tuple[str, ...] = ("l1", "mse")
@@ -277,10 +277,7 @@ class DetLoss(nn.Module):
         self.velocity_map_target = _one_of("velocity_map_target", velocity_map_target, VELOCITY_MAP_TARGETS)
         self.velocity_map_loss_kind = _one_of("velocity_map_loss", velocity_map_loss, VELOCITY_MAP_LOSSES)
         self.velocity_shift = dict(velocity_shift) if velocity_shift else None
-        if isinstance(velocity_shift_window, bool) or not isinstance(velocity_shift_window, int) \
-                or velocity_shift_window < 0:
-            raise ValueError(f"loss.det.velocity_shift_window must be an integer >= 0, got {velocity_shift_window!r}")
-        self.velocity_shift_window = velocity_shift_window
+        self.velocity_shift_window = check_nonnegative_int("loss.det.velocity_shift_window", velocity_shift_window)
         self.heading_symmetric = bool(heading_symmetric)
         self.gt_in_bev_range = bool(gt_in_bev_range)
         if len(code_weights) != 10:

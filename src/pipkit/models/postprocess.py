@@ -16,7 +16,7 @@ import torch
 
 from pipkit.errors import ConfigError
 from pipkit.models.output import PIPOutput, cumulate
-from pipkit.validation import check_positive
+from pipkit.validation import check_bool, check_positive
 
 POSTPROCESS_DEFAULTS: dict[str, Any] = {"max_agents": 100, "max_map_elements": 50, "nms_radius_m": 0.0,
                                         "nms_class_agnostic": False, "heading_from_velocity_mps": None}
@@ -39,8 +39,7 @@ def postprocess_options(options: Mapping[str, Any] | None, overrides: Mapping[st
     if isinstance(radius, bool) or not isinstance(radius, int | float) or not math.isfinite(radius) or radius < 0:
         raise ConfigError(f"postprocess.nms_radius_m must be a distance >= 0 (m; 0 = off), got {radius!r}")
     merged["nms_radius_m"] = float(radius)
-    if not isinstance(merged["nms_class_agnostic"], bool):
-        raise ConfigError(f"postprocess.nms_class_agnostic must be true or false, got {merged['nms_class_agnostic']!r}")
+    check_bool("postprocess.nms_class_agnostic", merged["nms_class_agnostic"], error=ConfigError)
     if merged["heading_from_velocity_mps"] is not None:
         merged["heading_from_velocity_mps"] = check_positive("postprocess.heading_from_velocity_mps",
                                                              merged["heading_from_velocity_mps"], error=ConfigError)

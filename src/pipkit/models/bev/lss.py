@@ -42,6 +42,7 @@ from pipkit.bases import BEVEncoder
 from pipkit.errors import ConfigError
 from pipkit.models.bev.grid import check_bev_grid, ego_xy_to_cell, warp_bev
 from pipkit.registry import register
+from pipkit.validation import check_bool
 
 
 def _check_common(
@@ -345,9 +346,7 @@ class LSSEncoder(LiftedBEVEncoder):
         self.register_buffer("depths_m", depth_bin_centers(bins).float(), persistent=False)
         self.num_depth_bins = int(self.depths_m.numel())
         self.depth_head = nn.Conv2d(self.embed_dims, self.num_depth_bins + self.lift_channels, 1)
-        if not isinstance(depth_supervision, bool):
-            raise ValueError(f"lss: depth_supervision must be true or false, got {depth_supervision!r}")
-        self.predicts_depth = depth_supervision
+        self.predicts_depth = check_bool("lss: depth_supervision", depth_supervision)
 
     def depth_and_context(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(M, C, h, w)`` -> depth logits ``(M, D, h, w)`` (softmax over D: the depth distribution)

@@ -37,7 +37,7 @@ from torch import nn
 from pipkit.bases import DetQueryInit
 from pipkit.models.heads.common import bias_for_prior, inverse_sigmoid
 from pipkit.registry import register
-from pipkit.validation import check_choice, check_positive_int
+from pipkit.validation import check_choice, check_nonnegative_int, check_positive_int
 
 PEAK_MODES: tuple[str, ...] = ("per_class", "class_agnostic")
 PEAK_SCORES: tuple[str, ...] = ("peak_class", "every_class")
@@ -65,9 +65,7 @@ class QueryStart(NamedTuple):
 
 
 def _check_aux(num_aux_queries: int, aux_repeat: int) -> tuple[int, int]:
-    if isinstance(num_aux_queries, bool) or not isinstance(num_aux_queries, int) or num_aux_queries < 0:
-        raise ValueError(f"num_aux_queries must be an integer >= 0, got {num_aux_queries!r}")
-    return num_aux_queries, check_positive_int("aux_repeat", aux_repeat)
+    return check_nonnegative_int("num_aux_queries", num_aux_queries), check_positive_int("aux_repeat", aux_repeat)
 
 
 def max_peaks(num_classes: int, bev_shape: Sequence[int], mode: str) -> int:

@@ -35,7 +35,7 @@ from pipkit.bases import DetVelocity
 from pipkit.models.heads.velocity import CostVolumeVelocity, dilated_conv_head
 from pipkit.models.ops.correlation import correlation_shifts, local_correlation
 from pipkit.registry import register
-from pipkit.validation import check_positive, check_range
+from pipkit.validation import check_bool, check_positive, check_range
 
 
 class VelocityMap(NamedTuple):
@@ -107,12 +107,6 @@ def velocity_from_track(
     return torch.cat([boxes[..., :8], torch.where(use[..., None], tracked.to(velocity.dtype), velocity)], dim=-1)
 
 
-def _check_bool(name: str, value: object) -> bool:
-    if not isinstance(value, bool):
-        raise ValueError(f"{name} must be true or false, got {value!r}")
-    return value
-
-
 @register("det_velocity", "none")
 class NoVelocityMap(DetVelocity):
     """No velocity part: each box's velocity is its own regression (BEVFormer).
@@ -146,8 +140,8 @@ class DenseVelocityMap(DetVelocity):
     def __init__(self, embed_dims: int, bev_range_m: Sequence[float], *, history: bool = False,
                  correlation_radius: int = 0, from_map: bool = True) -> None:
         super().__init__()
-        self.needs_history_bev = _check_bool("history", history)
-        self.from_map = _check_bool("from_map", from_map)
+        self.needs_history_bev = check_bool("history", history)
+        self.from_map = check_bool("from_map", from_map)
         radius = int(check_range("correlation_radius", correlation_radius, 0))
         if radius != correlation_radius or (radius and not history):
             raise ValueError(f"correlation_radius must be an integer >= 0 and needs history=true, got "
@@ -184,7 +178,7 @@ class CostVolumeVelocityMap(DetVelocity):
     def __init__(self, embed_dims: int, bev_range_m: Sequence[float], *, radius: int, frame_interval_s: float,
                  from_map: bool = True) -> None:
         super().__init__()
-        self.from_map = _check_bool("from_map", from_map)
+        self.from_map = check_bool("from_map", from_map)
         self.map_head = CostVolumeVelocity(embed_dims, radius, frame_interval_s, bev_range_m)
         self.shift_window = ShiftWindow(self.map_head.radius, self.map_head.frame_interval_s)
 
