@@ -60,7 +60,7 @@ def load_checkpoint(path: str) -> LoadedCheckpoint:
 @torch.no_grad()
 def predict(model: Any, batch: Batch, options: Mapping[str, Any] | None = None) -> list[Predictions]:
     """``model`` on ``batch`` without gradients, post-processed with ``options`` (``max_agents``,
-    ``max_map_elements``, ``nms_radius_m``, ``nms_class_agnostic``; missing keys: the defaults, checked):
+    ``max_map_elements``, ``nms_radius_m``, ``nms_class_agnostic``, ``heading_from_velocity_mps``; missing keys: the defaults, checked):
     one Predictions per sample, in the current ego frame."""
     return postprocess(model(batch), batch.meta, **postprocess_options(container(options) or {}))
 
