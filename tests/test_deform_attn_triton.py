@@ -163,14 +163,14 @@ def test_interpreted_the_dispatcher_takes_the_reference_on_cpu_unless_fused_is_f
     interpreter) and gives the reference's output; ``reference`` runs the reference; each block restores
     the previous setting."""
     values, loc, weights = make_inputs([(3, 4)], n=1, q=3, p=2)
-    assert get_deform_attn_impl() == "auto"
-    auto = multi_scale_deformable_attention(values, loc, weights)
-    with deform_attn_impl("fused"):
-        fused = multi_scale_deformable_attention(values, loc, weights)
-        with deform_attn_impl("reference"):
-            forced_ref = multi_scale_deformable_attention(values, loc, weights)
-        assert get_deform_attn_impl() == "fused"
-    assert get_deform_attn_impl() == "auto"
+    with deform_attn_impl("auto"):
+        auto = multi_scale_deformable_attention(values, loc, weights)
+        with deform_attn_impl("fused"):
+            fused = multi_scale_deformable_attention(values, loc, weights)
+            with deform_attn_impl("reference"):
+                forced_ref = multi_scale_deformable_attention(values, loc, weights)
+            assert get_deform_attn_impl() == "fused"
+        assert get_deform_attn_impl() == "auto"
     assert FUSED_OP not in auto.grad_fn.name() and FUSED_OP not in forced_ref.grad_fn.name()
     assert FUSED_OP in fused.grad_fn.name()
     torch.testing.assert_close(fused, auto, rtol=1e-5, atol=1e-6)
@@ -178,15 +178,27 @@ def test_interpreted_the_dispatcher_takes_the_reference_on_cpu_unless_fused_is_f
 
 
 def test_a_bad_setting_is_one_line_naming_the_option() -> None:
-    """A value outside auto / reference / fused: one line naming the option, from the setter and from the
-    model's config key (PIP checks it before building anything); the setting stays as it was."""
+    """A value outside auto / reference / fused is one line naming the option; the setting stays as it was."""
+    before = get_deform_attn_impl()
     with pytest.raises(ValueError, match=r"^deform_attn_impl must be one of auto, reference, fused, got 'cuda'$"):
         set_deform_attn_impl("cuda")
-    from pipkit.models.pip import PIP
+    assert get_deform_attn_impl() == before
 
-    with pytest.raises(ConfigError, match=r"^model.deform_attn_impl must be one of auto, reference, fused, got 'x'$"):
-        PIP({}, {}, None, None, {}, {}, None, deform_attn_impl="x")
-    assert get_deform_attn_impl() == "auto"
+
+def test_the_setting_starts_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``$PIPKIT_DEFORM_ATTN_IMPL`` is the setting's start (unset or empty: auto); a bad value is a ConfigError
+    naming the variable at the first use, not at import."""
+    monkeypatch.setenv(deform_attn.IMPL_ENV, "reference")
+    assert deform_attn.impl_from_environment() == "reference"
+    monkeypatch.setenv(deform_attn.IMPL_ENV, "")
+    assert deform_attn.impl_from_environment() == "auto"
+    monkeypatch.delenv(deform_attn.IMPL_ENV)
+    assert deform_attn.impl_from_environment() == "auto"
+    monkeypatch.setitem(deform_attn._setting, "impl", "triton")  # as read from PIPKIT_DEFORM_ATTN_IMPL=triton
+    monkeypatch.setitem(deform_attn._setting, "checked", False)
+    message = r"^PIPKIT_DEFORM_ATTN_IMPL must be one of auto, reference, fused, got 'triton'$"
+    with pytest.raises(ConfigError, match=message):
+        multi_scale_deformable_attention(*make_inputs([(2, 2)], n=1, q=1, p=1))
 
 
 def test_fused_on_cpu_without_the_interpreter_says_what_it_needs() -> None:
@@ -297,17 +309,19 @@ def test_interpreted_bev_sized_heads_match_the_reference(interpreter: None) -> N
 
 def test_the_setting_is_process_wide_and_restored() -> None:
     """The context manager restores the previous choice even when its block raises."""
+    before = get_deform_attn_impl()
     with pytest.raises(KeyError), deform_attn_impl("reference"):
         assert deform_attn.get_deform_attn_impl() == "reference"
         raise KeyError("inside")
-    assert get_deform_attn_impl() == "auto"
+    assert get_deform_attn_impl() == before
 
 
 def run_interpreted_cases(tmp_path: Path, marker: str) -> list[str]:
     """Run this file's interpreted cases of the ``marker`` tier in a pytest subprocess with
     TRITON_INTERPRET=1; the names that passed (failing if any failed, errored or skipped)."""
     report = tmp_path / "interpreted.xml"
-    env = {**os.environ, "TRITON_INTERPRET": "1", "OMP_NUM_THREADS": "1"}  # tiny tensors: one thread is as fast
+    env = {**os.environ, "TRITON_INTERPRET": "1", "OMP_NUM_THREADS": "1"}
+    env.pop(deform_attn.IMPL_ENV, None)  # tiny tensors: one thread is as fast
     cmd = [sys.executable, "-m", "pytest", __file__, "-q", "-p", "no:randomly", "-p", "no:xdist", "-p",
            "no:cacheprovider", "-m", marker, "-k", INTERPRETED, f"--junitxml={report}"]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)

@@ -24,4 +24,3 @@ agent_wise_normalization: true   # PE input p_M - p_A; with map_source=gt also V
 motion_map_interaction: true # the motion-map cross-attention (false: the paper's "w/o interaction" row)
 interaction_pe: true    # the interaction positional encoding of p_M - p_A (false: the "interaction" row)
 map_source: predicted    # predicted | gt (the HD-map row of the paper's Table 2: the GT map, normalized and filtered per agent, into VectorNet)
-deform_attn_impl: auto   # auto | reference | fused: the deformable attention's implementation, process-wide; auto = the fused Triton op for CUDA tensors, the grid_sample reference otherwise (docs/model.md)

@@ -22,7 +22,6 @@ from pipkit.data.classes import MAP_CLASSES
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError, DataError
 from pipkit.models.motion.interactor import MAP_SOURCES
-from pipkit.models.ops.deform_attn import set_deform_attn_impl
 from pipkit.models.output import MotionContext, PIPOutput
 from pipkit.validation import check_choice
 
@@ -63,8 +62,6 @@ class PIP(nn.Module):
             normalized copy with VectorNet (the table in :mod:`pipkit.models.motion.interactor`);
             the map head still trains if present.
         num_heads: attention heads of the interactor.
-        deform_attn_impl: ``auto`` | ``reference`` | ``fused``, the process-wide implementation of the
-            deformable attention, set here (see :mod:`pipkit.models.ops.deform_attn`).
     """
 
     def __init__(
@@ -89,11 +86,9 @@ class PIP(nn.Module):
         motion_map_interaction: bool = True,
         map_source: str = "predicted",
         num_heads: int = 8,
-        deform_attn_impl: str = "auto",
     ) -> None:
         super().__init__()
         check_choice("model.map_source", map_source, MAP_SOURCES, error=ConfigError)
-        set_deform_attn_impl(deform_attn_impl, option="model.deform_attn_impl", error=ConfigError)
         check_model_sizes({"num_cameras": num_cameras, "num_history_frames": num_history_frames,
                            "history_stride": history_stride, "num_modes": num_modes,
                            "num_future_steps": num_future_steps})

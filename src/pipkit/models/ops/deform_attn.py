@@ -5,36 +5,50 @@ extension, the same code on CPU and GPU, autograd for the backward pass. It is t
 definition the fused op is tested against.
 
 :func:`multi_scale_deformable_attention`, what the model calls, picks an implementation by one
-process-wide setting, :data:`IMPLEMENTATIONS`:
+process-wide setting, one of :data:`IMPLEMENTATIONS`:
 
 - ``auto`` (the default): the fused Triton op (:mod:`pipkit.models.ops.msda_triton`) for CUDA tensors
   when Triton imports (it ships with the CUDA wheels of torch), the reference otherwise;
-- ``reference``: always the reference (e.g. to compare or to rule the fused op out);
-- ``fused``: always the fused op (on CPU tensors it runs under Triton's interpreter,
-  ``TRITON_INTERPRET=1``, which is how the tests check it without a GPU).
+- ``reference``: always the reference (to compare, or to rule the fused op out);
+- ``fused``: always the fused op (on CPU tensors only under Triton's interpreter, which is how the
+  tests check it without a GPU).
 
-Why process-wide and not an argument: the op is a free function called from several modules (the
-BEVFormer encoder's temporal and spatial attention, the heads' deformable cross-attention), so a
-per-module option would thread through each constructor and config for a choice that is about the
-machine, not the model. Configs set it with ``model.deform_attn_impl`` (applied when
-:class:`~pipkit.models.pip.PIP` is built, so the last model built wins); code switches it around
-calls with the :func:`deform_attn_impl` context manager, e.g. a benchmark alternating the two.
-``torch.compile`` reads the setting while tracing and guards on it, so changing it recompiles.
+The setting starts from the environment variable ``PIPKIT_DEFORM_ATTN_IMPL`` (unset: ``auto``), so
+that every command and the processes it starts (DDP ranks, loader workers) agree, e.g.
+``PIPKIT_DEFORM_ATTN_IMPL=reference pipkit train ...``; code switches it around calls with the
+:func:`deform_attn_impl` context manager (a benchmark alternating the two) or
+:func:`set_deform_attn_impl`. Why not a ``model.*`` config key or a constructor argument: the choice
+is about the machine, not the model. A ``model.*`` key is saved with a checkpoint and
+``eval`` / ``predict`` / ``bench`` refuse an override that differs from it, so one run's choice would
+stay frozen into its checkpoints; and the op is a free function called from several modules (the
+BEVFormer encoder's temporal and spatial attention, the heads' deformable cross-attention), so an
+argument would thread through each constructor and config. ``torch.compile`` reads the setting while
+tracing and guards on it: changing it recompiles.
 """
 
 from __future__ import annotations
 
 import functools
+import os
 from collections.abc import Iterator
 from contextlib import contextmanager
 
 import torch
 import torch.nn.functional as F
 
+from pipkit.errors import ConfigError
 from pipkit.validation import check_choice
 
 IMPLEMENTATIONS = ("auto", "reference", "fused")
-_setting = {"impl": "auto"}
+IMPL_ENV = "PIPKIT_DEFORM_ATTN_IMPL"
+
+
+def impl_from_environment() -> str:
+    """``$PIPKIT_DEFORM_ATTN_IMPL`` as it is set (``auto`` when unset or empty), not yet checked."""
+    return os.environ.get(IMPL_ENV, "") or "auto"
+
+
+_setting = {"impl": impl_from_environment(), "checked": False}  # the environment's value is checked at first use
 
 
 @functools.cache
@@ -47,29 +61,35 @@ def triton_available() -> bool:
     return True
 
 
-def set_deform_attn_impl(impl: str, *, option: str = "deform_attn_impl", error: type[Exception] = ValueError) -> str:
-    """Make ``impl`` (one of :data:`IMPLEMENTATIONS`) the process-wide choice; returns the previous one.
-
-    ``option`` and ``error`` name the setting in the one-line error for a bad value (the model passes
-    ``model.deform_attn_impl`` and ``ConfigError``); ``fused`` without Triton fails here, not at the
-    first batch.
-    """
+def _check_impl(option: str, impl: object, error: type[Exception]) -> str:
+    """``impl`` if it is one of :data:`IMPLEMENTATIONS` that can run here, else one line naming ``option``."""
     check_choice(option, impl, IMPLEMENTATIONS, error=error)
     if impl == "fused" and not triton_available():
         raise error(f"{option}=fused needs Triton, which does not import here; use auto or reference")
-    previous = _setting["impl"]
+    return str(impl)
+
+
+def get_deform_attn_impl() -> str:
+    """The current process-wide choice, one of :data:`IMPLEMENTATIONS`; a bad ``$PIPKIT_DEFORM_ATTN_IMPL``
+    is a :class:`~pipkit.errors.ConfigError` naming the variable, here at its first use."""
+    if not _setting["checked"]:
+        _check_impl(IMPL_ENV, _setting["impl"], ConfigError)
+        _setting["checked"] = True
+    return _setting["impl"]
+
+
+def set_deform_attn_impl(impl: str) -> str:
+    """Make ``impl`` (one of :data:`IMPLEMENTATIONS`) the process-wide choice; returns the previous one.
+    A bad value is one ``ValueError`` line naming ``deform_attn_impl``; ``fused`` without Triton fails here."""
+    _check_impl("deform_attn_impl", impl, ValueError)
+    previous = get_deform_attn_impl()
     _setting["impl"] = impl
     return previous
 
 
-def get_deform_attn_impl() -> str:
-    """The current process-wide choice, one of :data:`IMPLEMENTATIONS`."""
-    return _setting["impl"]
-
-
 @contextmanager
 def deform_attn_impl(impl: str) -> Iterator[None]:
-    """Use ``impl`` inside the block and restore the previous choice after it."""
+    """Use ``impl`` inside the block and restore the previous choice after it, also when it raises."""
     previous = set_deform_attn_impl(impl)
     try:
         yield
@@ -79,7 +99,7 @@ def deform_attn_impl(impl: str) -> Iterator[None]:
 
 def uses_fused(value: torch.Tensor) -> bool:
     """Whether :func:`multi_scale_deformable_attention` takes the fused op for a value on ``value``'s device."""
-    impl = _setting["impl"]
+    impl = get_deform_attn_impl()
     if impl == "auto":
         return value.is_cuda and triton_available()
     return impl == "fused"
