@@ -307,6 +307,27 @@ def test_interpreted_bev_sized_heads_match_the_reference(interpreter: None) -> N
     assert_matches_reference(values, loc, weights, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
+def test_interpreted_the_custom_ops_pass_torch_library_opcheck(interpreter: None) -> None:
+    """``torch.library.opcheck`` of both ops (schema, autograd registration, the fake implementations' shapes
+    and strides against the real ones, AOT dispatch), with contiguous and with transposed-copy locations."""
+    gen = torch.Generator().manual_seed(2)
+    value = torch.randn(1, 3 * 4 + 2 * 2, 2, 3, generator=gen, requires_grad=True)  # levels 3 x 4 and 2 x 2
+    loc = torch.rand(1, 3, 2, 2, 2, 2, generator=gen, requires_grad=True)
+    strided = loc.detach().transpose(1, 2).contiguous().transpose(1, 2).requires_grad_()
+    weights = torch.rand(1, 3, 2, 2, 2, generator=gen, requires_grad=True)
+    grad_out = torch.randn(1, 3, 6, generator=gen)
+    cases = [
+        (torch.ops.pipkit.msda_forward.default, (value, [3, 4, 2, 2], loc, weights)),
+        (torch.ops.pipkit.msda_forward.default, (value, [3, 4, 2, 2], strided, weights)),
+        (torch.ops.pipkit.msda_backward.default, (grad_out, value.detach(), [3, 4, 2, 2], loc.detach(),
+                                                  weights.detach())),
+    ]
+    for op, args in cases:
+        results = torch.library.opcheck(op, args)
+        assert results and all(r == "SUCCESS" for r in results.values()), results
+
+
 def test_the_setting_is_process_wide_and_restored() -> None:
     """The context manager restores the previous choice even when its block raises."""
     before = get_deform_attn_impl()

@@ -216,16 +216,16 @@ def msda_forward(
     _check(value, spatial_shapes, sampling_locations, attention_weights)
     n, s, m, d = value.shape
     q, num_levels, num_points = sampling_locations.shape[1], sampling_locations.shape[3], sampling_locations.shape[4]
-    out = value.new_empty((n, q, m, d))
+    out = value.new_empty((n, q, m * d))  # contiguous: (N, Q, M, D) in memory
     if out.numel() == 0:
-        return out.view(n, q, m * d)
+        return out
     block_q, block_d = _blocks(q, d)
     grid = (triton.cdiv(q, block_q), n * m)
     _launchable(_msda_forward_kernel, value.device)[grid](
         value.contiguous(), _shapes_tensor(tuple(spatial_shapes), value.device), sampling_locations.contiguous(),
         attention_weights.contiguous(), out, q, s, m, d, num_levels, num_points, BLOCK_Q=block_q, BLOCK_D=block_d,
     )
-    return out.view(n, q, m * d)
+    return out
 
 
 @msda_forward.register_fake
@@ -262,7 +262,9 @@ def msda_backward(
 
 @msda_backward.register_fake
 def _msda_backward_fake(grad_out, value, spatial_shapes, sampling_locations, attention_weights):
-    return torch.empty_like(value), torch.empty_like(sampling_locations), torch.empty_like(attention_weights)
+    # contiguous, as the real gradients are whatever the inputs' strides (the compiler trusts these)
+    return (value.new_empty(value.shape), sampling_locations.new_empty(sampling_locations.shape),
+            attention_weights.new_empty(attention_weights.shape))
 
 
 def _setup_context(ctx, inputs, output) -> None:
