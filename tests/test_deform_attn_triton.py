@@ -130,13 +130,21 @@ def test_interpreted_points_outside_and_across_the_border(interpreter: None) -> 
     assert (out[0, 4:].abs().sum(-1) > 0).all() and (grad_loc[0, 4:10].abs().sum(-1) > 0).all()
 
 
-@pytest.mark.parametrize(("dtype", "rtol"), [(torch.float16, 2e-3), (torch.bfloat16, 1.6e-2)], ids=["fp16", "bf16"])
+@pytest.mark.parametrize(
+    ("dtype", "rest_dtype", "rtol"),
+    [(torch.float16, None, 2e-3), (torch.bfloat16, None, 1.6e-2), (torch.float16, torch.float32, 2e-3)],
+    ids=["fp16", "bf16", "fp16-values-fp32-rest"],
+)
 def test_interpreted_half_precision_inputs_match_the_float64_reference(
-    interpreter: None, dtype: torch.dtype, rtol: float
+    interpreter: None, dtype: torch.dtype, rest_dtype: torch.dtype | None, rtol: float
 ) -> None:
-    """fp16 / bf16 values, locations and weights on two levels: output and gradients in the input dtype,
-    equal to the float64 reference on the same rounded inputs within one rounding of the result."""
+    """fp16 / bf16 values, locations and weights on two levels (or fp16 values with float32 locations and
+    weights, as autocast hands them over): output in the values' dtype, each gradient in its input's, equal
+    to the float64 reference on the same rounded inputs within one rounding of the result."""
     values, loc, weights = make_inputs([(4, 6), (3, 2)], n=1, q=4, p=2, seed=1, dtype=dtype)
+    if rest_dtype is not None:
+        loc = loc.detach().to(rest_dtype).requires_grad_()
+        weights = weights.detach().to(rest_dtype).requires_grad_()
     assert_matches_reference(values, loc, weights, rtol=rtol, atol=rtol)
 
 
@@ -326,6 +334,47 @@ def test_interpreted_the_custom_ops_pass_torch_library_opcheck(interpreter: None
     for op, args in cases:
         results = torch.library.opcheck(op, args)
         assert results and all(r == "SUCCESS" for r in results.values()), results
+
+
+@pytest.mark.slow
+def test_interpreted_the_bevformer_encoder_gives_the_same_bev_and_gradients(interpreter: None) -> None:
+    """A small BEVFormer encoder (1 layer, 4 heads of 8 channels, 2 levels, 6 cameras; its temporal
+    self-attention and spatial cross-attention both call the op) with random sampling offsets, in float32:
+    the BEV's and every parameter's gradient error against the float64 reference is within 4 times the
+    float32 reference's own (plus 1e-6 of the tensor's scale): the fused op is as exact as grid_sample."""
+    import math
+
+    from pipkit.geometry import NUSCENES_LIKE_RIG, rig_img_from_ego
+    from pipkit.models.bev import BEVFormerEncoder
+
+    torch.manual_seed(0)
+    enc = BEVFormerEncoder(embed_dims=32, bev_shape=(4, 6), bev_range_m=(-30.0, 30.0, -30.0, 30.0), num_layers=1,
+                           num_points=2, num_heads=4, num_levels=2, dropout=0.0).train()
+    with torch.no_grad():  # offsets and weights start at zero (BEVFormer's init): give them something to do
+        for name, param in enc.named_parameters():
+            if "sampling_offsets.weight" in name or "attention_weights.weight" in name:
+                param.normal_(0.0, 0.2)
+    image_hw = (64, 112)
+    gen = torch.Generator().manual_seed(1)
+    feats = [torch.randn(1, 1, 6, 32, math.ceil(64 / s), math.ceil(112 / s), generator=gen) for s in (16, 32)]
+    img_from_ego = torch.from_numpy(rig_img_from_ego(image_hw, NUSCENES_LIKE_RIG)).view(1, 1, 6, 4, 4)
+    ego_from_past = torch.eye(4).view(1, 1, 4, 4)
+    results = {}
+    for run, impl, dtype in (("fused", "fused", torch.float32), ("ref32", "reference", torch.float32),
+                             ("ref64", "reference", torch.float64)):
+        model = enc.to(dtype)
+        model.zero_grad()
+        with deform_attn_impl(impl):
+            out = model([f.to(dtype) for f in feats], img_from_ego.to(dtype), ego_from_past.to(dtype), image_hw)
+        out.square().sum().backward()
+        grads = {name: p.grad.double().clone() for name, p in model.named_parameters() if p.grad is not None}
+        results[run] = {"bev": out.detach().double(), **grads}
+    assert results["fused"].keys() == results["ref64"].keys() and len(results["ref64"]) > 10
+    for name, want in results["ref64"].items():
+        err_fused = (results["fused"][name] - want).abs().max().item()
+        err_ref32 = (results["ref32"][name] - want).abs().max().item()
+        assert want.abs().max() > 0, name
+        assert err_fused <= 4 * err_ref32 + 1e-6 * want.abs().max().item(), (name, err_fused, err_ref32)
 
 
 def test_the_setting_is_process_wide_and_restored() -> None:
