@@ -215,7 +215,7 @@ def test_fused_on_cpu_without_the_interpreter_says_what_it_needs() -> None:
     if msda_triton.interpreted():
         pytest.skip("this process runs the interpreter, which does run CPU tensors")
     values, loc, weights = make_inputs([(2, 2)], n=1, q=1, p=1)
-    with deform_attn_impl("fused"), pytest.raises(RuntimeError, match="CUDA tensors .*deform_attn_impl=reference"):
+    with deform_attn_impl("fused"), pytest.raises(RuntimeError, match="CUDA tensors .*PIPKIT_DEFORM_ATTN_IMPL=auto or reference"):
         multi_scale_deformable_attention(values, loc, weights)
 
 

@@ -177,7 +177,8 @@ def _launchable(kernel, device: torch.device):
         return kernel
     raise RuntimeError(
         f"the fused deformable attention runs on CUDA tensors (or on CPU ones with TRITON_INTERPRET=1 set "
-        f"before Triton is imported), got {device.type} tensors; use deform_attn_impl=reference here"
+        f"before Triton is imported), got {device.type} tensors; PIPKIT_DEFORM_ATTN_IMPL=auto or reference "
+        f"(or deform_attn_impl('reference') in code) takes the grid_sample reference"
     )
 
 
@@ -204,6 +205,9 @@ def _check(value: torch.Tensor, spatial_shapes: Sequence[int], loc: torch.Tensor
         raise ValueError(f"sampling locations {tuple(loc.shape)} are not (N={n}, Q, M={m}, L={num_levels}, P, 2)")
     if tuple(weights.shape) != tuple(loc.shape[:5]):
         raise ValueError(f"attention weights {tuple(weights.shape)} are not the locations' {tuple(loc.shape[:5])}")
+    if loc.device != value.device or weights.device != value.device:
+        raise ValueError(f"the value is on {value.device}, the locations on {loc.device}, the weights on "
+                         f"{weights.device}: the fused kernel needs them on one device")
     if d > MAX_CHANNELS_PER_HEAD:
         raise ValueError(f"{d} channels per head, the fused kernel holds at most {MAX_CHANNELS_PER_HEAD}")
 
