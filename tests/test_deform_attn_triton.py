@@ -390,8 +390,9 @@ def run_interpreted_cases(tmp_path: Path, marker: str) -> list[str]:
     """Run this file's interpreted cases of the ``marker`` tier in a pytest subprocess with
     TRITON_INTERPRET=1; the names that passed (failing if any failed, errored or skipped)."""
     report = tmp_path / "interpreted.xml"
-    env = {**os.environ, "TRITON_INTERPRET": "1", "OMP_NUM_THREADS": "1"}
-    env.pop(deform_attn.IMPL_ENV, None)  # tiny tensors: one thread is as fast
+    env = {**os.environ, "TRITON_INTERPRET": "1", "OMP_NUM_THREADS": "1"}  # tiny tensors: one thread is as fast
+    env.pop(deform_attn.IMPL_ENV, None)
+    env.pop("PYTEST_ADDOPTS", None)  # e.g. an -n for xdist, which the subprocess runs without
     cmd = [sys.executable, "-m", "pytest", __file__, "-q", "-p", "no:randomly", "-p", "no:xdist", "-p",
            "no:cacheprovider", "-m", marker, "-k", INTERPRETED, f"--junitxml={report}"]
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
