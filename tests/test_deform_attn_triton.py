@@ -185,6 +185,22 @@ def test_interpreted_the_dispatcher_takes_the_reference_on_cpu_unless_fused_is_f
     torch.testing.assert_close(forced_ref, auto, rtol=0, atol=0)
 
 
+def test_auto_takes_the_fused_op_for_cuda_tensors_where_triton_is_installed(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The ``auto`` rule on stand-ins for a CUDA and a CPU tensor (no GPU here): fused for CUDA when Triton is
+    installed, the reference otherwise; ``fused`` without Triton is refused in one line."""
+    from types import SimpleNamespace
+
+    cuda, cpu = SimpleNamespace(is_cuda=True), SimpleNamespace(is_cuda=False)
+    with deform_attn_impl("auto"):
+        assert deform_attn.uses_fused(cuda) and not deform_attn.uses_fused(cpu)
+        monkeypatch.setattr(deform_attn, "TRITON_INSTALLED", False)
+        assert not deform_attn.uses_fused(cuda)
+        with pytest.raises(ValueError, match=r"^deform_attn_impl=fused needs Triton, which is not installed here"):
+            set_deform_attn_impl("fused")
+    with deform_attn_impl("reference"):
+        assert not deform_attn.uses_fused(cuda)
+
+
 def test_a_bad_setting_is_one_line_naming_the_option() -> None:
     """A value outside auto / reference / fused is one line naming the option; the setting stays as it was."""
     before = get_deform_attn_impl()

@@ -8,7 +8,7 @@ definition the fused op is tested against.
 process-wide setting, one of :data:`IMPLEMENTATIONS`:
 
 - ``auto`` (the default): the fused Triton op (:mod:`pipkit.models.ops.msda_triton`) for CUDA tensors
-  when Triton imports (it ships with the CUDA wheels of torch), the reference otherwise;
+  when Triton is installed (it ships with the CUDA wheels of torch), the reference otherwise;
 - ``reference``: always the reference (to compare, or to rule the fused op out);
 - ``fused``: always the fused op (on CPU tensors only under Triton's interpreter, which is how the
   tests check it without a GPU).
@@ -28,7 +28,7 @@ tracing and guards on it: changing it recompiles.
 
 from __future__ import annotations
 
-import functools
+import importlib.util
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -51,21 +51,15 @@ def impl_from_environment() -> str:
 _setting = {"impl": impl_from_environment(), "checked": False}  # the environment's value is checked at first use
 
 
-@functools.cache
-def triton_available() -> bool:
-    """Whether Triton imports (the fused op's only requirement besides CUDA tensors or the interpreter)."""
-    try:
-        import triton  # noqa: F401
-    except ImportError:
-        return False
-    return True
+TRITON_INSTALLED = importlib.util.find_spec("triton") is not None
+"""Whether Triton is installed (found, not imported: a plain bool that ``torch.compile`` reads as a constant)."""
 
 
 def _check_impl(option: str, impl: object, error: type[Exception]) -> str:
     """``impl`` if it is one of :data:`IMPLEMENTATIONS` that can run here, else one line naming ``option``."""
     check_choice(option, impl, IMPLEMENTATIONS, error=error)
-    if impl == "fused" and not triton_available():
-        raise error(f"{option}=fused needs Triton, which does not import here; use auto or reference")
+    if impl == "fused" and not TRITON_INSTALLED:
+        raise error(f"{option}=fused needs Triton, which is not installed here; use auto or reference")
     return str(impl)
 
 
@@ -101,7 +95,7 @@ def uses_fused(value: torch.Tensor) -> bool:
     """Whether :func:`multi_scale_deformable_attention` takes the fused op for a value on ``value``'s device."""
     impl = get_deform_attn_impl()
     if impl == "auto":
-        return value.is_cuda and triton_available()
+        return value.is_cuda and TRITON_INSTALLED
     return impl == "fused"
 
 
