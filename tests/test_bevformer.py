@@ -24,6 +24,8 @@ from pipkit.models.bev import (
     ego_xy_to_cell,
     warp_bev,
 )
+from pipkit.models.bev.bevformer import SpatialCrossAttention, camera_views, count_views
+from pipkit.models.ops.deform_attn import multi_scale_deformable_attention
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -248,7 +250,8 @@ def test_cross_attention_averages_over_the_cameras_that_see_a_cell() -> None:
     feats = [torch.ones(6, 32, math.ceil(image_hw[0] / s), math.ceil(image_hw[1] / s)) for s in strides]
     q = ref.shape[2]
     with torch.no_grad():
-        out = sca(torch.zeros(1, q, 32), torch.zeros(1, q, 32), feats, ref, visible)[0]  # (Q, C)
+        views = camera_views(ref, visible, enc.max_visible_cells)
+        out = sca(torch.zeros(1, q, 32), torch.zeros(1, q, 32), feats, views)[0]  # (Q, C)
     seen = visible.any(-1)[0]  # (N_v, Q)
     frac = visible[0].float().mean(-1)  # (N_v, Q)
     expected = (frac * seen).sum(0) / seen.sum(0).clamp(min=1)
@@ -434,3 +437,142 @@ def test_config_keys_are_the_constructor_arguments() -> None:
     enc = registry.build("bev_encoder", node)
     assert isinstance(enc, BEVFormerEncoder) and enc.bev_channels == 32 and enc.bev_shape == (8, 8)
 
+
+
+# ------------------------------------------------------------------------------ the fixed-size gather
+def old_rebatch(seen: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The encoder's former ``_rebatch``: ``seen (N, Q) bool -> idx (N, K) long, keep (N, K) bool``, the
+    queries each row sees first, padded to K = the largest row count, read on the host (a sync)."""
+    k = max(int(seen.sum(-1).max().item()), 1) if seen.numel() else 1
+    order = torch.sort((~seen).to(torch.int32), dim=-1, stable=True).indices[:, :k]
+    return order, torch.gather(seen, 1, order)
+
+
+def rebatched_cross_attention(sca, query, query_pos, feats, ref_cam, visible) -> torch.Tensor:
+    """The reference: the cross-attention's former forward, BEVFormer's rebatching padded to the batch's
+    largest count (:func:`old_rebatch`), as it was before the per-camera cap."""
+    b, q, c = query.shape
+    n_v, d = ref_cam.shape[1], ref_cam.shape[3]
+    m, lv, p = sca.num_heads, sca.num_levels, sca.num_points
+    x = query + query_pos
+    offsets = sca.sampling_offsets(x).view(b, q, m * lv * p * d * 2)
+    weights = sca.attention_weights(x).view(b, q, m, lv * p * d).softmax(-1).view(b, q, m * lv * p * d)
+    seen = visible.any(-1)
+    idx, keep = old_rebatch(seen.flatten(0, 1))
+    n, k = idx.shape
+    rows = torch.arange(n).unsqueeze(1)
+    sample_of = torch.div(rows, n_v, rounding_mode="floor")
+    offsets = offsets[sample_of, idx].view(n, k, m, lv, p, d, 2)
+    weights = weights[sample_of, idx].view(n, k, m, lv, p, d)
+    ref = ref_cam.flatten(0, 1)[rows, idx].to(offsets.dtype)
+    vis = visible.flatten(0, 1)[rows, idx] & keep.unsqueeze(-1)
+    values = sca.project_values(feats)
+    sizes = [(v.shape[-1], v.shape[-2]) for v in values]
+    scale = torch.tensor(sizes, dtype=offsets.dtype).view(1, 1, 1, lv, 1, 1, 2)
+    loc = ref.view(n, k, 1, 1, 1, d, 2) + offsets / scale
+    weights = weights * vis.view(n, k, 1, 1, 1, d).to(weights.dtype)
+    out = multi_scale_deformable_attention(
+        values, loc.reshape(n, k, m, lv, p * d, 2).to(values[0].dtype), weights.reshape(n, k, m, lv, p * d)
+    )
+    target = (sample_of * q + idx).flatten()
+    slots = query.new_zeros(b * q, c).index_add(0, target, out.flatten(0, 1).to(query.dtype))
+    slots = slots.view(b, q, c) / seen.sum(1).clamp(min=1).to(query.dtype).view(b, q, 1)
+    return sca.dropout(sca.output_proj(slots)) + query
+
+
+def random_views(b: int = 2, n_v: int = 3, q: int = 40, d: int = 4, seed: int = 0):
+    """Random image positions (some outside the image) and visibility: cameras that see about 10, 50 and
+    90 % of the points, 5 cells no camera sees, 3 cells every camera sees."""
+    g = torch.Generator().manual_seed(seed)
+    share = torch.tensor([0.1, 0.5, 0.9])[:n_v].view(1, n_v, 1, 1)
+    visible = torch.rand(b, n_v, q, d, generator=g) < share
+    visible[:, :, :5] = False
+    visible[:, :, 5:8] = True
+    ref_cam = torch.rand(b, n_v, q, d, 2, generator=g) * 1.4 - 0.2
+    return ref_cam, visible
+
+
+def random_sca(c: int, d: int, dtype: torch.dtype) -> SpatialCrossAttention:
+    """A cross-attention with random (non-zero) offset and weight projections."""
+    sca = SpatialCrossAttention(c, num_heads=4, num_levels=2, num_points=2, num_heights=d, dropout=0.0).to(dtype)
+    with torch.no_grad():
+        for lin in (sca.sampling_offsets, sca.attention_weights):
+            lin.weight.normal_(0.0, 0.5)
+    return sca
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("extra", [0, 7])
+def test_capped_cross_attention_equals_the_old_rebatching_where_the_cap_holds(dtype: torch.dtype, extra: int) -> None:
+    """With a cap K equal to the largest count a camera sees, or above it, the fixed-size gather gives the
+    old rebatched path's output and input gradient (to 1e-12 in float64, 1e-5 in float32) and drops
+    nothing."""
+    torch.manual_seed(0)
+    b, n_v, q, d, c = 2, 3, 40, 4, 16
+    sca = random_sca(c, d, dtype)
+    ref_cam, visible = random_views(b, n_v, q, d)
+    ref_cam = ref_cam.to(dtype)
+    feats = [torch.randn(b * n_v, c, h, w, dtype=dtype) for h, w in [(12, 20), (6, 10)]]
+    query_pos = torch.randn(b, q, c, dtype=dtype)
+    query = torch.randn(b, q, c, dtype=dtype, requires_grad=True)
+    cap = int(visible.any(-1).sum(-1).max()) + extra
+    new = sca(query, query_pos, feats, camera_views(ref_cam, visible, cap))
+    (grad_new,) = torch.autograd.grad(new.square().sum(), query)
+    ref = rebatched_cross_attention(sca, query, query_pos, feats, ref_cam, visible)
+    (grad_ref,) = torch.autograd.grad(ref.square().sum(), query)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    assert torch.allclose(new, ref, atol=tol, rtol=0) and torch.allclose(grad_new, grad_ref, atol=10 * tol, rtol=0)
+    assert not torch.allclose(new[:, 5:8], query[:, 5:8], atol=1e-3)  # the cross-attention did something
+    assert int(count_views(visible[:, None], cap).dropped.sum()) == 0
+
+
+def test_an_undersized_cap_drops_and_counts_exactly_the_excess() -> None:
+    """With a cap K below what the cameras see, each camera attends its first K seen cells (row-major) and
+    drops the rest: the count is sum over (sample, camera) of max(seen - K, 0); the output equals the
+    old rebatching on the visibility with the dropped cells hidden from that camera; visible_share is
+    the largest count over Q."""
+    torch.manual_seed(0)
+    b, n_v, q, d, c, cap = 2, 3, 40, 4, 16, 12
+    sca = random_sca(c, d, torch.float64)
+    ref_cam, visible = random_views(b, n_v, q, d, seed=1)
+    seen = visible.any(-1)  # (B, N_v, Q)
+    counts = seen.sum(-1)
+    assert (counts > cap).any() and (counts <= cap).any()
+    counted = count_views(visible[:, None], cap)  # one frame
+    assert counted.dropped.tolist() == (counts - cap).clamp(min=0).sum(1).tolist()
+    assert torch.allclose(counted.visible_share, counts.amax(1).double().float() / q)
+    rank = seen.cumsum(-1)  # the how-many-th seen cell of its camera
+    kept = visible & (rank <= cap).unsqueeze(-1)
+    views = camera_views(ref_cam.double(), visible, cap)
+    assert views.idx.shape == (b * n_v, cap)
+    feats = [torch.randn(b * n_v, c, h, w, dtype=torch.float64) for h, w in [(12, 20), (6, 10)]]
+    query, query_pos = torch.randn(b, q, c, dtype=torch.float64), torch.randn(b, q, c, dtype=torch.float64)
+    with torch.no_grad():
+        new = sca(query, query_pos, feats, views)
+        ref = rebatched_cross_attention(sca, query, query_pos, feats, ref_cam.double(), kept)
+    assert torch.allclose(new, ref, atol=1e-12, rtol=0)
+
+
+def test_the_encoder_reports_its_dropped_views_and_the_cap_is_checked() -> None:
+    """The encoder's :meth:`encode` counts the views its cap drops over all frames (none at the default on
+    the nuScenes-like rig, some with a tiny cap, where the BEV changes), and max_visible_share outside
+    (0, 1] is a ConfigError naming it."""
+    image_hw = (64, 112)
+    rig = rig_img_from_ego(image_hw)
+    feats = [torch.randn(1, 2, 6, 32, 8, 14), torch.randn(1, 2, 6, 32, 4, 7)]
+    proj, past = rig.expand(1, 2, 6, 4, 4), torch.eye(4).expand(1, 2, 4, 4)
+    torch.manual_seed(0)
+    enc = small_encoder(bev_shape=(32, 32), bev_range_m=(-32.0, 32.0, -32.0, 32.0)).eval()
+    with torch.no_grad():
+        full = enc.encode(feats, proj, past, image_hw)
+        enc.max_visible_cells = 100
+        capped = enc.encode(feats, proj, past, image_hw)
+    ref, visible = enc.project_pillars(rig[None], image_hw)
+    counts = visible.any(-1).sum(-1)[0]  # (N_v,): one frame
+    assert int(full.dropped_views) == 0 and torch.allclose(full.visible_share, counts.max() / 1024.0)
+    assert 0.2 < float(full.visible_share) <= enc.max_visible_share
+    assert int(capped.dropped_views) == 2 * int((counts - 100).clamp(min=0).sum()) > 0
+    assert not torch.allclose(capped.bev, full.bev, atol=1e-4)
+    for bad in (0.0, 1.5, float("nan")):
+        with pytest.raises(ConfigError, match="max_visible_share"):
+            small_encoder(max_visible_share=bad)

@@ -111,7 +111,7 @@ def staged_forward(model, batch: Batch, post_cfg: Mapping[str, Any], device: tor
     _sync(device)
     start = time.perf_counter()
     feats = timed("backbone", lambda: model._features(batch.imgs))
-    bev, history_bev, _ = timed("bev_encoder", lambda: model.bev_from_features(feats, batch))
+    bev, history_bev = timed("bev_encoder", lambda: model.bev_from_features(feats, batch))[:2]
     out = PIPOutput()
     det = timed("det_head", lambda: model.run_det_head(bev, history_bev))
     maps = timed("map_head", lambda: model.map_head(bev) if model.map_head is not None else None)

@@ -11,3 +11,4 @@ dropout: 0.1            # dropout in the attention and FFN blocks
 history_grad: true       # false: history BEVs built without gradients, as BEVFormer (cheaper; see bench/bench_bev.py)
 temporal_conv_layers: 0   # BEVDet4D-style concat fusion of the aligned previous BEV: n dilated 3x3 convs (0: TSA only, as BEVFormer)
 temporal_self_attention: true  # false: each frame's BEV from its own images alone; the history enters through temporal_conv_layers only
+max_visible_share: 0.28  # share of the BEV cells (0, 1] each camera's cross-attention gathers (a fixed size: no host sync); a camera seeing more drops the rest, and training warns with the share the data needs

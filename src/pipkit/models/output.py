@@ -8,6 +8,7 @@ sin/cos, velocity in m/s, all in the current ego frame.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import torch
 
@@ -43,6 +44,12 @@ class PIPOutput:
             ``bev_segmentation`` (the GT polylines drawn into the BEV grid, term ``map_seg``); None otherwise.
         bev_depth_logits: ``(B, N_v, D, h, w)`` the current frame's depth logits of an encoder that
             predicts depth (``lss`` with ``depth_supervision``; term ``bev_depth``); None otherwise.
+        bev_dropped_views: ``(B,)`` long, the (frame, camera, cell) views an encoder with a per-camera
+            cap on the cells it attends (``bevformer``'s ``max_visible_share``) dropped, 0 where every
+            camera saw at most its cap; None for the other encoders. The training module warns at a
+            logging step where it is not 0.
+        bev_visible_share: ``(B,)`` float32, the largest share of the BEV cells one camera of the
+            sample saw in one frame (what ``max_visible_share`` must be to drop none); None likewise.
         traj: ``(B, N_A, K, T_f, 2)`` per-step offsets (metres) of each mode; cumulated and
             started at the predicted box centre at inference.
         mode_logits: ``(B, N_A, K)``.
@@ -66,11 +73,34 @@ class PIPOutput:
     map_pts_aux: torch.Tensor | None = None
     map_bev_seg: torch.Tensor | None = None
     bev_depth_logits: torch.Tensor | None = None
+    bev_dropped_views: torch.Tensor | None = None
+    bev_visible_share: torch.Tensor | None = None
     traj: torch.Tensor | None = None
     mode_logits: torch.Tensor | None = None
     motion_map_attn: torch.Tensor | None = None
     motion_map_mask: torch.Tensor | None = None
     extras: dict[str, torch.Tensor] = field(default_factory=dict)
+
+
+class BEVEncoding(NamedTuple):
+    """What the BEV encoder gives the heads (:meth:`pipkit.models.pip.PIP.bev_from_features`).
+
+    Attributes:
+        bev: ``(B, C, H_bev, W_bev)`` the current frame's BEV.
+        history_bev: ``(B, C, H_bev, W_bev)`` the previous frame's BEV aligned to the current ego frame,
+            where a head needs it; else None.
+        depth_logits: ``(B, N_v, D, h, w)`` the current frame's depth logits of an encoder that predicts
+            depth; else None.
+        dropped_views: ``(B,)`` long, see :attr:`PIPOutput.bev_dropped_views`; None where the encoder
+            has no per-camera cap.
+        visible_share: ``(B,)`` float32, see :attr:`PIPOutput.bev_visible_share`; None likewise.
+    """
+
+    bev: torch.Tensor
+    history_bev: torch.Tensor | None = None
+    depth_logits: torch.Tensor | None = None
+    dropped_views: torch.Tensor | None = None
+    visible_share: torch.Tensor | None = None
 
 
 @dataclass

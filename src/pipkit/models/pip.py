@@ -22,7 +22,7 @@ from pipkit.data.classes import MAP_CLASSES
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError, DataError
 from pipkit.models.motion.interactor import MAP_SOURCES
-from pipkit.models.output import MotionContext, PIPOutput
+from pipkit.models.output import BEVEncoding, MotionContext, PIPOutput
 from pipkit.validation import check_choice
 
 MODEL_SIZES = ("num_cameras", "num_history_frames", "history_stride", "num_modes", "num_future_steps")
@@ -170,10 +170,11 @@ class PIP(nn.Module):
         """Whether the BEV encoder returns depth logits for the ``bev_depth`` term."""
         return bool(getattr(self.bev_encoder, "predicts_depth", False))
 
-    def encode_with_history(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """Images -> (the current frame's BEV (B, C, H_bev, W_bev), the aligned previous-frame BEV
-        when the det head needs it, else None, the current frame's depth logits (B, N_v, D, h, w)
-        when the encoder predicts depth, else None)."""
+    def encode_with_history(self, batch: Batch) -> BEVEncoding:
+        """Images -> :class:`~pipkit.models.output.BEVEncoding`: the current frame's BEV (B, C, H_bev,
+        W_bev), the aligned previous-frame BEV when the det head needs it, else None, the current
+        frame's depth logits (B, N_v, D, h, w) when the encoder predicts depth, else None, and the
+        views an encoder with a per-camera cap dropped."""
         b, t, v = batch.imgs.shape[:3]
         if t > 1 and not getattr(self.bev_encoder, "history_grad", True):
             # History frames feed only the (gradient-free) history BEVs: skip their backward.
@@ -185,19 +186,20 @@ class PIP(nn.Module):
             feats = self._features(batch.imgs)
         return self.bev_from_features(feats, batch)
 
-    def bev_from_features(
-        self, feats: list[torch.Tensor], batch: Batch
-    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """Backbone levels -> (BEV, aligned history BEV or None, depth logits or None), see
-        :meth:`encode_with_history`."""
+    def bev_from_features(self, feats: list[torch.Tensor], batch: Batch) -> BEVEncoding:
+        """Backbone levels -> :class:`~pipkit.models.output.BEVEncoding`, see :meth:`encode_with_history`.
+        An encoder whose ``caps_camera_views`` is True (bevformer) gives its own, with the views it dropped."""
         args = (feats, batch.img_from_ego, batch.ego_from_past, tuple(batch.imgs.shape[-2:]))
+        if getattr(self.bev_encoder, "caps_camera_views", False):
+            enc = self.bev_encoder.encode(*args)
+            return enc if self.wants_history_bev else enc._replace(history_bev=None)
         if self.wants_depth:
             bev, depth_logits = self.bev_encoder.forward_with_depth(*args)
             history = self.bev_encoder.previous_bev(*args, current=bev) if self.wants_history_bev else None
-            return bev, history, depth_logits
+            return BEVEncoding(bev, history, depth_logits)
         if self.wants_history_bev:
-            return (*self.bev_encoder.forward_with_history(*args), None)
-        return self.bev_encoder(*args), None, None
+            return BEVEncoding(*self.bev_encoder.forward_with_history(*args))
+        return BEVEncoding(self.bev_encoder(*args))
 
     def run_det_head(self, bev: torch.Tensor, history_bev: torch.Tensor | None) -> dict | None:
         """The det head's outputs (None without one), given the history BEV when it needs it."""
@@ -213,10 +215,11 @@ class PIP(nn.Module):
 
     def forward(self, batch: Batch) -> PIPOutput:
         self.check_batch(batch)
-        bev, history_bev, depth_logits = self.encode_with_history(batch)
-        out = PIPOutput(bev_depth_logits=depth_logits)
-        det = self.run_det_head(bev, history_bev)
-        maps = self.map_head(bev) if self.map_head is not None else None
+        enc = self.encode_with_history(batch)
+        out = PIPOutput(bev_depth_logits=enc.depth_logits, bev_dropped_views=enc.dropped_views,
+                        bev_visible_share=enc.visible_share)
+        det = self.run_det_head(enc.bev, enc.history_bev)
+        maps = self.map_head(enc.bev) if self.map_head is not None else None
         if det is not None:
             out.det_logits, out.det_boxes = det["det_logits"], det["det_boxes"]
             out.det_heatmap, out.det_query_scores = det.get("det_heatmap"), det.get("det_query_scores")

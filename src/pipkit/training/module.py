@@ -5,8 +5,9 @@ from __future__ import annotations
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Iterable, Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import lightning as L
 import torch
@@ -48,6 +49,30 @@ def check_finite_losses(losses: Mapping[str, torch.Tensor], step: int, kept: Cal
         if not torch.isfinite(value).all():
             raise NonFiniteLossError(f"{name} is {value.item()} at step {step}; {stopped}")
     raise NonFiniteLossError(f"a loss is not finite on another DDP process at step {step}; {stopped}")
+
+
+class ViewCapWarning(UserWarning):
+    """The BEV encoder's cross-attention dropped camera views: its per-camera cap is below what the data needs."""
+
+
+def dropped_views_message(dropped: torch.Tensor | None, visible_share: torch.Tensor | None, cap: float) -> str | None:
+    """The one-line warning for a step whose encoder dropped views (``dropped (B,)``, ``visible_share
+    (B,)``, see :class:`~pipkit.models.output.PIPOutput`), or None where it dropped none. Reads both on
+    the host (a sync): called at the logging steps only."""
+    if dropped is None or visible_share is None or not int(dropped.sum()):
+        return None
+    need = float(visible_share.max())
+    return (f"model.bev_encoder.max_visible_share={cap:g} is below the share of the BEV cells one camera sees "
+            f"({need:.3f}): {int(dropped.sum())} camera views of cells were dropped in this step; set it to at "
+            f"least {math.ceil(need * 100) / 100:g} (warned once)")
+
+
+class StepResult(NamedTuple):
+    """One step's losses by name, its scored predictions (None unless asked for) and the model's output."""
+
+    losses: dict[str, torch.Tensor]
+    preds: list[Predictions] | None
+    output: Any
 
 
 class PIPModule(L.LightningModule):
@@ -101,6 +126,7 @@ class PIPModule(L.LightningModule):
         self.test_metrics = self._stage_metrics(metrics_cfg) if metrics_cfg["enabled"] else None
         # this epoch's training losses: key -> (sum of value x batch size, sum of batch sizes)
         self._train_sums: dict[str, tuple[torch.Tensor, int]] = {}
+        self._warned_dropped_views = False
 
     def _stage_metrics(self, cfg: Mapping[str, Any]):
         from pipkit.metrics.evaluator import StageMetrics
@@ -149,7 +175,7 @@ class PIPModule(L.LightningModule):
         return self.model(batch)
 
     # ------------------------------------------------------------------ steps
-    def _step(self, batch: Batch, stage: str, metrics=None) -> tuple[dict[str, torch.Tensor], list[Predictions] | None]:
+    def _step(self, batch: Batch, stage: str, metrics=None) -> StepResult:
         """Losses and, when ``metrics`` is given, the batch's predictions (scored); val / test losses are
         logged here, training losses by :meth:`on_train_batch_end`."""
         out = self.model(batch)
@@ -164,12 +190,15 @@ class PIPModule(L.LightningModule):
             self.log_dict(logged, batch_size=len(batch), on_step=False, on_epoch=True, sync_dist=True)
             self.log(f"{stage}/loss", losses["loss/total"].detach(), batch_size=len(batch), prog_bar=True,
                      on_step=False, on_epoch=True, sync_dist=True)
-        return losses, preds
+        return StepResult(losses, preds, out)
 
     def training_step(self, batch: Batch, batch_idx: int) -> dict[str, Any]:
-        """``{"loss": the total to step on, "losses": every term, detached (for the logging)}``."""
-        losses = self._step(batch, "train")[0]
-        return {"loss": losses["loss/total"], "losses": {k: v.detach() for k, v in losses.items()}}
+        """``{"loss": the total to step on, "losses": every term, detached (for the logging), "views": the
+        BEV encoder's ``(bev_dropped_views, bev_visible_share)`` (see :meth:`on_train_batch_end`)}``."""
+        step = self._step(batch, "train")
+        views = (step.output.bev_dropped_views, step.output.bev_visible_share)
+        return {"loss": step.losses["loss/total"], "losses": {k: v.detach() for k, v in step.losses.items()},
+                "views": views}
 
     def on_train_batch_end(self, outputs: Mapping[str, Any], batch: Batch, batch_idx: int) -> None:
         """Log the training losses: the keys and values Lightning's ``on_step=True, on_epoch=True`` gives
@@ -182,6 +211,10 @@ class PIPModule(L.LightningModule):
         So only ``train/loss_step`` (the progress bar) goes through it every step; the other keys are
         summed here and handed to Lightning on the steps its loggers write (``trainer.log_every_n_steps``,
         the rule its own LearningRateMonitor reads) and at the epoch's end. Not synced over ranks.
+
+        On those steps it also reads whether the BEV encoder's cross-attention dropped camera views (its
+        ``max_visible_share`` below what the data needs; the forward itself never reads it on the host)
+        and warns once (:class:`ViewCapWarning`), naming the option and the share the data needs.
         """
         losses, batch_size = outputs["losses"], len(batch)
         for key, value in losses.items():  # a plugin's loss may give a term on some batches only
@@ -192,6 +225,17 @@ class PIPModule(L.LightningModule):
         if self._loggers_write_this_step():
             self.log_dict({f"{k}_step": v for k, v in losses.items()}, batch_size=batch_size,
                           on_step=True, on_epoch=False)
+            self._warn_dropped_views(*outputs.get("views", (None, None)))
+
+    def _warn_dropped_views(self, dropped: torch.Tensor | None, visible_share: torch.Tensor | None) -> None:
+        """Warn once where this step's BEV encoder dropped camera views (:func:`dropped_views_message`)."""
+        if self._warned_dropped_views:
+            return
+        cap = float(getattr(self.model.bev_encoder, "max_visible_share", 1.0))
+        message = dropped_views_message(dropped, visible_share, cap)
+        if message is not None:
+            self._warned_dropped_views = True
+            warnings.warn(message, ViewCapWarning, stacklevel=2)
 
     def _loggers_write_this_step(self) -> bool:
         """Whether Lightning writes step metrics to the loggers after this training step; True where a
@@ -212,11 +256,11 @@ class PIPModule(L.LightningModule):
 
     def validation_step(self, batch: Batch, batch_idx: int) -> list[Predictions] | None:
         """Scores the batch; returns its predictions (for callbacks such as the validation pictures)."""
-        return self._step(batch, "val", self.val_metrics)[1]
+        return self._step(batch, "val", self.val_metrics).preds
 
     def test_step(self, batch: Batch, batch_idx: int) -> list[Predictions] | None:
         """Scores the batch; returns its predictions (for callbacks such as the devkit writer)."""
-        return self._step(batch, "test", self.test_metrics)[1]
+        return self._step(batch, "test", self.test_metrics).preds
 
     def on_validation_epoch_end(self) -> None:
         self._log_metrics("val", self.val_metrics)

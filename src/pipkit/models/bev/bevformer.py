@@ -11,9 +11,15 @@ Spatial cross-attention: every BEV cell is lifted to a pillar of points at
 camera or outside its image are masked. A cell attends, in each camera that sees one of its
 pillar points, to ``num_points`` learned offsets around each projected point, on every
 feature level (per head/level/point softmax weights; the shared pure-PyTorch deformable
-op); the results are averaged over the cameras that see the cell. Cameras and samples are
-batched: each (sample, camera) keeps only the queries it sees, padded to the largest count
-(BEVFormer's "rebatch"), with no Python loop over them.
+op); the results are averaged over the cameras that attend the cell. Cameras and samples are
+batched with no Python loop over them: each (sample, camera) row gathers the queries it sees,
+as BEVFormer's "rebatch" does, but padded to a fixed number K of cells instead of the largest
+count of the batch (:class:`CameraViews`, built once per frame and shared by the layers). The
+largest count is data: shapes that follow it would depend on the data, and reading it would
+make the host wait for the device in every layer. K = ceil(``max_visible_share`` * Q): a
+camera that sees more than K cells attends only the first K of them (row-major) and the rest
+are dropped for that camera, counted in the encoder's :class:`~pipkit.models.output.BEVEncoding`
+(``dropped_views``), which the training module reports.
 
 ``num_points`` is per reference point: TSA samples ``num_points`` around a cell in each of
 its two frames; SCA samples ``num_points`` around each pillar height's projection on each
@@ -25,6 +31,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -41,6 +48,7 @@ from pipkit.models.bev.grid import (
     warp_bev,
 )
 from pipkit.models.ops.deform_attn import multi_scale_deformable_attention
+from pipkit.models.output import BEVEncoding
 from pipkit.registry import register
 from pipkit.validation import check_positive_int, check_range
 
@@ -64,14 +72,67 @@ def _xavier(linear: nn.Linear) -> None:
     nn.init.zeros_(linear.bias)
 
 
-def _rebatch(seen: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Indices of the queries each row sees, seen ones first, padded to the largest count.
+class CameraViews(NamedTuple):
+    """The BEV queries each (sample, camera) row attends in one frame, at a fixed size K: what spatial
+    cross-attention reads, the same in every encoder layer (:func:`camera_views`). N = B * N_v rows.
 
-    ``seen (N, Q) bool -> idx (N, K) long, keep (N, K) bool`` with K = max row count (>= 1).
+    Attributes:
+        sample: ``(N, 1)`` long, the sample each row belongs to.
+        idx: ``(N, K)`` long, the query indices of each row: the cells the camera sees first, in
+            row-major order, then cells it does not see (padding).
+        ref: ``(N, K, D, 2)`` normalized image positions of those cells' pillar points.
+        point_mask: ``(N, K, D)`` bool, the point is in front of the camera and in its image (all
+            False on padding).
+        target: ``(N * K,)`` long, each gathered query's slot in the flattened ``(B * Q)`` BEV.
+        camera_count: ``(B, Q, 1)`` float32, the number of cameras that attend the cell, at least 1.
     """
-    k = max(int(seen.sum(-1).max().item()), 1) if seen.numel() else 1
-    order = torch.sort((~seen).to(torch.int32), dim=-1, stable=True).indices[:, :k]
-    return order, torch.gather(seen, 1, order)
+
+    sample: torch.Tensor
+    idx: torch.Tensor
+    ref: torch.Tensor
+    point_mask: torch.Tensor
+    target: torch.Tensor
+    camera_count: torch.Tensor
+
+
+def camera_views(ref_cam: torch.Tensor, visible: torch.Tensor, max_cells: int) -> CameraViews:
+    """One frame's :class:`CameraViews` with K = min(``max_cells``, Q), without a host sync.
+
+    ``ref_cam (B, N_v, Q, D, 2)``, ``visible (B, N_v, Q, D)`` bool. A ``topk`` over a score that
+    puts the seen cells first and, among them and among the others, the lower index first, gives
+    each row its K cells in the order of a stable sort (the order BEVFormer's rebatching gathers);
+    a camera that sees more than K cells keeps the first K.
+    """
+    b, n_v, q, d = visible.shape
+    k = min(int(max_cells), q)
+    dev = visible.device
+    seen = visible.any(-1).flatten(0, 1)  # (N, Q): the camera sees some point of the pillar
+    earlier = torch.arange(q, 0, -1, device=dev, dtype=torch.float32)  # q .. 1: ties to the lower index
+    idx = (seen.to(torch.float32) * (q + 1) + earlier).topk(k, dim=-1).indices  # (N, K); exact below 2**23
+    rows = torch.arange(b * n_v, device=dev).unsqueeze(1)  # (N, 1)
+    sample = torch.div(rows, n_v, rounding_mode="floor")
+    kept = torch.zeros(b * n_v, q, device=dev).scatter(1, idx, seen.gather(1, idx).to(torch.float32))
+    count = kept.view(b, n_v, q).sum(1).clamp(min=1).unsqueeze(-1)  # (B, Q, 1): cameras that attend the cell
+    return CameraViews(
+        sample=sample, idx=idx, ref=ref_cam.flatten(0, 1)[rows, idx], point_mask=visible.flatten(0, 1)[rows, idx],
+        target=(sample * q + idx).flatten(), camera_count=count,
+    )
+
+
+class ViewCount(NamedTuple):
+    """What a per-camera cap of K cells does to a batch: ``dropped (B,)`` long, the (frame, camera,
+    cell) views beyond the cap, and ``visible_share (B,)`` float32, the largest share of the Q cells
+    one camera of the sample sees in one frame (the ``max_visible_share`` that drops none)."""
+
+    dropped: torch.Tensor
+    visible_share: torch.Tensor
+
+
+def count_views(visible: torch.Tensor, max_cells: int) -> ViewCount:
+    """``visible (B, T_h, N_v, Q, D)`` bool and the cap K -> :class:`ViewCount` (tensors: no host sync)."""
+    seen = visible.any(-1).sum(-1)  # (B, T_h, N_v): cells each camera sees
+    dropped = (seen - int(max_cells)).clamp(min=0).flatten(1).sum(1)
+    return ViewCount(dropped, seen.flatten(1).amax(1).to(torch.float32) / visible.shape[-2])
 
 
 class TemporalSelfAttention(nn.Module):
@@ -161,53 +222,39 @@ class SpatialCrossAttention(nn.Module):
         return out
 
     def forward(
-        self,
-        query: torch.Tensor,
-        query_pos: torch.Tensor,
-        feats: list[torch.Tensor],
-        ref_cam: torch.Tensor,
-        visible: torch.Tensor,
+        self, query: torch.Tensor, query_pos: torch.Tensor, feats: list[torch.Tensor], views: CameraViews
     ) -> torch.Tensor:
         """Cross-attend the cameras.
 
         Args:
             query, query_pos: ``(B, Q, C)``.
             feats: per level ``(B * N_v, C, h_l, w_l)`` camera features (level embedding added).
-            ref_cam: ``(B, N_v, Q, D, 2)`` normalized image positions of the pillar points.
-            visible: ``(B, N_v, Q, D)`` bool, the point is in front of the camera and in its image.
+            views: the frame's :class:`CameraViews` (K queries per camera).
 
         Returns:
             ``(B, Q, C)``.
         """
         b, q, c = query.shape
-        n_v, d = ref_cam.shape[1], ref_cam.shape[3]
+        n, k, d = views.point_mask.shape
         m, lv, p = self.num_heads, self.num_levels, self.num_points
         x = query + query_pos
         offsets = self.sampling_offsets(x).view(b, q, m * lv * p * d * 2)
         weights = self.attention_weights(x).view(b, q, m, lv * p * d).softmax(-1).view(b, q, m * lv * p * d)
-        seen = visible.any(-1)  # (B, N_v, Q): the camera sees some point of the pillar
-        idx, keep = _rebatch(seen.flatten(0, 1))  # (N, K)
-        n, k = idx.shape
-        rows = torch.arange(n, device=query.device).unsqueeze(1)  # (N, 1)
-        sample_of = torch.div(rows, n_v, rounding_mode="floor")
-        offsets = offsets[sample_of, idx].view(n, k, m, lv, p, d, 2)
-        weights = weights[sample_of, idx].view(n, k, m, lv, p, d)
-        ref = ref_cam.flatten(0, 1)[rows, idx].to(offsets.dtype)  # (N, K, D, 2)
-        vis = visible.flatten(0, 1)[rows, idx] & keep.unsqueeze(-1)  # (N, K, D)
+        offsets = offsets[views.sample, views.idx].view(n, k, m, lv, p, d, 2)
+        weights = weights[views.sample, views.idx].view(n, k, m, lv, p, d)
+        ref = views.ref.to(offsets.dtype)  # (N, K, D, 2)
         values = self.project_values(feats)
         sizes = [(v.shape[-1], v.shape[-2]) for v in values]
         scale = torch.tensor(sizes, device=query.device, dtype=offsets.dtype).view(1, 1, 1, lv, 1, 1, 2)
         loc = ref.view(n, k, 1, 1, 1, d, 2) + offsets / scale
-        weights = weights * vis.view(n, k, 1, 1, 1, d).to(weights.dtype)
+        weights = weights * views.point_mask.view(n, k, 1, 1, 1, d).to(weights.dtype)
         out = multi_scale_deformable_attention(
             values,
             loc.reshape(n, k, m, lv, p * d, 2).to(values[0].dtype),
             weights.reshape(n, k, m, lv, p * d),
         )  # (N, K, C)
-        target = (sample_of * q + idx).flatten()
-        slots = query.new_zeros(b * q, c).index_add(0, target, out.flatten(0, 1).to(query.dtype))
-        count = seen.sum(1).clamp(min=1).to(query.dtype).view(b, q, 1)
-        slots = slots.view(b, q, c) / count
+        slots = query.new_zeros(b * q, c).index_add(0, views.target, out.flatten(0, 1).to(query.dtype))
+        slots = slots.view(b, q, c) / views.camera_count.to(query.dtype)
         return self.dropout(self.output_proj(slots)) + query
 
 
@@ -243,12 +290,11 @@ class BEVFormerLayer(nn.Module):
         ref_2d: torch.Tensor,
         bev_shape: tuple[int, int],
         feats: list[torch.Tensor],
-        ref_cam: torch.Tensor,
-        visible: torch.Tensor,
+        views: CameraViews,
     ) -> torch.Tensor:
         """``query (B, Q, C)`` -> ``(B, Q, C)``; other arguments as in the two attentions."""
         x = self.norms[0](self.tsa(query, query_pos, prev, ref_2d, bev_shape))
-        x = self.norms[1](self.sca(x, query_pos, feats, ref_cam, visible))
+        x = self.norms[1](self.sca(x, query_pos, feats, views))
         return self.norms[2](x + self.ffn(x))
 
 
@@ -284,7 +330,21 @@ class BEVFormerEncoder(BEVEncoder):
             to the frame's own queries), so the history reaches the current BEV only through
             ``temporal_conv_layers``, and a head that compares the current BEV with the previous
             one (a cost volume) sees two frames that were not mixed before the fusion.
+        max_visible_share: the share of the Q BEV cells one camera's cross-attention gathers, in (0, 1]:
+            K = ceil(share * Q) cells per camera, a fixed size, so the forward needs no host sync
+            (BEVFormer pads to the largest count of the batch, read on the host in every layer). A
+            camera that sees more cells drops the rest (counted in :class:`~pipkit.models.output.BEVEncoding`,
+            ``dropped_views``); 1 never drops. The default 0.28 is the largest per-camera share of
+            the rigs pipkit ships with a margin of about 12 %: the synthetic world's rig and the
+            nuScenes one (its calibrated intrinsics and extrinsics), at BEVFormer's 200 x 200 cells
+            over +-51.2 m, 4 pillar heights and 448 x 800 images, and at the demo's grid, see up to
+            0.25 of the cells in one camera (the rear camera, about 90 deg wide), at any turn of the
+            ego frame (``data.bev_rotation``); ``bench/bench_sca_rebatch.py --shares`` measures it.
+            The sampling costs K / (the largest count): 1.12 at the default.
     """
+
+    caps_camera_views = True
+    """The cross-attention gathers at most K cells per camera: :meth:`encode` counts what it drops."""
 
     def __init__(
         self,
@@ -300,6 +360,7 @@ class BEVFormerEncoder(BEVEncoder):
         history_grad: bool = True,
         temporal_conv_layers: int = 0,
         temporal_self_attention: bool = True,
+        max_visible_share: float = 0.28,
     ) -> None:
         super().__init__()
         self.history_grad = bool(history_grad)
@@ -317,6 +378,9 @@ class BEVFormerEncoder(BEVEncoder):
         for name, value in (("num_layers", num_layers), ("num_points", num_points), ("num_levels", num_levels)):
             check_positive_int(f"bevformer: {name}", value, error=ConfigError)
         h, w = self.bev_shape
+        check_range("bevformer: max_visible_share", max_visible_share, 0.0, 1.0, low_open=True, error=ConfigError)
+        self.max_visible_share = float(max_visible_share)
+        self.max_visible_cells = max(1, min(h * w, math.ceil(self.max_visible_share * h * w)))  # K
         c = self.embed_dims
         self.bev_queries = nn.Parameter(torch.randn(h * w, c))  # one learned query per cell
         self.row_embed = nn.Parameter(torch.rand(h, c // 2))  # positional embedding: ego x ...
@@ -339,6 +403,20 @@ class BEVFormerEncoder(BEVEncoder):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(bev, history_bev)``: see :meth:`forward` with ``return_history=True``."""
         return self(feats, img_from_ego, ego_from_past, image_size_hw, return_history=True)
+
+    def forward(
+        self,
+        feats: list[torch.Tensor],
+        img_from_ego: torch.Tensor,
+        ego_from_past: torch.Tensor,
+        image_size_hw: Sequence[int],
+        return_history: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """The current frame's BEV ``(B, C, H_bev, W_bev)`` in the current ego frame, or with
+        ``return_history`` ``(bev, history_bev)``; see :meth:`encode`, which also counts the views
+        the cross-attention dropped."""
+        enc = self.encode(feats, img_from_ego, ego_from_past, image_size_hw)
+        return (enc.bev, enc.history_bev) if return_history else enc.bev
 
     def query_pos(self) -> torch.Tensor:
         """Learned positional embedding of every cell, row-major: ``(H_bev * W_bev, C)``."""
@@ -382,28 +460,27 @@ class BEVFormerEncoder(BEVEncoder):
                 f"do not match features with (B, T_h, N_v) = {(b, t, n_v)}"
             )
 
-    def forward(
+    def encode(
         self,
         feats: list[torch.Tensor],
         img_from_ego: torch.Tensor,
         ego_from_past: torch.Tensor,
         image_size_hw: Sequence[int],
-        return_history: bool = False,
-    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
-        """The current frame's BEV.
+    ) -> BEVEncoding:
+        """The current frame's BEV, the aligned previous one and the views the cap dropped.
 
         Args:
             feats: per level ``(B, T_h, N_v, C, h_l, w_l)``, finest first, oldest frame first.
             img_from_ego: ``(B, T_h, N_v, 4, 4)``, frame t's ego -> its (resized) images.
             ego_from_past: ``(B, T_h, 4, 4)``, each frame's ego pose in the current ego frame.
             image_size_hw: (H, W) of the images.
-            return_history: also return the previous frame's BEV aligned to the current ego
-                frame (the one temporal self-attention saw; the current frame's own BEV before
-                fusion when T_h = 1), for heads that compare the two frames.
 
         Returns:
-            ``(B, C, H_bev, W_bev)`` in the current ego frame, or ``(bev, history_bev)``, both
-            ``(B, C, H_bev, W_bev)``, with ``return_history``.
+            :class:`~pipkit.models.output.BEVEncoding`: ``bev (B, C, H_bev, W_bev)`` in the current
+            ego frame; ``history_bev``, the previous frame's BEV aligned to the current ego frame
+            (the one temporal self-attention saw; the current frame's own BEV before fusion when
+            T_h = 1), for heads that compare the two frames; ``dropped_views`` and ``visible_share``
+            (:func:`count_views` over all frames); no depth logits.
         """
         self._check_inputs(feats, img_from_ego, ego_from_past)
         b, t_h, n_v = feats[0].shape[:3]
@@ -412,6 +489,7 @@ class BEVFormerEncoder(BEVEncoder):
         ref_cam, visible = self.project_pillars(img_from_ego.flatten(0, 1), image_size_hw)
         ref_cam = ref_cam.view(b, t_h, *ref_cam.shape[1:])
         visible = visible.view(b, t_h, *visible.shape[1:])
+        counted = count_views(visible, self.max_visible_cells)
         steps = cur_from_prev_poses(ego_from_past)  # (B, T_h - 1, 4, 4)
         ref_2d = bev_reference_points(self.bev_shape, feats[0].device, dtype)
         pos = self.query_pos().to(dtype).unsqueeze(0).expand(b, -1, -1)
@@ -430,18 +508,19 @@ class BEVFormerEncoder(BEVEncoder):
                 if prev is not None:
                     grid_prev = prev.transpose(1, 2).reshape(b, self.embed_dims, h, w)
                     prev = warp_bev(grid_prev, steps[:, t - 1], self.bev_range_m).flatten(2).transpose(1, 2)
+                views = camera_views(ref_cam[:, t], visible[:, t], self.max_visible_cells)  # shared by the layers
                 bev = queries
                 for layer in self.layers:
                     bev = layer(
                         bev, pos, prev if self.temporal_self_attention else None, ref_2d, self.bev_shape,
-                        level_feats, ref_cam[:, t], visible[:, t],
+                        level_feats, views,
                     )
             aligned, prev = prev, bev
         grid = bev.transpose(1, 2).reshape(b, self.embed_dims, h, w)
         past = grid if aligned is None else aligned.transpose(1, 2).reshape(b, self.embed_dims, h, w)
         if self.temporal_fusion is not None:
             grid = grid + self.temporal_fusion(torch.cat([grid, past], dim=1))
-        return (grid, past) if return_history else grid
+        return BEVEncoding(grid, past, None, counted.dropped, counted.visible_share)
 
 
 def temporal_fusion_convs(channels: int, num_layers: int) -> nn.Sequential:
@@ -457,4 +536,7 @@ def temporal_fusion_convs(channels: int, num_layers: int) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
-__all__ = ["BEVFormerEncoder", "BEVFormerLayer", "SpatialCrossAttention", "TemporalSelfAttention", "temporal_fusion_convs"]
+__all__ = [
+    "BEVFormerEncoder", "BEVFormerLayer", "CameraViews", "SpatialCrossAttention", "TemporalSelfAttention", "ViewCount",
+    "camera_views", "count_views", "temporal_fusion_convs",
+]
