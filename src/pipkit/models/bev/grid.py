@@ -174,7 +174,7 @@ def warp_bev(
     """
     b, _, h, w = prev_bev.shape
     work = torch.promote_types(cur_from_prev.dtype, torch.float32)
-    prev_from_cur = torch.linalg.inv(cur_from_prev.to(work))
+    prev_from_cur = invert_transforms(cur_from_prev.to(work))
     centres = bev_cell_centers((h, w), bev_range_m, prev_bev.device, work).reshape(1, h * w, 2)
     rot = prev_from_cur[:, :2, :2]  # (B, 2, 2)
     trans = prev_from_cur[:, :2, 3]  # (B, 2)
@@ -191,7 +191,17 @@ def cur_from_prev_poses(ego_from_past: torch.Tensor) -> torch.Tensor:
     """
     work = torch.promote_types(ego_from_past.dtype, torch.float32)
     poses = ego_from_past.to(work)
-    return torch.linalg.inv(poses[:, 1:]) @ poses[:, :-1]
+    return invert_transforms(poses[:, 1:]) @ poses[:, :-1]
+
+
+def invert_transforms(matrices: torch.Tensor) -> torch.Tensor:
+    """Inverses of ``(..., 4, 4)`` poses or camera projections, which are never singular.
+
+    ``torch.linalg.inv_ex``: the inverse ``torch.linalg.inv`` computes, without its check of the
+    solver's error code, which reads that code on the host (on a GPU the host would wait for the
+    device in every forward).
+    """
+    return torch.linalg.inv_ex(matrices).inverse
 
 
 __all__ = [
@@ -202,6 +212,7 @@ __all__ = [
     "cur_from_prev_poses",
     "ego_xy_to_cell",
     "ego_xy_to_grid",
+    "invert_transforms",
     "pillar_points",
     "project_to_images",
     "sample_bev",

@@ -40,7 +40,7 @@ from torch import nn
 
 from pipkit.bases import BEVEncoder
 from pipkit.errors import ConfigError
-from pipkit.models.bev.grid import check_bev_grid, ego_xy_to_cell, warp_bev
+from pipkit.models.bev.grid import check_bev_grid, ego_xy_to_cell, invert_transforms, warp_bev
 from pipkit.registry import register
 from pipkit.validation import check_bool
 
@@ -274,7 +274,7 @@ def frustum_points_ego(
     d = depths_m.to(device=dev, dtype=work)
     dd, vv, uu = torch.meshgrid(d, v, u, indexing="ij")  # (D, h, w)
     homo = torch.stack([uu * dd, vv * dd, dd, torch.ones_like(dd)], dim=-1)  # (D, h, w, 4)
-    ego_from_img = torch.linalg.inv(img_from_ego.to(work))  # (N, N_v, 4, 4)
+    ego_from_img = invert_transforms(img_from_ego.to(work))  # (N, N_v, 4, 4)
     return torch.einsum("nvij,dhwj->nvdhwi", ego_from_img[..., :3, :], homo)
 
 

@@ -80,8 +80,8 @@ LEGACY_KEYS: tuple[tuple[str, str], ...] = (
 def group_attention_mask(group_sizes: Sequence[int], device: torch.device | None = None) -> torch.Tensor:
     """``(Q, Q)`` bool self-attention mask, Q = sum of ``group_sizes``, True (blocked) wherever query i and
     query j lie in different consecutive groups: each group attends only within itself."""
-    group = torch.repeat_interleave(torch.arange(len(group_sizes), device=device),
-                                    torch.tensor(list(group_sizes), device=device))
+    group = torch.tensor([g for g, n in enumerate(group_sizes) for _ in range(int(n))], dtype=torch.long,
+                         device=device)  # from the host's sizes: repeat_interleave with tensor repeats would sync
     return group[:, None] != group[None, :]
 
 
