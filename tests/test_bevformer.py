@@ -540,7 +540,7 @@ def test_an_undersized_cap_drops_and_counts_exactly_the_excess() -> None:
     assert (counts > cap).any() and (counts <= cap).any()
     counted = count_views(visible[:, None], cap)  # one frame
     assert counted.dropped.tolist() == (counts - cap).clamp(min=0).sum(1).tolist()
-    assert torch.allclose(counted.visible_share, counts.amax(1).double().float() / q)
+    assert torch.allclose(counted.visible_share, counts.amax(1).float() / q)
     rank = seen.cumsum(-1)  # the how-many-th seen cell of its camera
     kept = visible & (rank <= cap).unsqueeze(-1)
     views = camera_views(ref_cam.double(), visible, cap)

@@ -18,6 +18,7 @@ from pipkit.config import is_finite_number
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError, PipkitError
 from pipkit.losses.multitask import MultiTaskLoss, check_motion_options
+from pipkit.models.output import PIPOutput
 from pipkit.models.pip import PIP, check_model_sizes
 from pipkit.models.postprocess import Predictions, postprocess, postprocess_options
 
@@ -72,7 +73,7 @@ class StepResult(NamedTuple):
 
     losses: dict[str, torch.Tensor]
     preds: list[Predictions] | None
-    output: Any
+    output: PIPOutput
 
 
 class PIPModule(L.LightningModule):
@@ -193,12 +194,11 @@ class PIPModule(L.LightningModule):
         return StepResult(losses, preds, out)
 
     def training_step(self, batch: Batch, batch_idx: int) -> dict[str, Any]:
-        """``{"loss": the total to step on, "losses": every term, detached (for the logging), "views": the
-        BEV encoder's ``(bev_dropped_views, bev_visible_share)`` (see :meth:`on_train_batch_end`)}``."""
+        """``{"loss": the total to step on, "losses": every term, detached (for the logging),
+        "bev_dropped_views", "bev_visible_share": the model's (None, or tensors; see :meth:`on_train_batch_end`)}``."""
         step = self._step(batch, "train")
-        views = (step.output.bev_dropped_views, step.output.bev_visible_share)
         return {"loss": step.losses["loss/total"], "losses": {k: v.detach() for k, v in step.losses.items()},
-                "views": views}
+                "bev_dropped_views": step.output.bev_dropped_views, "bev_visible_share": step.output.bev_visible_share}
 
     def on_train_batch_end(self, outputs: Mapping[str, Any], batch: Batch, batch_idx: int) -> None:
         """Log the training losses: the keys and values Lightning's ``on_step=True, on_epoch=True`` gives
@@ -225,7 +225,7 @@ class PIPModule(L.LightningModule):
         if self._loggers_write_this_step():
             self.log_dict({f"{k}_step": v for k, v in losses.items()}, batch_size=batch_size,
                           on_step=True, on_epoch=False)
-            self._warn_dropped_views(*outputs.get("views", (None, None)))
+            self._warn_dropped_views(outputs.get("bev_dropped_views"), outputs.get("bev_visible_share"))
 
     def _warn_dropped_views(self, dropped: torch.Tensor | None, visible_share: torch.Tensor | None) -> None:
         """Warn once where this step's BEV encoder dropped camera views (:func:`dropped_views_message`)."""

@@ -335,12 +335,13 @@ class BEVFormerEncoder(BEVEncoder):
             (BEVFormer pads to the largest count of the batch, read on the host in every layer). A
             camera that sees more cells drops the rest (counted in :class:`~pipkit.models.output.BEVEncoding`,
             ``dropped_views``); 1 never drops. The default 0.28 is the largest per-camera share of
-            the rigs pipkit ships with a margin of about 12 %: the synthetic world's rig and the
-            nuScenes one (its calibrated intrinsics and extrinsics), at BEVFormer's 200 x 200 cells
-            over +-51.2 m, 4 pillar heights and 448 x 800 images, and at the demo's grid, see up to
-            0.25 of the cells in one camera (the rear camera, about 90 deg wide), at any turn of the
-            ego frame (``data.bev_rotation``); ``bench/bench_sca_rebatch.py --shares`` measures it.
-            The sampling costs K / (the largest count): 1.12 at the default.
+            the rigs pipkit ships, with a margin: the synthetic world's rig and the nuScenes one (its
+            calibrated intrinsics and extrinsics) see up to 0.25 of the cells in one camera (the rear
+            camera, about 90 deg wide) at BEVFormer's 200 x 200 cells over +-51.2 m, 4 pillar heights
+            and 448 x 800 images and at the demo's 32 x 32 grid, at any turn of the ego frame
+            (``data.bev_rotation``), and up to 0.27 on grids as coarse as 12 x 16 cells, where a cell
+            on a field-of-view edge weighs more; ``bench/bench_sca_rebatch.py --shares`` measures it.
+            The gather then samples K / (the largest count), about 1.12 times what the batch needs.
     """
 
     caps_camera_views = True
