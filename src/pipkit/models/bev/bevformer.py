@@ -101,7 +101,8 @@ def camera_views(ref_cam: torch.Tensor, visible: torch.Tensor, max_cells: int) -
     ``ref_cam (B, N_v, Q, D, 2)``, ``visible (B, N_v, Q, D)`` bool. A ``topk`` over a score that
     puts the seen cells first and, among them and among the others, the lower index first, gives
     each row its K cells in the order of a stable sort (the order BEVFormer's rebatching gathers);
-    a camera that sees more than K cells keeps the first K.
+    a camera that sees more than K cells keeps the first K. The scores are distinct, so the pick is
+    the same on every device.
     """
     b, n_v, q, d = visible.shape
     k = min(int(max_cells), q)
@@ -341,7 +342,7 @@ class BEVFormerEncoder(BEVEncoder):
             and 448 x 800 images and at the demo's 32 x 32 grid, at any turn of the ego frame
             (``data.bev_rotation``), and up to 0.27 on grids as coarse as 12 x 16 cells, where a cell
             on a field-of-view edge weighs more; ``bench/bench_sca_rebatch.py --shares`` measures it.
-            The gather then samples K / (the largest count), about 1.12 times what the batch needs.
+            The gather then samples K / (the largest count), about 1.1 times what the batch needs.
     """
 
     caps_camera_views = True
