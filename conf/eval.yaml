@@ -14,6 +14,9 @@ task_name: eval
 seed: 42
 ckpt_path: ???
 split: val
+streaming: true          # true: read each scene in time order (batch 1) and reuse the previous frame's BEV
+                         # where the encoder can (bevformer), else recompute; false: every frame recomputes
+                         # its whole history window, in batches of data.batch_size (see docs/model.md)
 variant: null            # a row label (W&B job type)
 devkit: true             # also run the nuScenes devkit's DetectionEval (official mAP / NDS)
 

@@ -11,6 +11,9 @@ task_name: predict
 seed: 42
 ckpt_path: ???
 split: val
+streaming: true          # true: read each scene in time order (batch 1) and reuse the previous frame's BEV
+                         # where the encoder can (bevformer), else recompute; false: every frame recomputes
+                         # its whole history window, in batches of data.batch_size (see docs/model.md)
 out: ${paths.output_dir}/predictions.pkl
 
 postprocess:             # the checkpoint's post-processing; a value set here replaces its own (null keeps it)

@@ -9,6 +9,7 @@ N_P points per instance, K modes, T_f future steps, C channels).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -23,6 +24,24 @@ class Backbone(nn.Module):
     ``out_channels: int`` (C of every level) and ``strides: tuple[int, ...]``. It never
     downloads weights: a ``pretrained`` argument is a local checkpoint path.
     """
+
+
+@dataclass(frozen=True)
+class BEVStep:
+    """What a streaming BEV encoder gives for one frame (:meth:`BEVEncoder.forward_step`,
+    :meth:`BEVEncoder.stream_step`); every tensor ``(B, C, H_bev, W_bev)``.
+
+    Attributes:
+        bev: the current frame's BEV (after any temporal fusion), what the heads read.
+        history_bev: the previous frame's BEV aligned to the current ego frame (the current frame's
+            own pre-fusion BEV when there is no previous frame), for heads that compare the two.
+        state: the current frame's BEV before fusion, in its own ego frame: what the next frame's
+            :meth:`BEVEncoder.stream_step` takes as ``prev_bev``.
+    """
+
+    bev: torch.Tensor
+    history_bev: torch.Tensor
+    state: torch.Tensor
 
 
 class BEVEncoder(nn.Module):
@@ -40,9 +59,48 @@ class BEVEncoder(nn.Module):
     frame, for heads that compare the two frames. An encoder whose ``predicts_depth`` is True (lss
     with ``depth_supervision``) also has :meth:`forward_with_depth`, which gives the current frame's
     per-pixel depth logits with its BEV, for the ``bev_depth`` loss term.
+
+    An encoder whose ``streams`` is True reaches the history only through one recurrent state, the
+    previous frame's BEV (BEVFormer: frame t's layers read frame t-1's BEV warped into frame t). Its
+    :meth:`forward_step` computes the window as :meth:`forward` does and also returns the current
+    frame's state; :meth:`stream_step` computes one frame from the current frame's features and the
+    previous frame's state, so inference over a scene in time order costs one BEV a frame. An encoder
+    whose history is a window of frames (lss / ipm with ``temporal``: the mean of every aligned history
+    BEV) cannot be rebuilt from one state and leaves ``streams`` False: the model then always recomputes.
     """
 
     predicts_depth: bool = False
+    streams: bool = False
+
+    def forward_step(
+        self,
+        feats: list[torch.Tensor],
+        img_from_ego: torch.Tensor,
+        ego_from_past: torch.Tensor,
+        image_size_hw: Sequence[int],
+    ) -> BEVStep:
+        """The window's :class:`BEVStep` (``bev`` equal to :meth:`forward`'s). Only where ``streams``."""
+        raise NotImplementedError(f"{type(self).__name__} does not stream (streams=False)")
+
+    def stream_step(
+        self,
+        feats: list[torch.Tensor],
+        img_from_ego: torch.Tensor,
+        prev_bev: torch.Tensor | None,
+        cur_from_prev: torch.Tensor,
+        image_size_hw: Sequence[int],
+    ) -> BEVStep:
+        """One frame from its own features and the previous frame's state. Only where ``streams``.
+
+        Args:
+            feats: per level ``(B, 1, N_v, C, h_l, w_l)``, the current frame only.
+            img_from_ego: ``(B, 1, N_v, 4, 4)``.
+            prev_bev: ``(B, C, H_bev, W_bev)`` the previous frame's :attr:`BEVStep.state`, or None for a
+                frame with no previous one.
+            cur_from_prev: ``(B, 4, 4)`` the previous frame's ego pose in the current ego frame.
+            image_size_hw: (H, W) of the images.
+        """
+        raise NotImplementedError(f"{type(self).__name__} does not stream (streams=False)")
 
     def forward_with_history(
         self,

@@ -11,6 +11,8 @@ from pipkit.commands.build import build_datamodule, build_trainer
 from pipkit.commands.checkpoint import load_module, postprocess_overrides, resolve_ckpt
 from pipkit.commands.common import container
 from pipkit.commands.preflight import check_history_stride, check_overrides_match_checkpoint
+from pipkit.errors import ConfigError
+from pipkit.validation import check_bool
 
 
 def evaluate(cfg: DictConfig) -> None:
@@ -19,7 +21,12 @@ def evaluate(cfg: DictConfig) -> None:
     Motion (the named protocol), in-loop detection and map AP come from the test-stage
     metrics, beside the constant-velocity baseline; with ``devkit=true`` the same predictions
     also go through the nuScenes devkit's DetectionEval (official mAP / NDS).
+
+    The split is read scene by scene in time order (under DDP each rank gets whole scenes); with
+    ``streaming`` (the default) each frame reuses the previous frame's BEV where the model can
+    (:class:`~pipkit.training.module.StreamMemory`).
     """
+    streaming = check_bool("streaming", cfg.get("streaming", True), error=ConfigError)
     ckpt = resolve_ckpt(cfg.ckpt_path, cfg)  # a bad path fails before the heavy imports
     postprocess_overrides({}, cfg)  # and so does a bad postprocess value
     from pipkit.metrics.nuscenes_devkit import devkit_split, run_detection_eval
@@ -33,18 +40,24 @@ def evaluate(cfg: DictConfig) -> None:
     module.post_cfg = postprocess_overrides(module.post_cfg, cfg)
     check_history_stride(module.model, cfg, ckpt)
     check_overrides_match_checkpoint(module.hparams, cfg, ckpt)
+    module.streaming = streaming
     collector = DevkitResultsCollector()
-    trainer = build_trainer(cfg, callbacks=[collector])
-    logged = trainer.test(module, dataloaders=dm.dataloader(cfg.split, shuffle=False), verbose=False)[0]
+    loader = dm.inference_dataloader(cfg.split, streaming)
+    trainer = build_trainer(cfg, callbacks=[collector], use_distributed_sampler=False)  # keep the scene sampler
+    logged = trainer.test(module, dataloaders=loader, verbose=False)[0]
     records = dm.index.split(cfg.split)
+    memory = module.stream_memory
     report: dict[str, Any] = {
         "protocol": str(cfg.metrics.protocol), "split": str(cfg.split), "ckpt_path": str(ckpt),
         "num_samples": len(collector.results), **split_stage_metrics(logged),
+        "streaming": {"enabled": streaming and module.model.can_stream, "streamed": memory.streamed,
+                      "recomputed": memory.recomputed},
     }
     if cfg.devkit:
         report["devkit"] = _devkit_scores(cfg, dm, records, collector.results, devkit_split, run_detection_eval)
     json_path, md_path = write_report(report, cfg.paths.output_dir)
     print(md_path.read_text())
+    print(f"inference: {memory.streamed} samples streamed, {memory.recomputed} recomputed over their window")
     print(f"metrics -> {json_path}")
 
 

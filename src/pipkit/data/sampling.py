@@ -13,6 +13,11 @@ draws the same ``total_size`` indices from one generator seeded by (``seed``, ep
 every ``num_replicas``-th from its rank, so the ranks' shares are disjoint slices of one draw
 whatever the world size. It is a ``DistributedSampler``, so Lightning leaves it in place under
 DDP instead of wrapping it, and calls its ``set_epoch`` every epoch.
+
+:class:`SceneSampler` is the inference loaders' (``pipkit eval`` / ``predict``): each rank gets whole
+scenes, each in time order, so that streaming inference never starts a rank mid-scene without the
+previous frame's BEV; the split is covered exactly once (no padding repeats, unlike
+``DistributedSampler``), so the ranks' sample counts may differ.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DistributedSampler
+from torch.utils.data import DistributedSampler, Sampler
 
 from pipkit.config import dataclass_from_node, is_finite_number
 from pipkit.data.classes import MAP_CLASS_INDEX
@@ -129,4 +134,57 @@ class WeightedDistributedSampler(DistributedSampler):
         return iter(drawn[self.rank:self.total_size:self.num_replicas].tolist())
 
 
-__all__ = ["TurnedSampling", "WeightedDistributedSampler", "road_off_axis_deg"]
+class SceneSampler(Sampler[int]):
+    """This rank's share of a split: whole scenes, each in time order.
+
+    Scenes go to ranks largest first, each to the rank with the fewest samples so far (ties: the lowest
+    rank), which balances the ranks' sample counts within one scene's length; a rank then walks its scenes
+    in the order they first appear in the split, each scene's samples by timestamp. Every sample is given
+    to exactly one rank; the counts may differ between ranks (the metrics' sum states add them up). With
+    one process it is the whole split in scene and time order.
+
+    Args:
+        scene_names: ``[N]`` each item's scene.
+        timestamps_us: ``[N]`` each item's timestamp (µs), the order within a scene.
+        num_replicas, rank: the world size and this rank; None: from the default process group (1 and 0
+            without one).
+    """
+
+    def __init__(
+        self,
+        scene_names: Sequence[str],
+        timestamps_us: Sequence[int],
+        num_replicas: int | None = None,
+        rank: int | None = None,
+    ) -> None:
+        if len(scene_names) != len(timestamps_us):
+            raise ValueError(f"{len(scene_names)} scene names but {len(timestamps_us)} timestamps")
+        world, own = _world()
+        self.num_replicas = world if num_replicas is None else int(num_replicas)
+        self.rank = own if rank is None else int(rank)
+        if not 0 <= self.rank < self.num_replicas:
+            raise ValueError(f"rank {self.rank} is not in [0, {self.num_replicas})")
+        scenes: dict[str, list[int]] = {}
+        for i, name in enumerate(scene_names):
+            scenes.setdefault(str(name), []).append(i)
+        order = list(scenes)  # first appearance
+        loads = [0] * self.num_replicas
+        owner: dict[str, int] = {}
+        first = {name: k for k, name in enumerate(order)}
+        for name in sorted(order, key=lambda n: (-len(scenes[n]), first[n])):
+            target = min(range(self.num_replicas), key=lambda r: (loads[r], r))
+            owner[name] = target
+            loads[target] += len(scenes[name])
+        self.indices = [
+            i for name in order if owner[name] == self.rank
+            for i in sorted(scenes[name], key=lambda j: (int(timestamps_us[j]), j))
+        ]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+__all__ = ["SceneSampler", "TurnedSampling", "WeightedDistributedSampler", "road_off_axis_deg"]

@@ -24,7 +24,7 @@ from pipkit.config import default_cache_dir
 from pipkit.data.bev_rotation import BevRotation
 from pipkit.data.index import Index, IndexConfig, Progress, build_index, index_path, load_index
 from pipkit.data.lidar_depth import check_lidar_depth
-from pipkit.data.sampling import TurnedSampling, WeightedDistributedSampler
+from pipkit.data.sampling import SceneSampler, TurnedSampling, WeightedDistributedSampler
 from pipkit.data.types import collate_samples
 from pipkit.errors import ConfigError, DataError
 
@@ -225,21 +225,19 @@ class PIPData:
 
     # ------------------------------------------------------------------ dataloaders
     def dataloader(
-        self, split: str, shuffle: bool, every_n: int = 1, sampler: Sampler | None = None
+        self, split: str, shuffle: bool, every_n: int = 1, sampler: Sampler | None = None,
+        batch_size: int | None = None,
     ) -> DataLoader:
         """A DataLoader of Batches over ``split`` (set up first), or over its samples 0, n, 2n, ...;
-        ``sampler`` (over the whole split; then ``shuffle`` must be False) draws the items instead."""
-        if split not in self.datasets:
-            if self.index is None:
-                raise RuntimeError("call setup() before asking for a dataloader")
-            self.datasets[split] = self._dataset(split, False, None)
-        dataset = self.datasets[split]
+        ``sampler`` (over the whole split; then ``shuffle`` must be False) draws the items instead;
+        ``batch_size`` None: ``data.batch_size``."""
+        dataset = self._split_dataset(split)
         if every_n > 1:
             dataset = Subset(dataset, range(0, len(dataset), every_n))
         workers = self.num_workers
         return DataLoader(
             dataset,
-            batch_size=self.batch_size,
+            batch_size=self.batch_size if batch_size is None else int(batch_size),
             shuffle=shuffle,
             sampler=sampler,
             num_workers=workers,
@@ -249,6 +247,27 @@ class PIPData:
             multiprocessing_context=worker_context() if workers > 0 else None,
             pin_memory=self.pin_memory,
         )
+
+    def _split_dataset(self, split: str):
+        if split not in self.datasets:
+            if self.index is None:
+                raise RuntimeError("call setup() before asking for a dataloader")
+            self.datasets[split] = self._dataset(split, False, None)
+        return self.datasets[split]
+
+    def inference_dataloader(self, split: str, streaming: bool) -> DataLoader:
+        """The loader of ``pipkit eval`` / ``predict``: this rank's whole scenes in time order
+        (:class:`~pipkit.data.sampling.SceneSampler`; under DDP the trainer must keep it:
+        ``use_distributed_sampler=False``), in batches of 1 when ``streaming`` (each frame then reads the
+        previous one's BEV, see :class:`pipkit.training.module.StreamMemory`), else of ``data.batch_size``."""
+        dataset = self._split_dataset(split)
+        records = getattr(dataset, "records", None)
+        if records is None or len(records) != len(dataset):
+            records = self.index.split(split)
+        if len(records) != len(dataset):
+            raise DataError(f"split '{split}': the dataset holds {len(dataset)} items, its index {len(records)}")
+        sampler = SceneSampler([r["scene_name"] for r in records], [r["timestamp_us"] for r in records])
+        return self.dataloader(split, shuffle=False, sampler=sampler, batch_size=1 if streaming else None)
 
     def train_sampler(self) -> WeightedDistributedSampler | None:
         """The train split's weighted sampler when ``turned_sampling`` is on (set up first), else None.

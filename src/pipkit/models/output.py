@@ -12,6 +12,22 @@ from dataclasses import dataclass, field
 import torch
 
 
+@dataclass(frozen=True)
+class BEVStream:
+    """The encoder state one frame leaves for the next in streaming inference
+    (:meth:`pipkit.models.pip.PIP.forward` takes it as ``stream`` and returns the next in
+    :attr:`PIPOutput.stream`).
+
+    Attributes:
+        bev: ``(B, C, H_bev, W_bev)`` each sample's BEV before temporal fusion, in its own ego frame
+            (:attr:`pipkit.bases.BEVStep.state`). The pose that carries it into the next frame is that
+            frame's ``ego_from_past[:, -2]``, so the state must be the frame the next sample's history
+            names before the current one (``meta["frame_tokens"][-2]``); the caller keys it by token.
+    """
+
+    bev: torch.Tensor
+
+
 @dataclass
 class PIPOutput:
     """Raw outputs of one forward pass.
@@ -50,6 +66,8 @@ class PIPOutput:
             Interactor (zeros where the filter dropped the instance), for the pictures.
         motion_map_mask: ``(B, N_A, N_I)`` bool, the map filter's keep-mask.
         extras: decoder-specific tensors (e.g. goal or heatmap logits) for their losses.
+        stream: the current frame's :class:`BEVStream`, for the next frame's streaming pass, where the
+            BEV encoder streams (``PIP.can_stream``); None otherwise.
     """
 
     det_logits: torch.Tensor | None = None
@@ -71,6 +89,7 @@ class PIPOutput:
     motion_map_attn: torch.Tensor | None = None
     motion_map_mask: torch.Tensor | None = None
     extras: dict[str, torch.Tensor] = field(default_factory=dict)
+    stream: BEVStream | None = None
 
 
 @dataclass

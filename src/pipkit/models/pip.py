@@ -12,7 +12,7 @@ Every part is a registry entry built from its config node; this module only wire
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import nn
@@ -22,10 +22,22 @@ from pipkit.data.classes import MAP_CLASSES
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError, DataError
 from pipkit.models.motion.interactor import MAP_SOURCES
-from pipkit.models.output import MotionContext, PIPOutput
+from pipkit.models.output import BEVStream, MotionContext, PIPOutput
 from pipkit.validation import check_choice
 
 MODEL_SIZES = ("num_cameras", "num_history_frames", "history_stride", "num_modes", "num_future_steps")
+
+
+class EncodedBEV(NamedTuple):
+    """What :meth:`PIP.encode` gives: ``bev (B, C, H_bev, W_bev)``; ``history_bev`` the aligned
+    previous-frame BEV when the det head needs it, else None; ``depth_logits (B, N_v, D, h, w)`` when
+    the encoder predicts depth, else None; ``stream`` the current frame's state where the encoder
+    streams, else None."""
+
+    bev: torch.Tensor
+    history_bev: torch.Tensor | None
+    depth_logits: torch.Tensor | None
+    stream: BEVStream | None
 
 
 def check_model_sizes(model: Mapping[str, Any]) -> None:
@@ -170,34 +182,77 @@ class PIP(nn.Module):
         """Whether the BEV encoder returns depth logits for the ``bev_depth`` term."""
         return bool(getattr(self.bev_encoder, "predicts_depth", False))
 
+    @property
+    def can_stream(self) -> bool:
+        """Whether inference may stream (:meth:`forward` with ``stream``): the encoder streams, there is a
+        history to carry (T_h > 1) and no depth logits are wanted (a training output)."""
+        return bool(getattr(self.bev_encoder, "streams", False)) and self.num_history_frames > 1 \
+            and not self.wants_depth
+
     def encode_with_history(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
         """Images -> (the current frame's BEV (B, C, H_bev, W_bev), the aligned previous-frame BEV
         when the det head needs it, else None, the current frame's depth logits (B, N_v, D, h, w)
-        when the encoder predicts depth, else None)."""
-        b, t, v = batch.imgs.shape[:3]
+        when the encoder predicts depth, else None), over the batch's whole history window."""
+        return tuple(self.encode(batch)[:3])
+
+    def encode(self, batch: Batch, stream: BEVStream | None = None) -> EncodedBEV:
+        """Images -> :class:`EncodedBEV`: over the history window (``stream`` None), or, streaming, from
+        the current frame's images and the previous frame's state (see :meth:`forward`)."""
+        return self.encode_features(self.features_for(batch, stream), batch, stream)
+
+    def features_for(self, batch: Batch, stream: BEVStream | None = None) -> list[torch.Tensor]:
+        """Backbone levels ``(B, T, N_v, C, h, w)`` of what the encoder reads: every history frame
+        (T = T_h; the history without gradients where the encoder's ``history_grad`` is False), or,
+        streaming, the current frame alone (T = 1)."""
+        t = batch.imgs.shape[1]
+        if stream is not None:
+            return self._features(batch.imgs[:, -1:])
         if t > 1 and not getattr(self.bev_encoder, "history_grad", True):
             # History frames feed only the (gradient-free) history BEVs: skip their backward.
             with torch.no_grad():
                 past = self._features(batch.imgs[:, :-1])
             current = self._features(batch.imgs[:, -1:])
-            feats = [torch.cat([p, c], dim=1) for p, c in zip(past, current, strict=False)]
-        else:
-            feats = self._features(batch.imgs)
-        return self.bev_from_features(feats, batch)
+            return [torch.cat([p, c], dim=1) for p, c in zip(past, current, strict=False)]
+        return self._features(batch.imgs)
 
     def bev_from_features(
         self, feats: list[torch.Tensor], batch: Batch
     ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-        """Backbone levels -> (BEV, aligned history BEV or None, depth logits or None), see
+        """Backbone levels of the window -> (BEV, aligned history BEV or None, depth logits or None), see
         :meth:`encode_with_history`."""
-        args = (feats, batch.img_from_ego, batch.ego_from_past, tuple(batch.imgs.shape[-2:]))
+        return tuple(self.encode_features(feats, batch)[:3])
+
+    def encode_features(
+        self, feats: list[torch.Tensor], batch: Batch, stream: BEVStream | None = None
+    ) -> EncodedBEV:
+        """Backbone levels (:meth:`features_for`) -> :class:`EncodedBEV`."""
+        hw = tuple(batch.imgs.shape[-2:])
+        if stream is not None or self.can_stream:
+            if stream is None:
+                step = self.bev_encoder.forward_step(feats, batch.img_from_ego, batch.ego_from_past, hw)
+            else:
+                self._check_stream(stream, batch)
+                step = self.bev_encoder.stream_step(feats, batch.img_from_ego[:, -1:], stream.bev,
+                                                    batch.ego_from_past[:, -2], hw)
+            history = step.history_bev if self.wants_history_bev else None
+            return EncodedBEV(step.bev, history, None, BEVStream(step.state))
+        args = (feats, batch.img_from_ego, batch.ego_from_past, hw)
         if self.wants_depth:
             bev, depth_logits = self.bev_encoder.forward_with_depth(*args)
             history = self.bev_encoder.previous_bev(*args, current=bev) if self.wants_history_bev else None
-            return bev, history, depth_logits
+            return EncodedBEV(bev, history, depth_logits, None)
         if self.wants_history_bev:
-            return (*self.bev_encoder.forward_with_history(*args), None)
-        return self.bev_encoder(*args), None, None
+            return EncodedBEV(*self.bev_encoder.forward_with_history(*args), None, None)
+        return EncodedBEV(self.bev_encoder(*args), None, None, None)
+
+    def _check_stream(self, stream: BEVStream, batch: Batch) -> None:
+        """ValueError where this model cannot stream or ``stream`` does not fit the batch."""
+        if not self.can_stream:
+            raise ValueError(f"this model cannot stream (bev_encoder {type(self.bev_encoder).__name__}, "
+                             f"T_h={self.num_history_frames}); call it without a stream")
+        want = (len(batch), self.bev_encoder.bev_channels, *self.bev_encoder.bev_shape)
+        if tuple(stream.bev.shape) != want:
+            raise ValueError(f"stream.bev has shape {tuple(stream.bev.shape)}, expected {want}")
 
     def run_det_head(self, bev: torch.Tensor, history_bev: torch.Tensor | None) -> dict | None:
         """The det head's outputs (None without one), given the history BEV when it needs it."""
@@ -211,10 +266,20 @@ class PIP(nn.Module):
         flat = imgs.flatten(0, 2).contiguous(memory_format=torch.channels_last)
         return [f.contiguous().view(b, t, v, *f.shape[1:]) for f in self.backbone(flat)]
 
-    def forward(self, batch: Batch) -> PIPOutput:
+    def forward(self, batch: Batch, stream: BEVStream | None = None) -> PIPOutput:
+        """The outputs of a batch; :attr:`PIPOutput.stream` is its state for the next frame (where
+        :attr:`can_stream`).
+
+        ``stream`` None: the BEV is computed over the batch's whole history window (training, and the
+        fallback of inference). Given (streaming inference, BEVFormer's test mode), only the current
+        frame's images go through the backbone and the encoder runs one frame, its temporal memory
+        being ``stream.bev`` (each sample's previous frame, ``meta["frame_tokens"][-2]``) carried into
+        the current ego frame by ``ego_from_past[:, -2]``. With a stream whose first frame had no
+        earlier one, T_h streamed frames equal the window over them (tests/test_streaming.py).
+        """
         self.check_batch(batch)
-        bev, history_bev, depth_logits = self.encode_with_history(batch)
-        out = PIPOutput(bev_depth_logits=depth_logits)
+        bev, history_bev, depth_logits, state = self.encode(batch, stream)
+        out = PIPOutput(bev_depth_logits=depth_logits, stream=state)
         det = self.run_det_head(bev, history_bev)
         maps = self.map_head(bev) if self.map_head is not None else None
         if det is not None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
@@ -17,6 +18,7 @@ from pipkit.config import is_finite_number
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError, PipkitError
 from pipkit.losses.multitask import MultiTaskLoss, check_motion_options
+from pipkit.models.output import BEVStream, PIPOutput
 from pipkit.models.pip import PIP, check_model_sizes
 from pipkit.models.postprocess import Predictions, postprocess, postprocess_options
 
@@ -48,6 +50,65 @@ def check_finite_losses(losses: Mapping[str, torch.Tensor], step: int, kept: Cal
         if not torch.isfinite(value).all():
             raise NonFiniteLossError(f"{name} is {value.item()} at step {step}; {stopped}")
     raise NonFiniteLossError(f"a loss is not finite on another DDP process at step {step}; {stopped}")
+
+
+class StreamMemory:
+    """The BEV states of the last frames inference saw, by sample token: what streaming needs
+    across test / predict steps (BEVFormer's ``prev_frame_info``, kept outside the model).
+
+    A batch streams when, for every sample, the frame its history names before the current one
+    (``meta["frame_tokens"][-2]``, ``history_stride`` key frames back) is a real frame
+    (``history_valid[-2]``) whose state is stored; the pose that carries the state over is the batch's own
+    ``ego_from_past[:, -2]``. Otherwise the batch falls back to the window: a scene's first frame (its
+    history is padding), a gap in the key frames, a new scene, a shuffled loader, or a batch of B > 1 in
+    time order (sample i + 1 needs sample i, which is computed in the same step: the inference loaders
+    give batches of 1 when streaming, as BEVFormer tests one sample per GPU). The last
+    ``history_stride * B`` states are kept, enough for a stride of ``history_stride`` in time order.
+
+    Args:
+        capacity_per_sample: states kept per sample of a batch (the model's ``history_stride``).
+    """
+
+    def __init__(self, capacity_per_sample: int) -> None:
+        self.capacity_per_sample = int(capacity_per_sample)
+        self._states: OrderedDict[str, torch.Tensor] = OrderedDict()
+        self.streamed = 0
+        """Samples computed by streaming since the last :meth:`clear`."""
+        self.recomputed = 0
+        """Samples computed over their whole window since the last :meth:`clear`."""
+
+    def clear(self) -> None:
+        """Forget every state and zero the counts (each test / predict epoch starts with this)."""
+        self._states.clear()
+        self.streamed = self.recomputed = 0
+
+    def previous(self, metas: list[Mapping[str, Any]]) -> BEVStream | None:
+        """The batch's stream (every sample's previous state, stacked), or None to recompute it."""
+        states = []
+        for meta in metas:
+            tokens, valid = meta.get("frame_tokens") or [], meta.get("history_valid") or []
+            if len(tokens) < 2 or len(valid) < 2 or not valid[-2] or tokens[-2] == meta.get("sample_token"):
+                return None
+            state = self._states.get(tokens[-2])
+            if state is None:
+                return None
+            states.append(state)
+        return BEVStream(torch.stack(states))
+
+    def store(self, metas: list[Mapping[str, Any]], stream: BEVStream, streamed: bool) -> None:
+        """Keep each sample's state under its token, forgetting the oldest beyond the capacity."""
+        for meta, state in zip(metas, stream.bev, strict=True):
+            token = meta.get("sample_token")
+            if token is None:
+                continue
+            self._states[token] = state.detach()
+            self._states.move_to_end(token)
+        while len(self._states) > self.capacity_per_sample * max(1, len(metas)):
+            self._states.popitem(last=False)
+        if streamed:
+            self.streamed += len(metas)
+        else:
+            self.recomputed += len(metas)
 
 
 class PIPModule(L.LightningModule):
@@ -101,6 +162,10 @@ class PIPModule(L.LightningModule):
         self.test_metrics = self._stage_metrics(metrics_cfg) if metrics_cfg["enabled"] else None
         # this epoch's training losses: key -> (sum of value x batch size, sum of batch sizes)
         self._train_sums: dict[str, tuple[torch.Tensor, int]] = {}
+        self.streaming = False
+        """Test and predict steps stream (:class:`StreamMemory`) where the model can; the inference
+        commands set it from their ``streaming`` key. Training and its validation always recompute."""
+        self.stream_memory = StreamMemory(self.model.history_stride)
 
     def _stage_metrics(self, cfg: Mapping[str, Any]):
         from pipkit.metrics.evaluator import StageMetrics
@@ -149,16 +214,31 @@ class PIPModule(L.LightningModule):
         return self.model(batch)
 
     # ------------------------------------------------------------------ steps
+    def infer(self, batch: Batch) -> PIPOutput:
+        """The model's outputs at inference: streamed from the previous frame's state where
+        :attr:`streaming` is on, the model can stream and :class:`StreamMemory` holds the state the batch
+        needs; else over the batch's window. Either way the batch's own state is stored for the next."""
+        if not (self.streaming and self.model.can_stream):
+            return self.model(batch)
+        stream = self.stream_memory.previous(batch.meta)
+        out = self.model(batch, stream=stream)
+        self.stream_memory.store(batch.meta, out.stream, streamed=stream is not None)
+        return out
+
     def _step(self, batch: Batch, stage: str, metrics=None) -> tuple[dict[str, torch.Tensor], list[Predictions] | None]:
         """Losses and, when ``metrics`` is given, the batch's predictions (scored); val / test losses are
-        logged here, training losses by :meth:`on_train_batch_end`."""
-        out = self.model(batch)
+        logged here, training losses by :meth:`on_train_batch_end`. The test stage infers with
+        :meth:`infer` (streaming where on)."""
+        out = self.infer(batch) if stage == "test" else self.model(batch)
         losses = self.criterion(out, batch)
         preds = None
         if metrics is not None:
             preds = postprocess(out, batch.meta, **self.post_cfg)
             metrics.update(preds, batch)
-        self._check_finite(losses)
+        if stage != "test":
+            # The test stage's ranks may run different numbers of steps (whole scenes each,
+            # pipkit.data.sampling.SceneSampler): no per-step collective may run there.
+            self._check_finite(losses)
         if stage != "train":
             logged = {f"{stage}/{k}": v.detach() for k, v in losses.items()}
             self.log_dict(logged, batch_size=len(batch), on_step=False, on_epoch=True, sync_dist=True)
@@ -218,6 +298,12 @@ class PIPModule(L.LightningModule):
         """Scores the batch; returns its predictions (for callbacks such as the devkit writer)."""
         return self._step(batch, "test", self.test_metrics)[1]
 
+    def on_test_epoch_start(self) -> None:
+        self.stream_memory.clear()
+
+    def on_predict_epoch_start(self) -> None:
+        self.stream_memory.clear()
+
     def on_validation_epoch_end(self) -> None:
         self._log_metrics("val", self.val_metrics)
 
@@ -234,7 +320,7 @@ class PIPModule(L.LightningModule):
             self.log_dict({f"{stage}/{k}": v for k, v in values.items()}, on_epoch=True, sync_dist=False)
 
     def predict_step(self, batch: Batch, batch_idx: int, dataloader_idx: int = 0) -> list[Predictions]:
-        return postprocess(self.model(batch), batch.meta, **self.post_cfg)
+        return postprocess(self.infer(batch), batch.meta, **self.post_cfg)
 
     def _check_finite(self, losses: Mapping[str, torch.Tensor]) -> None:
         check_finite_losses(losses, self.global_step, self._kept_checkpoint)

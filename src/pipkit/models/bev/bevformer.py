@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pipkit.bases import BEVEncoder
+from pipkit.bases import BEVEncoder, BEVStep
 from pipkit.errors import ConfigError
 from pipkit.models.bev.grid import (
     bev_reference_points,
@@ -257,7 +257,9 @@ class BEVFormerEncoder(BEVEncoder):
     """BEVFormer encoder; see the module docstring and :class:`pipkit.bases.BEVEncoder`.
 
     It builds the previous frame's aligned BEV anyway (for temporal self-attention), so
-    :meth:`forward_with_history` returns that one (``forward(..., return_history=True)``).
+    :meth:`forward_with_history` returns that one (``forward(..., return_history=True)``). It streams
+    (``streams``): the history reaches frame t only through frame t-1's BEV, so :meth:`stream_step`
+    computes a frame from its own images and the previous frame's state, as BEVFormer's test mode does.
 
     Args:
         embed_dims: C of the queries, the image features (the backbone's ``out_channels``) and the BEV.
@@ -285,6 +287,8 @@ class BEVFormerEncoder(BEVEncoder):
             ``temporal_conv_layers``, and a head that compares the current BEV with the previous
             one (a cost volume) sees two frames that were not mixed before the fusion.
     """
+
+    streams = True
 
     def __init__(
         self,
@@ -405,43 +409,112 @@ class BEVFormerEncoder(BEVEncoder):
             ``(B, C, H_bev, W_bev)`` in the current ego frame, or ``(bev, history_bev)``, both
             ``(B, C, H_bev, W_bev)``, with ``return_history``.
         """
+        step = self.forward_step(feats, img_from_ego, ego_from_past, image_size_hw)
+        return (step.bev, step.history_bev) if return_history else step.bev
+
+    def forward_step(
+        self,
+        feats: list[torch.Tensor],
+        img_from_ego: torch.Tensor,
+        ego_from_past: torch.Tensor,
+        image_size_hw: Sequence[int],
+    ) -> BEVStep:
+        """The window, oldest frame first (arguments as :meth:`forward`): frame t's layers
+        (:meth:`frame_step`) read frame t-1's BEV warped into frame t; the first frame has no previous
+        one. Returns the last frame's :class:`~pipkit.bases.BEVStep`."""
         self._check_inputs(feats, img_from_ego, ego_from_past)
-        b, t_h, n_v = feats[0].shape[:3]
-        h, w = self.bev_shape
-        dtype = feats[0].dtype
+        b, t_h = feats[0].shape[:2]
         ref_cam, visible = self.project_pillars(img_from_ego.flatten(0, 1), image_size_hw)
         ref_cam = ref_cam.view(b, t_h, *ref_cam.shape[1:])
         visible = visible.view(b, t_h, *visible.shape[1:])
         steps = cur_from_prev_poses(ego_from_past)  # (B, T_h - 1, 4, 4)
-        ref_2d = bev_reference_points(self.bev_shape, feats[0].device, dtype)
-        pos = self.query_pos().to(dtype).unsqueeze(0).expand(b, -1, -1)
-        queries = self.bev_queries.to(dtype).unsqueeze(0).expand(b, h * w, -1)
         prev: torch.Tensor | None = None
         aligned: torch.Tensor | None = None  # the previous frame's BEV in the current frame, (B, Q, C)
-        bev = queries
         for t in range(t_h):
             track = torch.is_grad_enabled() and (self.history_grad or t == t_h - 1)
             with torch.set_grad_enabled(track):
-                level_feats = [
-                    f[:, t].reshape(b * n_v, *f.shape[3:])
-                    + self.level_embeds[lvl].to(dtype).view(1, -1, 1, 1)
-                    for lvl, f in enumerate(feats)
-                ]
                 if prev is not None:
-                    grid_prev = prev.transpose(1, 2).reshape(b, self.embed_dims, h, w)
-                    prev = warp_bev(grid_prev, steps[:, t - 1], self.bev_range_m).flatten(2).transpose(1, 2)
-                bev = queries
-                for layer in self.layers:
-                    bev = layer(
-                        bev, pos, prev if self.temporal_self_attention else None, ref_2d, self.bev_shape,
-                        level_feats, ref_cam[:, t], visible[:, t],
-                    )
+                    prev = self._warp(prev, steps[:, t - 1])
+                bev = self.frame_step(self._level_feats(feats, t), ref_cam[:, t], visible[:, t], prev)
             aligned, prev = prev, bev
-        grid = bev.transpose(1, 2).reshape(b, self.embed_dims, h, w)
-        past = grid if aligned is None else aligned.transpose(1, 2).reshape(b, self.embed_dims, h, w)
+        return self._finish(bev, aligned)
+
+    def stream_step(
+        self,
+        feats: list[torch.Tensor],
+        img_from_ego: torch.Tensor,
+        prev_bev: torch.Tensor | None,
+        cur_from_prev: torch.Tensor,
+        image_size_hw: Sequence[int],
+    ) -> BEVStep:
+        """One frame (see :meth:`pipkit.bases.BEVEncoder.stream_step`): the previous frame's state warped
+        into the current ego frame is this frame's temporal memory, as in :meth:`forward_step`'s loop, and
+        BEVFormer's test mode (its ``prev_bev``)."""
+        b = feats[0].shape[0]
+        own_pose = torch.eye(4, dtype=cur_from_prev.dtype, device=cur_from_prev.device).expand(b, 1, 4, 4)
+        self._check_inputs(feats, img_from_ego, own_pose)
+        if feats[0].shape[1] != 1:
+            raise ValueError(f"bevformer: stream_step takes one frame, got features {tuple(feats[0].shape)}")
+        ref_cam, visible = self.project_pillars(img_from_ego[:, 0], image_size_hw)
+        prev = None
+        if prev_bev is not None:
+            work = torch.promote_types(cur_from_prev.dtype, torch.float32)
+            prev = warp_bev(prev_bev.to(feats[0].dtype), cur_from_prev.to(work), self.bev_range_m)
+            prev = prev.flatten(2).transpose(1, 2)
+        return self._finish(self.frame_step(self._level_feats(feats, 0), ref_cam, visible, prev), prev)
+
+    def frame_step(
+        self,
+        level_feats: list[torch.Tensor],
+        ref_cam: torch.Tensor,
+        visible: torch.Tensor,
+        prev: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """One frame's encoder layers, the step both the window and the stream run.
+
+        Args:
+            level_feats: per level ``(B * N_v, C, h_l, w_l)`` with the level embedding added.
+            ref_cam, visible: the frame's pillar projections (:meth:`project_pillars`).
+            prev: ``(B, Q, C)`` the previous frame's BEV in this frame's ego frame, or None.
+
+        Returns:
+            ``(B, Q, C)`` the frame's BEV before any temporal fusion.
+        """
+        b = ref_cam.shape[0]
+        dtype = level_feats[0].dtype
+        ref_2d = bev_reference_points(self.bev_shape, level_feats[0].device, dtype)
+        pos = self.query_pos().to(dtype).unsqueeze(0).expand(b, -1, -1)
+        bev = self.bev_queries.to(dtype).unsqueeze(0).expand(b, -1, -1)
+        memory = prev if self.temporal_self_attention else None
+        for layer in self.layers:
+            bev = layer(bev, pos, memory, ref_2d, self.bev_shape, level_feats, ref_cam, visible)
+        return bev
+
+    def _level_feats(self, feats: list[torch.Tensor], t: int) -> list[torch.Tensor]:
+        """Frame t's levels ``(B * N_v, C, h_l, w_l)`` with each level's embedding added."""
+        dtype = feats[0].dtype
+        return [
+            f[:, t].reshape(-1, *f.shape[3:]) + self.level_embeds[lvl].to(dtype).view(1, -1, 1, 1)
+            for lvl, f in enumerate(feats)
+        ]
+
+    def _grid(self, tokens: torch.Tensor) -> torch.Tensor:
+        """``(B, Q, C)`` row-major cells -> ``(B, C, H_bev, W_bev)``."""
+        return tokens.transpose(1, 2).reshape(tokens.shape[0], self.embed_dims, *self.bev_shape)
+
+    def _warp(self, tokens: torch.Tensor, cur_from_prev: torch.Tensor) -> torch.Tensor:
+        """A ``(B, Q, C)`` BEV of the previous frame resampled into the current ego frame, ``(B, Q, C)``."""
+        return warp_bev(self._grid(tokens), cur_from_prev, self.bev_range_m).flatten(2).transpose(1, 2)
+
+    def _finish(self, bev: torch.Tensor, aligned: torch.Tensor | None) -> BEVStep:
+        """The frame's pre-fusion BEV ``(B, Q, C)`` and the aligned previous one -> :class:`BEVStep`,
+        with the temporal fusion convs applied to the output BEV."""
+        state = self._grid(bev)
+        past = state if aligned is None else self._grid(aligned)
+        out = state
         if self.temporal_fusion is not None:
-            grid = grid + self.temporal_fusion(torch.cat([grid, past], dim=1))
-        return (grid, past) if return_history else grid
+            out = state + self.temporal_fusion(torch.cat([state, past], dim=1))
+        return BEVStep(bev=out, history_bev=past, state=state)
 
 
 def temporal_fusion_convs(channels: int, num_layers: int) -> nn.Sequential:
