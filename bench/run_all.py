@@ -50,6 +50,7 @@ BENCHMARKS = (
     Benchmark("bench_det_heatmap"),
     Benchmark("bench_map_heads"),
     Benchmark("bench_model"),
+    Benchmark("bench_streaming"),
     Benchmark("bench_precision"),
     Benchmark("bench_logging"),
     Benchmark("profile_demo_step"),

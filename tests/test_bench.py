@@ -32,6 +32,7 @@ def test_bench_prints_the_table_and_writes_json(tmp_path: Path) -> None:
     frames = compose("train", ["experiment=demo"]).data.num_history_frames  # TINY_MODEL keeps the demo's T_h
     assert report["input_shape"] == [1, frames, 6, 3, 64, 112]  # B x T_h x N_v x 3 x H x W
     assert {"device_name", "torch", "threads", "repeats", "warmup", "overrides"} <= set(report)
+    assert report["streaming"] is True and "streaming" in out.stdout  # the demo model streams by default
 
 
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it

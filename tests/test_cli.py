@@ -580,6 +580,14 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
     assert {"boxes", "scores", "labels", "trajs", "mode_scores", "map_pts", "map_scores", "map_labels",
             "meta"} <= set(rec)
     assert rec["boxes"].shape[1] == 9 and rec["trajs"].shape[1:] == (3, 12, 2)
+    # streaming=false recomputes every window: the same records, in the same (scene, time) order
+    recomputed = tmp_path / "recomputed.pkl"
+    off = pipkit_in_process("predict", *data, f"ckpt_path={ckpt}", "streaming=false", f"out={recomputed}", **in_process)
+    assert off.returncode == 0, off.stderr[-3000:]
+    assert [r["meta"]["sample_token"] for r in pickle.loads(recomputed.read_bytes())] == [
+        r["meta"]["sample_token"] for r in records]
+    assert_one_line_error(pipkit_in_process("predict", *data, f"ckpt_path={ckpt}", "streaming=maybe", **in_process),
+                          "'streaming' expects true or false")
     missing = pipkit_in_process("predict", *data, f"ckpt_path={tmp_path / 'nope.ckpt'}", **in_process)
     assert_one_line_error(missing, "nope.ckpt")
     # the demo's frames are 2 key frames apart: data 1 apart would halve the velocity it reads
@@ -611,6 +619,9 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
     (run,) = (tmp_path / "outputs" / "eval").iterdir()
     report = json.loads((run / "metrics.json").read_text())
     assert report["protocol"] == "vad" and report["split"] == "val" and report["num_samples"] == 12
+    # eval streams by default: each val scene's first frames (history padding) recompute, the rest stream
+    stream = report["streaming"]
+    assert stream["enabled"] and stream["streamed"] > 0 and stream["streamed"] + stream["recomputed"] == 12
     assert {"EPA", "minADE", "minFDE", "MR", "EPA_pedestrian", "det_mAP", "map_mAP"} <= set(report["model"])
     assert {"EPA", "minADE", "minFDE", "MR"} <= set(report["baseline"])
     assert {"mAP", "NDS", "mATE"} <= set(report["devkit"]) and 0.0 <= report["devkit"]["NDS"] <= 1.0

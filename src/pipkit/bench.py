@@ -4,8 +4,8 @@ The model's own sub-steps are called in :meth:`pipkit.models.pip.PIP.forward`'s 
 timed on the wall clock (``time.perf_counter``, with ``torch.cuda.synchronize()`` around every
 stage on CUDA), so no model code changes for the bench:
 
-    backbone  model._features(imgs)              (B, T_h, N_v, C, h, w) per level
-    bev       model.bev_encoder(feats, ...)      (B, C, H_bev, W_bev)
+    backbone  model.features_for(batch, stream) (B, T, N_v, C, h, w) per level
+    bev       model.encode_features(feats, ...)  (B, C, H_bev, W_bev)
     det_head  model.det_head(bev)
     map_head  model.map_head(bev)
     motion    model._predict_motion(...)         interactor + trajectory decoder
@@ -14,6 +14,11 @@ stage on CUDA), so no model code changes for the bench:
 
 A plain ``postprocess(model(batch))`` is timed as well (``forward``): it should agree with
 ``total`` within noise. Warm-up runs are excluded; every figure is over ``repeats`` runs.
+
+Streaming (``pipkit bench streaming=true``, the default, where the model can stream): every run after a
+first untimed one reads the previous run's BEV state (``PIP.forward(batch, stream)``), as inference over a
+scene in time order does, so the backbone sees the current frame only and the encoder computes one BEV;
+``streaming=false`` times the recompute of the whole history window.
 
 :func:`report_table` is how the scripts in ``bench/`` report: each prints its tables as Markdown and,
 under ``bench/run_all.py`` (``make bench``), also hands their rows over for the suite's one JSON file.
@@ -35,7 +40,7 @@ import torch
 from pipkit.data.types import Batch
 from pipkit.errors import ConfigError, PipkitError
 from pipkit.geometry import rig_img_from_ego
-from pipkit.models.output import PIPOutput
+from pipkit.models.output import BEVStream, PIPOutput
 from pipkit.models.postprocess import postprocess
 from pipkit.validation import check_nonnegative_int, check_positive_int
 
@@ -92,10 +97,26 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def staged_forward(model, batch: Batch, post_cfg: Mapping[str, Any], device: torch.device) -> dict[str, float]:
-    """One inference pass through PIP's sub-steps; seconds per stage and ``total``.
+@dataclass(frozen=True)
+class StagedPass:
+    """One timed pass: ``times`` seconds per stage and ``total``; ``stream`` the BEV state it leaves for
+    the next frame (None where the model does not stream)."""
 
-    Mirrors :meth:`PIP.forward` (+ postprocess), so the outputs are those of ``model(batch)``.
+    times: dict[str, float]
+    stream: BEVStream | None
+
+
+def staged_forward(model, batch: Batch, post_cfg: Mapping[str, Any], device: torch.device) -> dict[str, float]:
+    """One inference pass over the batch's whole window through PIP's sub-steps; seconds per stage and
+    ``total`` (:func:`staged_pass` without a stream)."""
+    return staged_pass(model, batch, post_cfg, device).times
+
+
+def staged_pass(model, batch: Batch, post_cfg: Mapping[str, Any], device: torch.device,
+                stream: BEVStream | None = None) -> StagedPass:
+    """One inference pass through PIP's sub-steps, streaming from ``stream`` where given.
+
+    Mirrors :meth:`PIP.forward` (+ postprocess), so the outputs are those of ``model(batch, stream)``.
     """
     times: dict[str, float] = {}
 
@@ -110,11 +131,11 @@ def staged_forward(model, batch: Batch, post_cfg: Mapping[str, Any], device: tor
     model.check_batch(batch)
     _sync(device)
     start = time.perf_counter()
-    feats = timed("backbone", lambda: model._features(batch.imgs))
-    bev, history_bev, _ = timed("bev_encoder", lambda: model.bev_from_features(feats, batch))
+    feats = timed("backbone", lambda: model.features_for(batch, stream))
+    enc = timed("bev_encoder", lambda: model.encode_features(feats, batch, stream))
     out = PIPOutput()
-    det = timed("det_head", lambda: model.run_det_head(bev, history_bev))
-    maps = timed("map_head", lambda: model.map_head(bev) if model.map_head is not None else None)
+    det = timed("det_head", lambda: model.run_det_head(enc.bev, enc.history_bev))
+    maps = timed("map_head", lambda: model.map_head(enc.bev) if model.map_head is not None else None)
     if det is not None:
         out.det_logits, out.det_boxes = det["det_logits"], det["det_boxes"]
         out.det_heatmap, out.det_query_scores = det.get("det_heatmap"), det.get("det_query_scores")
@@ -124,14 +145,15 @@ def staged_forward(model, batch: Batch, post_cfg: Mapping[str, Any], device: tor
     timed("postprocess", lambda: postprocess(out, batch.meta, **post_cfg))
     _sync(device)
     times["total"] = time.perf_counter() - start
-    return times
+    return StagedPass(times=times, stream=enc.stream)
 
 
-def plain_forward(model, batch: Batch, post_cfg: Mapping[str, Any], device: torch.device) -> float:
-    """Seconds of one ``postprocess(model(batch))``, for checking the staged total."""
+def plain_forward(model, batch: Batch, post_cfg: Mapping[str, Any], device: torch.device,
+                  stream: BEVStream | None = None) -> float:
+    """Seconds of one ``postprocess(model(batch, stream))``, for checking the staged total."""
     _sync(device)
     start = time.perf_counter()
-    postprocess(model(batch), batch.meta, **post_cfg)
+    postprocess(model(batch, stream=stream), batch.meta, **post_cfg)
     _sync(device)
     return time.perf_counter() - start
 
@@ -160,24 +182,29 @@ class BenchResult:
 
 @torch.no_grad()
 def run_bench(model, batch: Batch, post_cfg: Mapping[str, Any], device: torch.device, repeats: int,
-              warmup: int) -> BenchResult:
-    """Time ``repeats`` staged passes and ``repeats`` plain passes (after ``warmup`` of each)."""
+              warmup: int, streaming: bool = False) -> BenchResult:
+    """Time ``repeats`` staged passes and ``repeats`` plain passes (after ``warmup`` of each); with
+    ``streaming`` (where ``model.can_stream``) each pass streams from the state of the one before, the first
+    from an untimed recompute (see the module docstring)."""
     check_positive_int("repeats", repeats, error=ConfigError)
     check_nonnegative_int("warmup", warmup, error=ConfigError)
     model.eval()
+    streams = bool(streaming) and model.can_stream
+    state = model(batch).stream if streams else None
     runs: dict[str, list[float]] = {name: [] for name in (*STAGES, "total")}
     plain: list[float] = []
-    for _ in range(warmup):
-        staged_forward(model, batch, post_cfg, device)
-        plain_forward(model, batch, post_cfg, device)
-    for _ in range(repeats):  # interleaved, so that drift on a busy machine hits both alike
-        for name, seconds in staged_forward(model, batch, post_cfg, device).items():
-            runs[name].append(seconds)
-        plain.append(plain_forward(model, batch, post_cfg, device))
+    for i in range(warmup + repeats):  # interleaved, so that drift on a busy machine hits both alike
+        staged = staged_pass(model, batch, post_cfg, device, state)
+        forward_s = plain_forward(model, batch, post_cfg, device, state)
+        state = staged.stream if streams else None
+        if i >= warmup:
+            for name, seconds in staged.times.items():
+                runs[name].append(seconds)
+            plain.append(forward_s)
     stages = {name: summarize(values) for name, values in runs.items()}
     batch_size = int(batch.imgs.shape[0])
     return BenchResult(stages=stages, forward=summarize(plain),
-                       samples_per_s=batch_size / (stages["total"]["median_ms"] / 1e3))
+                       samples_per_s=batch_size / (stages["total"]["median_ms"] / 1e3), info={"streaming": streams})
 
 
 def environment(model, batch: Batch, device: torch.device) -> dict[str, Any]:
@@ -214,7 +241,8 @@ def rich_table(result: BenchResult, title: str = "pipkit bench"):
     table.caption = (f"{result.samples_per_s:.2f} samples/s | batch {info.get('batch_size')} | "
                      f"params {info.get('params', 0) / 1e6:.2f} M | {info.get('device_name')} ({info.get('device')}) | "
                      f"torch {info.get('torch')} | threads {info.get('threads')} | "
-                     f"{info.get('repeats')} repeats after {info.get('warmup')} warm-up")
+                     f"{info.get('repeats')} repeats after {info.get('warmup')} warm-up | "
+                     f"{'streaming' if info.get('streaming') else 'recomputing the history window'}")
     return table
 
 

@@ -7,6 +7,8 @@ from omegaconf import DictConfig
 from pipkit.commands.checkpoint import load_checkpoint_model, postprocess_overrides, resolve_ckpt
 from pipkit.commands.common import container, task_overrides, write_json_atomic
 from pipkit.commands.preflight import check_output_path, check_overrides_match_checkpoint
+from pipkit.errors import ConfigError
+from pipkit.validation import check_bool
 
 
 def bench(cfg: DictConfig) -> None:
@@ -19,6 +21,7 @@ def bench(cfg: DictConfig) -> None:
     from pipkit.models.pip import PIP
 
     out = check_output_path(cfg.out, "out")
+    streaming = check_bool("streaming", cfg.get("streaming", True), error=ConfigError)
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     torch.manual_seed(int(cfg.seed))
@@ -33,10 +36,10 @@ def bench(cfg: DictConfig) -> None:
     model = model.to(device)
     batch = B.synthetic_batch(tuple(cfg.data.image_size), model.num_history_frames, model.num_cameras,
                               int(cfg.batch_size), device, seed=int(cfg.seed))
-    result = B.run_bench(model, batch, post_cfg, device, int(cfg.repeats), int(cfg.warmup))
+    result = B.run_bench(model, batch, post_cfg, device, int(cfg.repeats), int(cfg.warmup), streaming=streaming)
     overrides = task_overrides()
     result.info = {"overrides": overrides, "ckpt_path": ckpt, "repeats": int(cfg.repeats),
-                   "warmup": int(cfg.warmup), **B.environment(model, batch, device)}
+                   "warmup": int(cfg.warmup), **result.info, **B.environment(model, batch, device)}
     Console(width=140).print(B.rich_table(result, title=f"pipkit bench {' '.join(overrides)}".strip()))
     write_json_atomic(out, result.to_dict())
     print(f"bench -> {out}")
