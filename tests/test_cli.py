@@ -643,6 +643,27 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
     assert_one_line_error(pipkit_in_process("predict", *data, f"ckpt_path={bad}", **in_process), not_one)
 
 
+@pytest.mark.slow  # two processes each load the model and stream: ~1 min on 2 cores
+@pytest.mark.xdist_group("trained_run")
+def test_eval_under_ddp_streams_each_ranks_share_of_the_scenes(tmp_path: Path, tiny_synth_root: Path,
+                                                              trained_run) -> None:
+    """`pipkit eval trainer=ddp_sim`: 2 gloo processes keep the scene sampler (the tiny val split's one scene is
+    cut in two time-contiguous halves), stream within their share though they run different step counts, and
+    the report scores every val sample once."""
+    data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL]
+    shutil.copytree(trained_run[0] / "cache", tmp_path / "cache")
+    ev = pipkit("eval", *data, f"ckpt_path={trained_run[1]}", "trainer=ddp_sim", "devkit=false", cwd=tmp_path,
+                timeout=600)
+    assert ev.returncode == 0, ev.stderr[-3000:]
+    # each rank prints its own count: 6 frames, the first 2 (history_stride 2) with no state to stream from
+    inference = sorted(ln for ln in ev.stdout.splitlines() if ln.startswith("inference: "))
+    assert inference == ["inference: 4 samples streamed, 2 recomputed over their window"] * 2, ev.stdout[-3000:]
+    # the metrics are synced: both ranks' reports count the 12 val samples
+    motion = [ln for ln in ev.stdout.splitlines() if ln.startswith("motion metrics: ")]
+    assert len(motion) == 2 and all(sum(int(w) for w in ln.replace(",", "").split() if w.isdigit()) == 12
+                                    for ln in motion), motion
+
+
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it
 def test_training_names_an_image_that_broke_after_prepare(tmp_path: Path, tiny_synth_root: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:

@@ -148,7 +148,7 @@ def test_fallbacks_recompute_the_window(demo, case: str) -> None:
     s = demo.model.history_stride
     batches = {
         "gap": [[window(k, 2, s)] for k in (0, 1, 2, 3)] + [[window(6, 2, s)]],  # frame 4 is missing
-        "new_scene": [[window(k, 2, s)] for k in (0, 1, 2, 3)] + [[window(0, 2, s, "B")]],
+        "new_scene": [[window(k, 2, s)] for k in (0, 1, 2, 3)] + [[window(s, 2, s, "B")]],  # B entered mid-way
         "shuffled": [[window(k, 2, s)] for k in (5, 1, 4, 0, 3)],
         # frame 4 needs frame 2, computed in the same step
         "batch_in_time_order": [[window(0, 2, s)], [window(1, 2, s)], [window(2, 2, s), window(4, 2, s)]],
@@ -208,3 +208,11 @@ def test_scene_sampler_gives_whole_scenes_in_time_order_balanced() -> None:
     assert [{scenes[i] for i in r} for r in ranks] == [{"a", "b"}, {"c", "d"}]  # 5 + 2 and 4 + 3 samples
     with pytest.raises(ValueError, match="rank 2"):
         SceneSampler(scenes, stamps, num_replicas=2, rank=2)
+
+
+def test_scene_sampler_cuts_scenes_when_ranks_outnumber_them() -> None:
+    """One scene of 5 frames on 2 ranks: each rank gets a time-contiguous half (no rank is left without
+    samples, which would leave the others waiting at the epoch's end)."""
+    stamps = [3, 0, 4, 1, 2]
+    ranks = [list(SceneSampler(["a"] * 5, stamps, num_replicas=2, rank=r)) for r in range(2)]
+    assert [[stamps[i] for i in r] for r in ranks] == [[2, 3, 4], [0, 1]]

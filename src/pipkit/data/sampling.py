@@ -141,7 +141,10 @@ class SceneSampler(Sampler[int]):
     rank), which balances the ranks' sample counts within one scene's length; a rank then walks its scenes
     in the order they first appear in the split, each scene's samples by timestamp. Every sample is given
     to exactly one rank; the counts may differ between ranks (the metrics' sum states add them up). With
-    one process it is the whole split in scene and time order.
+    one process it is the whole split in scene and time order. Where the split has fewer scenes than there
+    are ranks, the longest scenes are cut into time-contiguous halves until every rank gets a piece (a
+    rank with no sample would leave the others waiting at the epoch's end): the first frame of a later
+    piece then finds no state to stream from and recomputes its window.
 
     Args:
         scene_names: ``[N]`` each item's scene.
@@ -159,26 +162,42 @@ class SceneSampler(Sampler[int]):
     ) -> None:
         if len(scene_names) != len(timestamps_us):
             raise ValueError(f"{len(scene_names)} scene names but {len(timestamps_us)} timestamps")
-        world, own = _world()
-        self.num_replicas = world if num_replicas is None else int(num_replicas)
-        self.rank = own if rank is None else int(rank)
-        if not 0 <= self.rank < self.num_replicas:
-            raise ValueError(f"rank {self.rank} is not in [0, {self.num_replicas})")
         scenes: dict[str, list[int]] = {}
         for i, name in enumerate(scene_names):
             scenes.setdefault(str(name), []).append(i)
-        order = list(scenes)  # first appearance
-        loads = [0] * self.num_replicas
-        owner: dict[str, int] = {}
-        first = {name: k for k, name in enumerate(order)}
-        for name in sorted(order, key=lambda n: (-len(scenes[n]), first[n])):
-            target = min(range(self.num_replicas), key=lambda r: (loads[r], r))
-            owner[name] = target
-            loads[target] += len(scenes[name])
-        self.indices = [
-            i for name in order if owner[name] == self.rank
-            for i in sorted(scenes[name], key=lambda j: (int(timestamps_us[j]), j))
-        ]
+        # the scenes' time-sorted indices, in order of first appearance: the walking order
+        self.scenes = [sorted(idx, key=lambda j: (int(timestamps_us[j]), j)) for idx in scenes.values()]
+        self._num_replicas, self._rank = num_replicas, rank
+        if num_replicas is not None and rank is not None and not 0 <= int(rank) < int(num_replicas):
+            raise ValueError(f"rank {rank} is not in [0, {num_replicas})")
+
+    @property
+    def num_replicas(self) -> int:
+        """The world size: the one given, else the default process group's when read (the trainer starts
+        the group after the loader is built, so it is read when the loader is iterated)."""
+        return _world()[0] if self._num_replicas is None else int(self._num_replicas)
+
+    @property
+    def rank(self) -> int:
+        return _world()[1] if self._rank is None else int(self._rank)
+
+    @property
+    def indices(self) -> list[int]:
+        """This rank's items in walking order."""
+        world, rank = self.num_replicas, self.rank
+        if not 0 <= rank < world:
+            raise ValueError(f"rank {rank} is not in [0, {world})")
+        pieces = list(self.scenes)
+        while 0 < len(pieces) < world and max(len(p) for p in pieces) > 1:
+            k = max(range(len(pieces)), key=lambda n: (len(pieces[n]), -n))
+            items = pieces.pop(k)
+            pieces[k:k] = [items[: len(items) // 2], items[len(items) // 2:]]
+        loads = [0] * world
+        owner: dict[int, int] = {}
+        for n in sorted(range(len(pieces)), key=lambda n: (-len(pieces[n]), n)):
+            owner[n] = min(range(world), key=lambda r: (loads[r], r))
+            loads[owner[n]] += len(pieces[n])
+        return [i for n, items in enumerate(pieces) if owner[n] == rank for i in items]
 
     def __iter__(self) -> Iterator[int]:
         return iter(self.indices)

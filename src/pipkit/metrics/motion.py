@@ -122,8 +122,10 @@ class MotionMetrics(Metric):
 
     def sample_counts(self) -> dict[str, int]:
         """``{"scored": n, "dropped": n}``: the samples scored, and those the protocol's sample rule left out
-        (``"pip"``: fewer than T_f key frames after them in their scene)."""
-        row = self.stats.detach().cpu().numpy()[0]
+        (``"pip"``: fewer than T_f key frames after them in their scene), summed over the DDP ranks as
+        :meth:`compute` sums them (every rank must call it)."""
+        with self.sync_context(should_sync=self._to_sync, should_unsync=self._should_unsync):
+            row = self.stats.detach().cpu().numpy()[0]
         return {"scored": int(row[N_SAMPLES]), "dropped": int(row[N_DROPPED])}
 
     def totals(self) -> dict[str, float]:
