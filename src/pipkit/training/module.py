@@ -65,6 +65,10 @@ class StreamMemory:
     give batches of 1 when streaming, as BEVFormer tests one sample per GPU). The last
     ``history_stride * B`` states are kept, enough for a stride of ``history_stride`` in time order.
 
+    A scene's first frame recomputes its padded window (its own frame repeated), the input the model saw
+    there in training; BEVFormer's test mode starts a scene with no previous BEV instead. Ours keeps the
+    first frame's outputs equal to those of ``streaming=false``.
+
     Args:
         capacity_per_sample: states kept per sample of a batch (the model's ``history_stride``).
     """
