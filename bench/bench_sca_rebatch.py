@@ -144,9 +144,9 @@ def demo_rows(pairs: int) -> list[dict[str, object]]:
 
     enc = model.bev_encoder
     with torch.no_grad():
-        new_bev = enc.encode(*_encoder_args(model, batch)).bev
+        new_bev = enc.forward_step(*_encoder_args(model, batch)).bev
         with rebatched():
-            old_bev = enc.encode(*_encoder_args(model, batch)).bev
+            old_bev = enc.forward_step(*_encoder_args(model, batch)).bev
     old_s, new_s = alternate(old_step, step, pairs)
     rows = [row(f"demo training step ({'bf16 autocast' if bf16 else 'fp32'})", old_s, new_s,
                 f"max |new - old| of the BEV (fp32): {float((new_bev - old_bev).abs().max()):.1e}")]

@@ -564,9 +564,9 @@ def test_the_encoder_reports_its_dropped_views_and_the_cap_is_checked() -> None:
     torch.manual_seed(0)
     enc = small_encoder(bev_shape=(32, 32), bev_range_m=(-32.0, 32.0, -32.0, 32.0)).eval()
     with torch.no_grad():
-        full = enc.encode(feats, proj, past, image_hw)
+        full = enc.forward_step(feats, proj, past, image_hw)
         enc.max_visible_cells = 100
-        capped = enc.encode(feats, proj, past, image_hw)
+        capped = enc.forward_step(feats, proj, past, image_hw)
     ref, visible = enc.project_pillars(rig[None], image_hw)
     counts = visible.any(-1).sum(-1)[0]  # (N_v,): one frame
     assert int(full.dropped_views) == 0 and torch.allclose(full.visible_share, counts.max() / 1024.0)

@@ -580,6 +580,14 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
     assert {"boxes", "scores", "labels", "trajs", "mode_scores", "map_pts", "map_scores", "map_labels",
             "meta"} <= set(rec)
     assert rec["boxes"].shape[1] == 9 and rec["trajs"].shape[1:] == (3, 12, 2)
+    # streaming=false recomputes every window: the same records, in the same (scene, time) order
+    recomputed = tmp_path / "recomputed.pkl"
+    off = pipkit_in_process("predict", *data, f"ckpt_path={ckpt}", "streaming=false", f"out={recomputed}", **in_process)
+    assert off.returncode == 0, off.stderr[-3000:]
+    assert [r["meta"]["sample_token"] for r in pickle.loads(recomputed.read_bytes())] == [
+        r["meta"]["sample_token"] for r in records]
+    assert_one_line_error(pipkit_in_process("predict", *data, f"ckpt_path={ckpt}", "streaming=maybe", **in_process),
+                          "'streaming' expects true or false")
     missing = pipkit_in_process("predict", *data, f"ckpt_path={tmp_path / 'nope.ckpt'}", **in_process)
     assert_one_line_error(missing, "nope.ckpt")
     # the demo's frames are 2 key frames apart: data 1 apart would halve the velocity it reads
@@ -611,6 +619,9 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
     (run,) = (tmp_path / "outputs" / "eval").iterdir()
     report = json.loads((run / "metrics.json").read_text())
     assert report["protocol"] == "vad" and report["split"] == "val" and report["num_samples"] == 12
+    # eval streams by default: each val scene's first frames (history padding) recompute, the rest stream
+    stream = report["streaming"]
+    assert stream["enabled"] and stream["streamed"] > 0 and stream["streamed"] + stream["recomputed"] == 12
     assert {"EPA", "minADE", "minFDE", "MR", "EPA_pedestrian", "det_mAP", "map_mAP"} <= set(report["model"])
     assert {"EPA", "minADE", "minFDE", "MR"} <= set(report["baseline"])
     assert {"mAP", "NDS", "mATE"} <= set(report["devkit"]) and 0.0 <= report["devkit"]["NDS"] <= 1.0
@@ -630,6 +641,27 @@ def test_predict_and_eval_a_checkpoint(tmp_path: Path, tiny_synth_root: Path, tr
     not_one = f"ckpt_path={bad}: not a pipkit checkpoint"
     assert_one_line_error(pipkit_in_process("eval", *data, f"ckpt_path={bad}", **in_process), not_one)
     assert_one_line_error(pipkit_in_process("predict", *data, f"ckpt_path={bad}", **in_process), not_one)
+
+
+@pytest.mark.slow  # two processes each load the model and stream: ~1 min on 2 cores
+@pytest.mark.xdist_group("trained_run")
+def test_eval_under_ddp_streams_each_ranks_share_of_the_scenes(tmp_path: Path, tiny_synth_root: Path,
+                                                              trained_run) -> None:
+    """`pipkit eval trainer=ddp_sim`: 2 gloo processes keep the scene sampler (the tiny val split's one scene is
+    cut in two time-contiguous halves), stream within their share though they run different step counts, and
+    the report scores every val sample once."""
+    data = ["data=nuscenes", f"data.root={tiny_synth_root}", *TINY_MODEL]
+    shutil.copytree(trained_run[0] / "cache", tmp_path / "cache")
+    ev = pipkit("eval", *data, f"ckpt_path={trained_run[1]}", "trainer=ddp_sim", "devkit=false", cwd=tmp_path,
+                timeout=600)
+    assert ev.returncode == 0, ev.stderr[-3000:]
+    # each rank prints its own count: 6 frames, the first 2 (history_stride 2) with no state to stream from
+    inference = sorted(ln for ln in ev.stdout.splitlines() if ln.startswith("inference: "))
+    assert inference == ["inference: 4 samples streamed, 2 recomputed over their window"] * 2, ev.stdout[-3000:]
+    # the metrics are synced: both ranks' reports count the 12 val samples
+    motion = [ln for ln in ev.stdout.splitlines() if ln.startswith("motion metrics: ")]
+    assert len(motion) == 2 and all(sum(int(w) for w in ln.replace(",", "").split() if w.isdigit()) == 12
+                                    for ln in motion), motion
 
 
 @pytest.mark.slow  # end-to-end duplicate of a fast-tier path; `make test-full` runs it

@@ -13,6 +13,11 @@ draws the same ``total_size`` indices from one generator seeded by (``seed``, ep
 every ``num_replicas``-th from its rank, so the ranks' shares are disjoint slices of one draw
 whatever the world size. It is a ``DistributedSampler``, so Lightning leaves it in place under
 DDP instead of wrapping it, and calls its ``set_epoch`` every epoch.
+
+:class:`SceneSampler` is the inference loaders' (``pipkit eval`` / ``predict``): each rank gets whole
+scenes, each in time order, so that streaming inference never starts a rank mid-scene without the
+previous frame's BEV; the split is covered exactly once (no padding repeats, unlike
+``DistributedSampler``), so the ranks' sample counts may differ.
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DistributedSampler
+from torch.utils.data import DistributedSampler, Sampler
 
 from pipkit.config import dataclass_from_node, is_finite_number
 from pipkit.data.classes import MAP_CLASS_INDEX
@@ -129,4 +134,76 @@ class WeightedDistributedSampler(DistributedSampler):
         return iter(drawn[self.rank:self.total_size:self.num_replicas].tolist())
 
 
-__all__ = ["TurnedSampling", "WeightedDistributedSampler", "road_off_axis_deg"]
+class SceneSampler(Sampler[int]):
+    """This rank's share of a split: whole scenes, each in time order.
+
+    Scenes go to ranks largest first, each to the rank with the fewest samples so far (ties: the lowest
+    rank), which balances the ranks' sample counts within one scene's length; a rank then walks its scenes
+    in the order they first appear in the split, each scene's samples by timestamp. Every sample is given
+    to exactly one rank; the counts may differ between ranks (the metrics' sum states add them up). With
+    one process it is the whole split in scene and time order. Where the split has fewer scenes than there
+    are ranks, the longest scenes are cut into time-contiguous halves until every rank gets a piece (a
+    rank with no sample would leave the others waiting at the epoch's end): the first frame of a later
+    piece then finds no state to stream from and recomputes its window.
+
+    Args:
+        scene_names: ``[N]`` each item's scene.
+        timestamps_us: ``[N]`` each item's timestamp (µs), the order within a scene.
+        num_replicas, rank: the world size and this rank; None: from the default process group (1 and 0
+            without one).
+    """
+
+    def __init__(
+        self,
+        scene_names: Sequence[str],
+        timestamps_us: Sequence[int],
+        num_replicas: int | None = None,
+        rank: int | None = None,
+    ) -> None:
+        if len(scene_names) != len(timestamps_us):
+            raise ValueError(f"{len(scene_names)} scene names but {len(timestamps_us)} timestamps")
+        scenes: dict[str, list[int]] = {}
+        for i, name in enumerate(scene_names):
+            scenes.setdefault(str(name), []).append(i)
+        # the scenes' time-sorted indices, in order of first appearance: the walking order
+        self.scenes = [sorted(idx, key=lambda j: (int(timestamps_us[j]), j)) for idx in scenes.values()]
+        self._num_replicas, self._rank = num_replicas, rank
+        if num_replicas is not None and rank is not None and not 0 <= int(rank) < int(num_replicas):
+            raise ValueError(f"rank {rank} is not in [0, {num_replicas})")
+
+    @property
+    def num_replicas(self) -> int:
+        """The world size: the one given, else the default process group's when read (the trainer starts
+        the group after the loader is built, so it is read when the loader is iterated)."""
+        return _world()[0] if self._num_replicas is None else int(self._num_replicas)
+
+    @property
+    def rank(self) -> int:
+        return _world()[1] if self._rank is None else int(self._rank)
+
+    @property
+    def indices(self) -> list[int]:
+        """This rank's items in walking order."""
+        world, rank = self.num_replicas, self.rank
+        if not 0 <= rank < world:
+            raise ValueError(f"rank {rank} is not in [0, {world})")
+        pieces = list(self.scenes)
+        while 0 < len(pieces) < world and max(len(p) for p in pieces) > 1:
+            k = max(range(len(pieces)), key=lambda n: (len(pieces[n]), -n))
+            items = pieces.pop(k)
+            pieces[k:k] = [items[: len(items) // 2], items[len(items) // 2:]]
+        loads = [0] * world
+        owner: dict[int, int] = {}
+        for n in sorted(range(len(pieces)), key=lambda n: (-len(pieces[n]), n)):
+            owner[n] = min(range(world), key=lambda r: (loads[r], r))
+            loads[owner[n]] += len(pieces[n])
+        return [i for n, items in enumerate(pieces) if owner[n] == rank for i in items]
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+__all__ = ["SceneSampler", "TurnedSampling", "WeightedDistributedSampler", "road_off_axis_deg"]

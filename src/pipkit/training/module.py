@@ -21,6 +21,7 @@ from pipkit.losses.multitask import MultiTaskLoss, check_motion_options
 from pipkit.models.output import PIPOutput
 from pipkit.models.pip import PIP, check_model_sizes
 from pipkit.models.postprocess import Predictions, postprocess, postprocess_options
+from pipkit.training.streaming import StreamMemory
 
 
 class NonFiniteLossError(PipkitError):
@@ -128,6 +129,10 @@ class PIPModule(L.LightningModule):
         # this epoch's training losses: key -> (sum of value x batch size, sum of batch sizes)
         self._train_sums: dict[str, tuple[torch.Tensor, int]] = {}
         self._warned_dropped_views = False
+        self.streaming = False
+        """Test and predict steps stream (:class:`StreamMemory`) where the model can; the inference
+        commands set it from their ``streaming`` key. Training and its validation always recompute."""
+        self.stream_memory = StreamMemory(self.model.history_stride)
 
     def _stage_metrics(self, cfg: Mapping[str, Any]):
         from pipkit.metrics.evaluator import StageMetrics
@@ -176,16 +181,31 @@ class PIPModule(L.LightningModule):
         return self.model(batch)
 
     # ------------------------------------------------------------------ steps
+    def infer(self, batch: Batch) -> PIPOutput:
+        """The model's outputs at inference: streamed from the previous frame's state where
+        :attr:`streaming` is on, the model can stream and :class:`StreamMemory` holds the state the batch
+        needs; else over the batch's window. Either way the batch's own state is stored for the next."""
+        if not (self.streaming and self.model.can_stream):
+            return self.model(batch)
+        stream = self.stream_memory.previous(batch.meta)
+        out = self.model(batch, stream=stream)
+        self.stream_memory.store(batch.meta, out.stream, streamed=stream is not None)
+        return out
+
     def _step(self, batch: Batch, stage: str, metrics=None) -> StepResult:
         """Losses and, when ``metrics`` is given, the batch's predictions (scored); val / test losses are
-        logged here, training losses by :meth:`on_train_batch_end`."""
-        out = self.model(batch)
+        logged here, training losses by :meth:`on_train_batch_end`. The test stage infers with
+        :meth:`infer` (streaming where on)."""
+        out = self.infer(batch) if stage == "test" else self.model(batch)
         losses = self.criterion(out, batch)
         preds = None
         if metrics is not None:
             preds = postprocess(out, batch.meta, **self.post_cfg)
             metrics.update(preds, batch)
-        self._check_finite(losses)
+        if stage != "test":
+            # The test stage's ranks may run different numbers of steps (whole scenes each,
+            # pipkit.data.sampling.SceneSampler): no per-step collective may run there.
+            self._check_finite(losses)
         if stage != "train":
             logged = {f"{stage}/{k}": v.detach() for k, v in losses.items()}
             self.log_dict(logged, batch_size=len(batch), on_step=False, on_epoch=True, sync_dist=True)
@@ -262,6 +282,12 @@ class PIPModule(L.LightningModule):
         """Scores the batch; returns its predictions (for callbacks such as the devkit writer)."""
         return self._step(batch, "test", self.test_metrics).preds
 
+    def on_test_epoch_start(self) -> None:
+        self.stream_memory.clear()
+
+    def on_predict_epoch_start(self) -> None:
+        self.stream_memory.clear()
+
     def on_validation_epoch_end(self) -> None:
         self._log_metrics("val", self.val_metrics)
 
@@ -278,7 +304,7 @@ class PIPModule(L.LightningModule):
             self.log_dict({f"{stage}/{k}": v for k, v in values.items()}, on_epoch=True, sync_dist=False)
 
     def predict_step(self, batch: Batch, batch_idx: int, dataloader_idx: int = 0) -> list[Predictions]:
-        return postprocess(self.model(batch), batch.meta, **self.post_cfg)
+        return postprocess(self.infer(batch), batch.meta, **self.post_cfg)
 
     def _check_finite(self, losses: Mapping[str, torch.Tensor]) -> None:
         check_finite_losses(losses, self.global_step, self._kept_checkpoint)

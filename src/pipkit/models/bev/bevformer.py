@@ -18,7 +18,7 @@ count of the batch (:class:`CameraViews`, built once per frame and shared by the
 largest count is data: shapes that follow it would depend on the data, and reading it would
 make the host wait for the device in every layer. K = ceil(``max_visible_share`` * Q): a
 camera that sees more than K cells attends only the first K of them (row-major) and the rest
-are dropped for that camera, counted in the encoder's :class:`~pipkit.models.output.BEVEncoding`
+are dropped for that camera, counted in the encoder's :class:`~pipkit.bases.BEVStep`
 (``dropped_views``), which the training module reports.
 
 ``num_points`` is per reference point: TSA samples ``num_points`` around a cell in each of
@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pipkit.bases import BEVEncoder
+from pipkit.bases import BEVEncoder, BEVStep
 from pipkit.errors import ConfigError
 from pipkit.models.bev.grid import (
     bev_reference_points,
@@ -48,7 +48,6 @@ from pipkit.models.bev.grid import (
     warp_bev,
 )
 from pipkit.models.ops.deform_attn import multi_scale_deformable_attention
-from pipkit.models.output import BEVEncoding
 from pipkit.registry import register
 from pipkit.validation import check_positive_int, check_range
 
@@ -304,7 +303,9 @@ class BEVFormerEncoder(BEVEncoder):
     """BEVFormer encoder; see the module docstring and :class:`pipkit.bases.BEVEncoder`.
 
     It builds the previous frame's aligned BEV anyway (for temporal self-attention), so
-    :meth:`forward_with_history` returns that one (``forward(..., return_history=True)``).
+    :meth:`forward_with_history` returns that one (``forward(..., return_history=True)``). It streams
+    (``streams``): the history reaches frame t only through frame t-1's BEV, so :meth:`stream_step`
+    computes a frame from its own images and the previous frame's state, as BEVFormer's test mode does.
 
     Args:
         embed_dims: C of the queries, the image features (the backbone's ``out_channels``) and the BEV.
@@ -334,7 +335,7 @@ class BEVFormerEncoder(BEVEncoder):
         max_visible_share: the share of the Q BEV cells one camera's cross-attention gathers, in (0, 1]:
             K = ceil(share * Q) cells per camera, a fixed size, so the forward needs no host sync
             (BEVFormer pads to the largest count of the batch, read on the host in every layer). A
-            camera that sees more cells drops the rest (counted in :class:`~pipkit.models.output.BEVEncoding`,
+            camera that sees more cells drops the rest (counted in :class:`~pipkit.bases.BEVStep`,
             ``dropped_views``); 1 never drops. The default 0.28 is the largest per-camera share of
             the rigs pipkit ships, with a margin: the synthetic world's rig and the nuScenes one (its
             calibrated intrinsics and extrinsics) see up to 0.25 of the cells in one camera (the rear
@@ -345,8 +346,7 @@ class BEVFormerEncoder(BEVEncoder):
             The gather then samples K / (the largest count), about 1.1 times what the batch needs.
     """
 
-    caps_camera_views = True
-    """The cross-attention gathers at most K cells per camera: :meth:`encode` counts what it drops."""
+    streams = True
 
     def __init__(
         self,
@@ -415,10 +415,10 @@ class BEVFormerEncoder(BEVEncoder):
         return_history: bool = False,
     ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """The current frame's BEV ``(B, C, H_bev, W_bev)`` in the current ego frame, or with
-        ``return_history`` ``(bev, history_bev)``; see :meth:`encode`, which also counts the views
-        the cross-attention dropped."""
-        enc = self.encode(feats, img_from_ego, ego_from_past, image_size_hw)
-        return (enc.bev, enc.history_bev) if return_history else enc.bev
+        ``return_history`` ``(bev, history_bev)``; see :meth:`forward_step`, which also gives the
+        frame's state for streaming and counts the views the cross-attention dropped."""
+        step = self.forward_step(feats, img_from_ego, ego_from_past, image_size_hw)
+        return (step.bev, step.history_bev) if return_history else step.bev
 
     def query_pos(self) -> torch.Tensor:
         """Learned positional embedding of every cell, row-major: ``(H_bev * W_bev, C)``."""
@@ -462,14 +462,15 @@ class BEVFormerEncoder(BEVEncoder):
                 f"do not match features with (B, T_h, N_v) = {(b, t, n_v)}"
             )
 
-    def encode(
+    def forward_step(
         self,
         feats: list[torch.Tensor],
         img_from_ego: torch.Tensor,
         ego_from_past: torch.Tensor,
         image_size_hw: Sequence[int],
-    ) -> BEVEncoding:
-        """The current frame's BEV, the aligned previous one and the views the cap dropped.
+    ) -> BEVStep:
+        """The window, oldest frame first: frame t's layers (:meth:`frame_step`) read frame t-1's BEV
+        warped into frame t; the first frame has no previous one.
 
         Args:
             feats: per level ``(B, T_h, N_v, C, h_l, w_l)``, finest first, oldest frame first.
@@ -478,51 +479,111 @@ class BEVFormerEncoder(BEVEncoder):
             image_size_hw: (H, W) of the images.
 
         Returns:
-            :class:`~pipkit.models.output.BEVEncoding`: ``bev (B, C, H_bev, W_bev)`` in the current
-            ego frame; ``history_bev``, the previous frame's BEV aligned to the current ego frame
-            (the one temporal self-attention saw; the current frame's own BEV before fusion when
-            T_h = 1), for heads that compare the two frames; ``dropped_views`` and ``visible_share``
-            (:func:`count_views` over all frames); no depth logits.
+            The last frame's :class:`~pipkit.bases.BEVStep`: ``bev (B, C, H_bev, W_bev)`` in the current
+            ego frame; ``history_bev``, the previous frame's BEV aligned to the current ego frame (the one
+            temporal self-attention saw; the current frame's own BEV before fusion when T_h = 1), for
+            heads that compare the two frames; ``state`` for the next frame's :meth:`stream_step`;
+            ``dropped_views`` and ``visible_share`` (:func:`count_views` over all frames).
         """
         self._check_inputs(feats, img_from_ego, ego_from_past)
-        b, t_h, n_v = feats[0].shape[:3]
-        h, w = self.bev_shape
-        dtype = feats[0].dtype
+        b, t_h = feats[0].shape[:2]
         ref_cam, visible = self.project_pillars(img_from_ego.flatten(0, 1), image_size_hw)
         ref_cam = ref_cam.view(b, t_h, *ref_cam.shape[1:])
         visible = visible.view(b, t_h, *visible.shape[1:])
         counted = count_views(visible, self.max_visible_cells)
         steps = cur_from_prev_poses(ego_from_past)  # (B, T_h - 1, 4, 4)
-        ref_2d = bev_reference_points(self.bev_shape, feats[0].device, dtype)
-        pos = self.query_pos().to(dtype).unsqueeze(0).expand(b, -1, -1)
-        queries = self.bev_queries.to(dtype).unsqueeze(0).expand(b, h * w, -1)
         prev: torch.Tensor | None = None
         aligned: torch.Tensor | None = None  # the previous frame's BEV in the current frame, (B, Q, C)
-        bev = queries
         for t in range(t_h):
             track = torch.is_grad_enabled() and (self.history_grad or t == t_h - 1)
             with torch.set_grad_enabled(track):
-                level_feats = [
-                    f[:, t].reshape(b * n_v, *f.shape[3:])
-                    + self.level_embeds[lvl].to(dtype).view(1, -1, 1, 1)
-                    for lvl, f in enumerate(feats)
-                ]
                 if prev is not None:
-                    grid_prev = prev.transpose(1, 2).reshape(b, self.embed_dims, h, w)
-                    prev = warp_bev(grid_prev, steps[:, t - 1], self.bev_range_m).flatten(2).transpose(1, 2)
-                views = camera_views(ref_cam[:, t], visible[:, t], self.max_visible_cells)  # shared by the layers
-                bev = queries
-                for layer in self.layers:
-                    bev = layer(
-                        bev, pos, prev if self.temporal_self_attention else None, ref_2d, self.bev_shape,
-                        level_feats, views,
-                    )
+                    prev = self._warp(prev, steps[:, t - 1])
+                bev = self.frame_step(self._level_feats(feats, t), ref_cam[:, t], visible[:, t], prev)
             aligned, prev = prev, bev
-        grid = bev.transpose(1, 2).reshape(b, self.embed_dims, h, w)
-        past = grid if aligned is None else aligned.transpose(1, 2).reshape(b, self.embed_dims, h, w)
+        return self._finish(bev, aligned, counted)
+
+    def stream_step(
+        self,
+        feats: list[torch.Tensor],
+        img_from_ego: torch.Tensor,
+        prev_bev: torch.Tensor | None,
+        cur_from_prev: torch.Tensor,
+        image_size_hw: Sequence[int],
+    ) -> BEVStep:
+        """One frame (see :meth:`pipkit.bases.BEVEncoder.stream_step`): the previous frame's state warped
+        into the current ego frame is this frame's temporal memory, as in :meth:`forward_step`'s loop, and
+        BEVFormer's test mode (its ``prev_bev``)."""
+        b = feats[0].shape[0]
+        own_pose = torch.eye(4, dtype=cur_from_prev.dtype, device=cur_from_prev.device).expand(b, 1, 4, 4)
+        self._check_inputs(feats, img_from_ego, own_pose)
+        if feats[0].shape[1] != 1:
+            raise ValueError(f"bevformer: stream_step takes one frame, got features {tuple(feats[0].shape)}")
+        ref_cam, visible = self.project_pillars(img_from_ego[:, 0], image_size_hw)
+        prev = None
+        if prev_bev is not None:
+            work = torch.promote_types(cur_from_prev.dtype, torch.float32)
+            prev = warp_bev(prev_bev.to(feats[0].dtype), cur_from_prev.to(work), self.bev_range_m)
+            prev = prev.flatten(2).transpose(1, 2)
+        counted = count_views(visible[:, None], self.max_visible_cells)
+        return self._finish(self.frame_step(self._level_feats(feats, 0), ref_cam, visible, prev), prev, counted)
+
+    def frame_step(
+        self,
+        level_feats: list[torch.Tensor],
+        ref_cam: torch.Tensor,
+        visible: torch.Tensor,
+        prev: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """One frame's encoder layers, the step both the window and the stream run.
+
+        Args:
+            level_feats: per level ``(B * N_v, C, h_l, w_l)`` with the level embedding added.
+            ref_cam, visible: the frame's pillar projections (:meth:`project_pillars`); the cells each
+                camera's cross-attention gathers (:func:`camera_views`) are picked from them once, for
+                all the layers.
+            prev: ``(B, Q, C)`` the previous frame's BEV in this frame's ego frame, or None.
+
+        Returns:
+            ``(B, Q, C)`` the frame's BEV before any temporal fusion.
+        """
+        b = ref_cam.shape[0]
+        dtype = level_feats[0].dtype
+        ref_2d = bev_reference_points(self.bev_shape, level_feats[0].device, dtype)
+        pos = self.query_pos().to(dtype).unsqueeze(0).expand(b, -1, -1)
+        bev = self.bev_queries.to(dtype).unsqueeze(0).expand(b, -1, -1)
+        memory = prev if self.temporal_self_attention else None
+        views = camera_views(ref_cam, visible, self.max_visible_cells)  # shared by the layers
+        for layer in self.layers:
+            bev = layer(bev, pos, memory, ref_2d, self.bev_shape, level_feats, views)
+        return bev
+
+    def _level_feats(self, feats: list[torch.Tensor], t: int) -> list[torch.Tensor]:
+        """Frame t's levels ``(B * N_v, C, h_l, w_l)`` with each level's embedding added."""
+        dtype = feats[0].dtype
+        return [
+            f[:, t].reshape(-1, *f.shape[3:]) + self.level_embeds[lvl].to(dtype).view(1, -1, 1, 1)
+            for lvl, f in enumerate(feats)
+        ]
+
+    def _grid(self, tokens: torch.Tensor) -> torch.Tensor:
+        """``(B, Q, C)`` row-major cells -> ``(B, C, H_bev, W_bev)``."""
+        return tokens.transpose(1, 2).reshape(tokens.shape[0], self.embed_dims, *self.bev_shape)
+
+    def _warp(self, tokens: torch.Tensor, cur_from_prev: torch.Tensor) -> torch.Tensor:
+        """A ``(B, Q, C)`` BEV of the previous frame resampled into the current ego frame, ``(B, Q, C)``."""
+        return warp_bev(self._grid(tokens), cur_from_prev, self.bev_range_m).flatten(2).transpose(1, 2)
+
+    def _finish(self, bev: torch.Tensor, aligned: torch.Tensor | None, counted: ViewCount) -> BEVStep:
+        """The frame's pre-fusion BEV ``(B, Q, C)``, the aligned previous one and the views counted ->
+        :class:`BEVStep`, with the temporal fusion convs applied to the output BEV."""
+        state = self._grid(bev)
+        past = state if aligned is None else self._grid(aligned)
+        out = state
         if self.temporal_fusion is not None:
-            grid = grid + self.temporal_fusion(torch.cat([grid, past], dim=1))
-        return BEVEncoding(grid, past, None, counted.dropped, counted.visible_share)
+            out = state + self.temporal_fusion(torch.cat([state, past], dim=1))
+        return BEVStep(bev=out, history_bev=past, state=state, dropped_views=counted.dropped,
+                       visible_share=counted.visible_share)
 
 
 def temporal_fusion_convs(channels: int, num_layers: int) -> nn.Sequential:
