@@ -16,3 +16,4 @@ num_points: 4            # deformable sampling points per head
 num_classes: 10         # the 10 nuScenes detection classes
 dropout: 0.1            # dropout in the decoder layers
 heading_along_velocity_mps: null  # m/s: a box moving at least this fast against its heading turns by pi (pair with loss.det.heading_symmetric)
+activation_checkpointing: false  # true: recompute each decoder layer in the backward instead of keeping its activations (mmcv with_cp; less memory, more compute; docs/memory.md)

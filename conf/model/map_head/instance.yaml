@@ -10,3 +10,4 @@ num_cross_points: 4      # deformable sampling points per head
 num_classes: 3           # map classes: divider, ped_crossing, boundary
 dropout: 0.1             # dropout in the decoder layers
 bev_segmentation: false  # also a BEV segmentation of the map (logits map_bev_seg, loss term map_seg)
+activation_checkpointing: false  # true: recompute each decoder layer in the backward instead of keeping its activations (mmcv with_cp; less memory, more compute; docs/memory.md)

@@ -14,3 +14,4 @@ dropout: 0.1             # dropout in the decoder layers
 num_aux_instances: null  # N_aux one-to-many queries (training only); null = aux_repeat * num_instances; 0 = off
 aux_repeat: 6            # GT repeats for the auxiliary matching (MapTRv2: k = 6)
 bev_segmentation: false  # also a BEV segmentation of the map (logits map_bev_seg, loss term map_seg)
+activation_checkpointing: false  # true: recompute each decoder layer in the backward instead of keeping its activations (mmcv with_cp; less memory, more compute; docs/memory.md)

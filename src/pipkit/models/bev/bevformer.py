@@ -40,9 +40,11 @@ from pipkit.models.bev.grid import (
     project_to_images,
     warp_bev,
 )
+from pipkit.models.heads.common import run_layer
 from pipkit.models.ops.deform_attn import multi_scale_deformable_attention
+from pipkit.models.ops.deform_attn_chunked import chunked_deformable_attention
 from pipkit.registry import register
-from pipkit.validation import check_positive_int, check_range
+from pipkit.validation import check_bool, check_positive_int, check_range
 
 
 def _init_offset_bias(bias: torch.Tensor, num_heads: int, repeat: int, num_points: int, inner: int) -> None:
@@ -124,7 +126,13 @@ class TemporalSelfAttention(nn.Module):
 
 
 class SpatialCrossAttention(nn.Module):
-    """Deformable attention from BEV pillars into the cameras that see them; see the module doc."""
+    """Deformable attention from BEV pillars into the cameras that see them; see the module doc.
+
+    ``sampling_chunk_queries`` (set by the encoder; None: whole) samples that many queries per
+    camera at a time (:func:`~pipkit.models.ops.deform_attn_chunked.chunked_deformable_attention`).
+    """
+
+    sampling_chunk_queries: int | None = None
 
     def __init__(
         self,
@@ -199,10 +207,11 @@ class SpatialCrossAttention(nn.Module):
         scale = torch.tensor(sizes, device=query.device, dtype=offsets.dtype).view(1, 1, 1, lv, 1, 1, 2)
         loc = ref.view(n, k, 1, 1, 1, d, 2) + offsets / scale
         weights = weights * vis.view(n, k, 1, 1, 1, d).to(weights.dtype)
-        out = multi_scale_deformable_attention(
+        out = chunked_deformable_attention(
             values,
             loc.reshape(n, k, m, lv, p * d, 2).to(values[0].dtype),
             weights.reshape(n, k, m, lv, p * d),
+            self.sampling_chunk_queries,
         )  # (N, K, C)
         target = (sample_of * q + idx).flatten()
         slots = query.new_zeros(b * q, c).index_add(0, target, out.flatten(0, 1).to(query.dtype))
@@ -279,6 +288,13 @@ class BEVFormerEncoder(BEVEncoder):
             +-(2**n - 1) cells) -> added to the current BEV (last conv zero-initialized, so it
             starts as the identity), so a cell can compare where things are now with where they
             were.
+        activation_checkpointing: run each encoder layer under ``torch.utils.checkpoint`` while
+            gradients are on (BEVFormer's ``with_cp``): only the layers' inputs are kept for the
+            backward, which recomputes each layer once more (about a third more encoder compute).
+            Same outputs and gradients (dropout masks replayed).
+        sampling_chunk_queries: the spatial cross-attention samples this many queries per camera
+            at a time, each chunk under checkpointing, so that one chunk's sample tensor is alive
+            instead of the whole layer's (null: all at once). Same outputs and gradients.
         temporal_self_attention: True (BEVFormer): the current frame's layers attend to the aligned
             previous BEV. False: each frame's BEV is built from its own images alone (TSA attends
             to the frame's own queries), so the history reaches the current BEV only through
@@ -300,8 +316,14 @@ class BEVFormerEncoder(BEVEncoder):
         history_grad: bool = True,
         temporal_conv_layers: int = 0,
         temporal_self_attention: bool = True,
+        activation_checkpointing: bool = False,
+        sampling_chunk_queries: int | None = None,
     ) -> None:
         super().__init__()
+        self.activation_checkpointing = check_bool("bevformer: activation_checkpointing", activation_checkpointing,
+                                                   error=ConfigError)
+        if sampling_chunk_queries is not None:
+            check_positive_int("bevformer: sampling_chunk_queries", sampling_chunk_queries, error=ConfigError)
         self.history_grad = bool(history_grad)
         self.temporal_self_attention = bool(temporal_self_attention)
         self.embed_dims = self.bev_channels = int(embed_dims)
@@ -327,6 +349,8 @@ class BEVFormerEncoder(BEVEncoder):
             BEVFormerLayer(c, self.num_heads, self.num_levels, int(num_points), d, float(dropout))
             for _ in range(int(num_layers))
         )
+        for layer in self.layers:
+            layer.sca.sampling_chunk_queries = sampling_chunk_queries
         check_range("bevformer: temporal_conv_layers", temporal_conv_layers, 0.0, error=ConfigError)
         self.temporal_fusion = temporal_fusion_convs(c, int(temporal_conv_layers)) if temporal_conv_layers else None
 
@@ -432,8 +456,8 @@ class BEVFormerEncoder(BEVEncoder):
                     prev = warp_bev(grid_prev, steps[:, t - 1], self.bev_range_m).flatten(2).transpose(1, 2)
                 bev = queries
                 for layer in self.layers:
-                    bev = layer(
-                        bev, pos, prev if self.temporal_self_attention else None, ref_2d, self.bev_shape,
+                    bev = run_layer(
+                        layer, self.activation_checkpointing, bev, pos, prev if self.temporal_self_attention else None, ref_2d, self.bev_shape,
                         level_feats, ref_cam[:, t], visible[:, t],
                     )
             aligned, prev = prev, bev

@@ -14,6 +14,7 @@ import math
 from collections.abc import Sequence
 
 import torch
+import torch.utils.checkpoint
 from torch import nn
 
 from pipkit.models.ops.deform_attn import multi_scale_deformable_attention
@@ -208,6 +209,15 @@ class DecoderLayer(nn.Module):
         return self.norm3(query + self.dropout(self.ffn(query)))
 
 
+def run_layer(layer: nn.Module, checkpointed: bool, *args: object, **kwargs: object) -> torch.Tensor:
+    """``layer(*args, **kwargs)``; with ``checkpointed`` and gradients on, under activation checkpointing
+    (``torch.utils.checkpoint``, non-reentrant: only the layer's inputs are kept, its inside is recomputed
+    in the backward with the same dropout masks), as BEVFormer's and mmcv's ``with_cp`` layers do."""
+    if checkpointed and torch.is_grad_enabled():
+        return torch.utils.checkpoint.checkpoint(layer, *args, use_reentrant=False, **kwargs)
+    return layer(*args, **kwargs)
+
+
 def bias_for_prior(prior_prob: float = 0.01) -> float:
     """Classification bias so that the initial sigmoid equals ``prior_prob`` (focal-loss init)."""
     return -math.log((1.0 - prior_prob) / prior_prob)
@@ -267,5 +277,6 @@ __all__ = [
     "metres_to_normalized",
     "mlp",
     "normalized_to_metres",
+    "run_layer",
     "sine_embedding",
 ]

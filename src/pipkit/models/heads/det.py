@@ -57,13 +57,14 @@ from pipkit.models.heads.common import (
     inverse_sigmoid,
     mlp,
     normalized_to_metres,
+    run_layer,
     sine_embedding,
 )
 from pipkit.models.heads.det_queries import PEAK_MODES, QueryStart, cell_uv, heatmap_peaks, max_peaks
 from pipkit.models.heads.det_velocity import PreviousDetections, ShiftWindow
 from pipkit.models.postprocess import fused_class_probs
 from pipkit.registry import register
-from pipkit.validation import check_range
+from pipkit.validation import check_bool, check_range
 
 BOX_CODE_SIZE = 10
 """``(x, y, z, w, l, h, sin, cos, vx, vy)``."""
@@ -155,6 +156,9 @@ class DETRDetHead(DetHead):
             predicted heading is turned by pi (:func:`orient_along_velocity`): for a heading
             learnt up to its sign (``loss.det.heading_symmetric``), the velocity tells front
             from back. ``None``: off.
+        activation_checkpointing: run each decoder layer under ``torch.utils.checkpoint`` while
+            gradients are on (mmcv's ``with_cp``): only the layers' inputs are kept for the backward,
+            which recomputes them; same outputs and gradients (dropout masks replayed).
     """
 
     def __init__(
@@ -171,8 +175,10 @@ class DETRDetHead(DetHead):
         queries: Mapping[str, Any] | str = "learned",
         velocity: Mapping[str, Any] | str = "none",
         heading_along_velocity_mps: float | None = None,
+        activation_checkpointing: bool = False,
     ) -> None:
         super().__init__()
+        self.activation_checkpointing = check_bool("activation_checkpointing", activation_checkpointing)
         check_positive(
             embed_dims=embed_dims, num_queries=num_queries, num_layers=num_layers,
             num_heads=num_heads, num_points=num_points, num_classes=num_classes,
@@ -288,7 +294,8 @@ class DETRDetHead(DetHead):
         all_logits, all_boxes = [], []
         for layer, cls_branch, reg_branch in zip(self.layers, self.cls_branches, self.reg_branches, strict=True):
             query_pos = start.pos_embed + self.ref_pos_mlp(sine_embedding(reference, self.embed_dims // 2))
-            query = layer(query, query_pos, reference, bev, attn_mask=attn_mask)
+            query = run_layer(layer, self.activation_checkpointing, query, query_pos, reference, bev,
+                              attn_mask=attn_mask)
             boxes, centre_uv = decode_boxes(reg_branch(query), reference, self.bev_range_m)
             if velocity_map is not None:
                 boxes = torch.cat([boxes[..., :8], boxes[..., 8:10] + sample_bev(velocity_map, centre_uv)], dim=-1)

@@ -28,8 +28,10 @@ from pipkit.models.heads.common import (
     metres_to_normalized,
     mlp,
     normalized_to_metres,
+    run_layer,
 )
 from pipkit.registry import register
+from pipkit.validation import check_bool
 
 
 class MapDecoderLayer(DecoderLayer):
@@ -65,6 +67,9 @@ class MapTRHead(MapHead):
         bev_segmentation: also predict ``map_bev_seg (B, num_classes, H_bev, W_bev)`` logits from
             the BEV with a 3x3 + 1x1 conv (MapTRv2's auxiliary BEV segmentation), trained by the
             loss term ``map_seg`` (:mod:`pipkit.losses.map_raster`).
+        activation_checkpointing: run each decoder layer under ``torch.utils.checkpoint`` while
+            gradients are on (mmcv's ``with_cp``): only the layers' inputs are kept for the backward,
+            which recomputes them; same outputs and gradients (dropout masks replayed).
     """
 
     layer_cls: type[MapDecoderLayer] = MapDecoderLayer
@@ -84,8 +89,10 @@ class MapTRHead(MapHead):
         map_range_m: Sequence[float],
         dropout: float = 0.1,
         bev_segmentation: bool = False,
+        activation_checkpointing: bool = False,
     ) -> None:
         super().__init__()
+        self.activation_checkpointing = check_bool("activation_checkpointing", activation_checkpointing)
         init_map_head(self, embed_dims, num_instances, num_points, num_layers, num_heads, num_cross_points,
                       num_classes, bev_range_m, map_range_m, dropout)
         self.bev_segmentation = bool(bev_segmentation)
@@ -152,7 +159,8 @@ class MapTRHead(MapHead):
         all_logits, all_pts = [], []
         for layer, cls_branch, reg_branch in zip(self.layers, self.cls_branches, self.reg_branches, strict=True):
             bev_uv = metres_to_normalized(normalized_to_metres(reference, self.map_range_m), self.bev_range_m)
-            query = layer(query, query_pos, bev_uv, bev, num_instances=n_i, num_points=n_p)
+            query = run_layer(layer, self.activation_checkpointing, query, query_pos, bev_uv, bev,
+                              num_instances=n_i, num_points=n_p)
             new_ref = (reg_branch(query) + inverse_sigmoid(reference)).sigmoid()  # (B, N_I * N_P, 2)
             pts_m = normalized_to_metres(new_ref, self.map_range_m).view(b, n_i, n_p, 2)
             all_pts.append(pts_m)

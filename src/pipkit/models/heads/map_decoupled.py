@@ -40,6 +40,7 @@ from pipkit.models.heads.common import (
     inverse_sigmoid,
     metres_to_normalized,
     normalized_to_metres,
+    run_layer,
 )
 from pipkit.models.heads.map import MapDecoderLayer, MapTRHead
 from pipkit.registry import register
@@ -133,10 +134,12 @@ class MapTRDecoupledHead(MapTRHead):
         num_aux_instances: int | None = None,
         aux_repeat: int = 6,
         bev_segmentation: bool = False,
+        activation_checkpointing: bool = False,
     ) -> None:
         super().__init__(
             embed_dims, num_instances, num_points, num_layers, num_heads, num_cross_points, num_classes,
             bev_range_m=bev_range_m, map_range_m=map_range_m, dropout=dropout, bev_segmentation=bev_segmentation,
+            activation_checkpointing=activation_checkpointing,
         )
         aux_repeat = check_positive_int("aux_repeat", aux_repeat)
         if num_aux_instances is None:
@@ -172,7 +175,8 @@ class MapTRDecoupledHead(MapTRHead):
         all_logits, all_pts = [], []
         for layer, cls_branch, reg_branch in zip(self.layers, self.cls_branches, self.reg_branches, strict=True):
             bev_uv = metres_to_normalized(normalized_to_metres(reference, self.map_range_m), self.bev_range_m)
-            query = layer(query, query_pos, bev_uv, bev, num_instances=n, num_points=n_p, instance_groups=groups)
+            query = run_layer(layer, self.activation_checkpointing, query, query_pos, bev_uv, bev, num_instances=n,
+                              num_points=n_p, instance_groups=groups)
             new_ref = (reg_branch(query) + inverse_sigmoid(reference)).sigmoid()  # (B, N * N_P, 2)
             all_pts.append(normalized_to_metres(new_ref, self.map_range_m).view(b, n, n_p, 2))
             all_logits.append(cls_branch(query.view(b, n, n_p, c).mean(dim=2)))

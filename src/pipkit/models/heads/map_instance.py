@@ -35,9 +35,11 @@ from pipkit.models.heads.common import (
     metres_to_normalized,
     mlp,
     normalized_to_metres,
+    run_layer,
     sine_embedding,
 )
 from pipkit.registry import register
+from pipkit.validation import check_bool
 
 
 @register("map_head", "instance")
@@ -57,6 +59,9 @@ class InstanceMapHead(MapHead):
         dropout: in attention and FFN.
         bev_segmentation: also predict ``map_bev_seg (B, num_classes, H_bev, W_bev)`` logits from the BEV
             (:func:`~pipkit.models.heads.common.map_segmentation_conv`; loss term ``map_seg``).
+        activation_checkpointing: run each decoder layer under ``torch.utils.checkpoint`` while
+            gradients are on (mmcv's ``with_cp``): only the layers' inputs are kept for the backward,
+            which recomputes them; same outputs and gradients (dropout masks replayed).
     """
 
     def __init__(
@@ -73,8 +78,10 @@ class InstanceMapHead(MapHead):
         map_range_m: Sequence[float],
         dropout: float = 0.1,
         bev_segmentation: bool = False,
+        activation_checkpointing: bool = False,
     ) -> None:
         super().__init__()
+        self.activation_checkpointing = check_bool("activation_checkpointing", activation_checkpointing)
         init_map_head(self, embed_dims, num_instances, num_points, num_layers, num_heads, num_cross_points,
                       num_classes, bev_range_m, map_range_m, dropout)
         self.bev_segmentation = bool(bev_segmentation)
@@ -131,7 +138,7 @@ class InstanceMapHead(MapHead):
         for layer, cls_branch, pts_branch in zip(self.layers, self.cls_branches, self.pts_branches, strict=True):
             query_pos = pos + self.ref_pos(sine_embedding(reference, c // 2))
             bev_uv = metres_to_normalized(normalized_to_metres(reference, self.map_range_m), self.bev_range_m)
-            query = layer(query, query_pos, bev_uv, bev)
+            query = run_layer(layer, self.activation_checkpointing, query, query_pos, bev_uv, bev)
             delta = pts_branch(query).view(b, n_i, n_p, 2)
             pts_uv = (inverse_sigmoid(reference)[:, :, None, :] + delta).sigmoid()  # (B, N_I, N_P, 2)
             all_pts.append(normalized_to_metres(pts_uv, self.map_range_m))
