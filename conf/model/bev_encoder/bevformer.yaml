@@ -11,5 +11,5 @@ dropout: 0.1            # dropout in the attention and FFN blocks
 history_grad: true       # false: history BEVs built without gradients, as BEVFormer (cheaper; see bench/bench_bev.py)
 temporal_conv_layers: 0   # BEVDet4D-style concat fusion of the aligned previous BEV: n dilated 3x3 convs (0: TSA only, as BEVFormer)
 temporal_self_attention: true  # false: each frame's BEV from its own images alone; the history enters through temporal_conv_layers only
-activation_checkpointing: false  # true: recompute each encoder layer in the backward instead of keeping its activations (BEVFormer's with_cp; less memory, ~1/3 more encoder compute; docs/memory.md)
+activation_checkpointing: false  # true: recompute each encoder layer in the backward instead of keeping its activations (BEVFormer's with_cp; less memory, one more forward of each layer; docs/memory.md)
 sampling_chunk_queries: null     # int: SCA samples this many queries per camera at a time, each chunk recomputed in the backward (less memory); null: all at once

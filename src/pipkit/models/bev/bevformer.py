@@ -290,7 +290,7 @@ class BEVFormerEncoder(BEVEncoder):
             were.
         activation_checkpointing: run each encoder layer under ``torch.utils.checkpoint`` while
             gradients are on (BEVFormer's ``with_cp``): only the layers' inputs are kept for the
-            backward, which recomputes each layer once more (about a third more encoder compute).
+            backward, which runs each layer's forward once more.
             Same outputs and gradients (dropout masks replayed).
         sampling_chunk_queries: the spatial cross-attention samples this many queries per camera
             at a time, each chunk under checkpointing, so that one chunk's sample tensor is alive
