@@ -149,3 +149,31 @@ def test_cuda_autocast_policy_casts_as_cuda_does_and_only_inside() -> None:
     with torch.autocast("cpu", dtype=torch.float16):
         assert norm(lin(x)).dtype == torch.float16
         assert F.grid_sample(values, grid, align_corners=False).dtype == torch.float32
+
+
+@pytest.mark.slow
+def test_paper_step_under_fake_tensors_matches_the_real_one_and_checkpointing_lowers_it() -> None:
+    """bench/bench_memory.py's measurement of the whole paper_r50 training step (two steps, AdamW, clipping)
+    at a tiny size: the fake run's live and peak figures by stage equal the real run's; with the
+    checkpointing options the peak is lower, with parameters, gradients and AdamW states unchanged."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "bench_memory.py"
+    spec = importlib.util.spec_from_file_location("bench_memory_under_test", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    tiny = [*bench.PAPER, "data.image_size=[96,160]", "data.num_history_frames=2", "model.bev_encoder.bev_shape=[20,20]",
+            "model.det_head.num_layers=2", "model.map_head.num_layers=2", "model.bev_encoder.num_layers=2"]
+
+    def figures(report: dict) -> dict:
+        for stage in report["stages"]:
+            stage.pop("allocated_bytes")
+        return report
+
+    fake = bench.measure(tiny, mixed=False)
+    assert figures(bench.measure(tiny, mixed=False, fake=False)) == figures(dict(fake))
+    ckpt = bench.measure([*tiny, *bench.OPTIONS["checkpointing"]], mixed=False)
+    assert ckpt["peak_bytes"] < fake["peak_bytes"]
+    assert {k: ckpt[k] for k in ("param_bytes", "grad_bytes", "optimizer_bytes")} == {
+        k: fake[k] for k in ("param_bytes", "grad_bytes", "optimizer_bytes")}

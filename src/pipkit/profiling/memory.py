@@ -273,30 +273,46 @@ class MemoryTracker(TorchDispatchMode):
         return MemoryReport(stages, self.peak_bytes, self.peak_stage, self.activation_peak_bytes, dict(self._live))
 
 
-# CUDA's autocast policy (aten/src/ATen/autocast_mode.cpp) where the CPU one differs, for the ops a
-# PIP step runs: CPU autocast casts grid_sampler to fp32 and leaves the norms, softmax, exp / log /
-# pow, the reductions and the losses below in fp16, CUDA the other way round.
+# CUDA's autocast lists (ATen/autocast_mode.h: AT_FORALL_FP32, AT_FORALL_FP32_SET_OPT_DTYPE,
+# AT_FORALL_PROMOTE and the lower-precision ops the CPU list lacks), registered for the CPU while
+# cuda_autocast_policy is on: CPU autocast casts grid_sampler to fp32 and leaves the norms, softmax,
+# exp / log / pow, the reductions and the losses in fp16, CUDA the other way round.
 _CUDA_FP32_OPS = (
-    "layer_norm", "group_norm", "softmax.int", "log_softmax.int", "exp", "log", "log1p", "log2", "log10", "expm1",
-    "reciprocal", "rsqrt", "pow.Tensor_Scalar", "pow.Tensor_Tensor", "pow.Scalar", "softplus", "sum",
-    "sum.dim_IntList", "prod", "cumsum", "cumprod", "logsumexp", "norm.Scalar", "norm.ScalarOpt_dim",
-    "linalg_vector_norm", "cdist", "upsample_bilinear2d.vec", "upsample_nearest2d.vec", "acos", "asin", "cosh",
-    "sinh", "tan", "erfinv", "binary_cross_entropy_with_logits", "l1_loss", "smooth_l1_loss", "mse_loss",
-    "huber_loss", "nll_loss", "kl_div", "cosine_similarity",
+    "acos", "asin", "cosh", "erfinv", "exp", "expm1", "log", "log10", "log2", "log1p", "reciprocal", "rsqrt",
+    "sinh", "tan", "pow.Tensor_Scalar", "pow.Tensor_Tensor", "pow.Scalar", "softplus", "layer_norm",
+    "native_layer_norm", "rms_norm", "group_norm", "frobenius_norm.dim", "nuclear_norm", "nuclear_norm.dim",
+    "cosine_similarity", "poisson_nll_loss", "cosine_embedding_loss", "nll_loss", "nll_loss2d",
+    "hinge_embedding_loss", "kl_div", "l1_loss", "smooth_l1_loss", "huber_loss", "mse_loss", "margin_ranking_loss",
+    "multilabel_margin_loss", "soft_margin_loss", "triplet_margin_loss", "multi_margin_loss",
+    "binary_cross_entropy_with_logits", "dist", "pdist", "cdist", "renorm", "logsumexp", "upsample_nearest1d",
+    "upsample_nearest2d", "upsample_nearest3d", "upsample_linear1d", "upsample_bilinear2d", "upsample_trilinear3d",
+    "upsample_bicubic2d",
 )
-_CUDA_PROMOTE_OPS = ("grid_sampler", "addcmul", "addcdiv", "atan2", "cross", "dot", "index_put", "scatter_add")
-_CUDA_LOWER_OPS = ("einsum", "addmv", "mv", "addr")
+_CUDA_FP32_DTYPE_OPS = (  # fp32 through their dtype argument, as CUDA's set_opt_dtype: no fp32 copy of the input
+    "prod", "prod.dim_int", "softmax.int", "log_softmax.int", "cumprod", "cumsum", "linalg_vector_norm",
+    "linalg_matrix_norm", "sum", "sum.dim_IntList",
+)
+_CUDA_PROMOTE_OPS = ("addcdiv", "addcmul", "atan2", "bilinear", "cross", "dot", "vdot", "grid_sampler", "index_put",
+                     "tensordot", "scatter_add")
+_CUDA_LOWER_OPS = ("_convolution", "convolution", "addmv", "addr", "einsum", "mv", "chain_matmul", "linalg_multi_dot")
 
 
 def _autocast_kernel(op, policy: str):
+    dtype_index = next((i for i, a in enumerate(op._schema.arguments) if a.name == "dtype"), None)
+
     def kernel(*args, **kwargs):
-        floats = [t.dtype for t in tree_leaves((args, kwargs)) if isinstance(t, torch.Tensor) and t.is_floating_point()]
-        if policy == "fp32":
+        tensors = [t for t in tree_leaves((args, kwargs)) if isinstance(t, torch.Tensor) and t.is_floating_point()]
+        if policy == "fp32_dtype":
+            given = "dtype" in kwargs or (dtype_index is not None and len(args) > dtype_index)
+            if not given and tensors and tensors[0].dtype != torch.float32:
+                kwargs = {**kwargs, "dtype": torch.float32}
+            target = None
+        elif policy == "fp32":
             target = torch.float32
         elif policy == "lower":
             target = torch.get_autocast_dtype("cpu")
         else:  # promote: the widest floating input
-            target = max(floats, key=lambda d: torch.finfo(d).bits, default=None)
+            target = max((t.dtype for t in tensors), key=lambda d: torch.finfo(d).bits, default=None)
 
         def cast(t):
             if isinstance(t, torch.Tensor) and t.is_floating_point() and target is not None and t.dtype != target:
@@ -325,7 +341,8 @@ def cuda_autocast_policy(enabled: bool = True) -> Iterator[None]:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "overriding a previously registered kernel"
-            for names, policy in ((_CUDA_FP32_OPS, "fp32"), (_CUDA_PROMOTE_OPS, "promote"), (_CUDA_LOWER_OPS, "lower")):
+            for names, policy in ((_CUDA_FP32_OPS, "fp32"), (_CUDA_FP32_DTYPE_OPS, "fp32_dtype"),
+                                  (_CUDA_PROMOTE_OPS, "promote"), (_CUDA_LOWER_OPS, "lower")):
                 for name in names:
                     packet, _, overload = name.partition(".")
                     op = getattr(getattr(torch.ops.aten, packet), overload or "default")
