@@ -3,6 +3,7 @@
     python bench/bench_memory.py                                   # paper_r50, 448x800, T_h=4, batch 1
     python bench/bench_memory.py --json memory.json
     python bench/bench_memory.py --check                           # the tracker vs a real run's RSS, reduced size
+    python bench/bench_memory.py --time 5                          # the options' step time, reduced size
 
 Method: the model is built (random weights, ``FROM_SCRATCH_OVERRIDES``) and its parameters replaced
 by fake tensors (``FakeTensorMode``); one warm-up step makes the AdamW states, then the measured
@@ -195,6 +196,30 @@ def check(mixed: bool) -> list[dict]:
     return rows
 
 
+def step_times(repeats: int) -> list[dict]:
+    """CPU seconds of a real fp32 training step at the reduced size, per option set: the variants' steps
+    alternate (A, B, C, A, B, C, ...) in this one process, so that other load hits them alike; medians."""
+    import statistics
+    import time
+
+    runs = {}
+    for name, extra in OPTIONS.items():
+        cfg = compose("train", [*PAPER, *CHECK_SIZE, *extra])
+        torch.manual_seed(0)
+        module = build_module(cfg).train()
+        runs[name] = (module, _optimizer(module), training_batch(dict(cfg.data)), cfg.trainer.get("gradient_clip_val"))
+    times: dict[str, list[float]] = {name: [] for name in runs}
+    for i in range(repeats + 1):  # the first round warms up
+        for name, (module, optimizer, batch, clip) in runs.items():
+            start = time.perf_counter()
+            _step(module, batch, optimizer, None, False, clip)
+            if i:
+                times[name].append(time.perf_counter() - start)
+    base = statistics.median(times["none"])
+    return [{"options": name, "step_median_s": statistics.median(t), "min_s": min(t), "max_s": max(t),
+             "vs_none": statistics.median(t) / base} for name, t in times.items()]
+
+
 def table_rows(name: str, precision: str, report: dict) -> list[dict]:
     """Per stage: live bytes at its end and its peaks, GiB."""
     rows = [{"options": name, "precision": precision, "stage": s["stage"], "live_end_GiB": s["live_end_bytes"] / GIB,
@@ -210,6 +235,8 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also write every figure (bytes) here")
     parser.add_argument("--check", action="store_true",
                         help="only the tracker vs RSS at a reduced size (real tensors), not the paper table")
+    parser.add_argument("--time", type=int, metavar="N",
+                        help="only the step time of each option set at the reduced size, N alternating rounds")
     parser.add_argument("--override", action="append", default=[], help="extra config overrides (repeatable)")
     parser.add_argument("--rss-child", help=argparse.SUPPRESS)
     parser.add_argument("--mixed", action="store_true", help=argparse.SUPPRESS)
@@ -219,6 +246,12 @@ def main() -> None:
         return
     fmt = {"live_end_GiB": ".2f", "peak_GiB": ".2f", "act_peak_GiB": ".2f"}
     results: dict = {"config": [*PAPER, *args.override], "variants": {}}
+    if args.time:
+        rows = step_times(args.time)
+        report_table(f"real fp32 CPU training step, {torch.get_num_threads()} threads, variants alternating, "
+                     + " ".join(CHECK_SIZE), rows, {"step_median_s": ".2f", "min_s": ".2f", "max_s": ".2f",
+                                                   "vs_none": ".2f"})
+        return
     if args.check:
         rows = check(mixed=False)
         report_table("tracker vs peak RSS growth, real CPU step, fp32, " + " ".join(CHECK_SIZE), rows,

@@ -290,8 +290,8 @@ class BEVFormerEncoder(BEVEncoder):
             were.
         activation_checkpointing: run each encoder layer under ``torch.utils.checkpoint`` while
             gradients are on (BEVFormer's ``with_cp``): only the layers' inputs are kept for the
-            backward, which runs each layer's forward once more.
-            Same outputs and gradients (dropout masks replayed).
+            backward, which runs each layer's forward once more. Same outputs and gradients
+            (dropout masks replayed).
         sampling_chunk_queries: the spatial cross-attention samples this many queries per camera
             at a time, each chunk under checkpointing, so that one chunk's sample tensor is alive
             instead of the whole layer's (null: all at once). Same outputs and gradients.
@@ -457,7 +457,8 @@ class BEVFormerEncoder(BEVEncoder):
                 bev = queries
                 for layer in self.layers:
                     bev = run_layer(
-                        layer, self.activation_checkpointing, bev, pos, prev if self.temporal_self_attention else None, ref_2d, self.bev_shape,
+                        layer, self.activation_checkpointing,
+                        bev, pos, prev if self.temporal_self_attention else None, ref_2d, self.bev_shape,
                         level_feats, ref_cam[:, t], visible[:, t],
                     )
             aligned, prev = prev, bev
