@@ -12,3 +12,5 @@ history_grad: true       # false: history BEVs built without gradients, as BEVFo
 temporal_conv_layers: 0   # BEVDet4D-style concat fusion of the aligned previous BEV: n dilated 3x3 convs (0: TSA only, as BEVFormer)
 temporal_self_attention: true  # false: each frame's BEV from its own images alone; the history enters through temporal_conv_layers only
 max_visible_share: 0.28  # share of the BEV cells (0, 1] each camera's cross-attention gathers (a fixed size: no host sync); a camera seeing more drops the rest, and training warns with the share the data needs
+activation_checkpointing: false  # true: recompute each encoder layer in the backward instead of keeping its activations (BEVFormer's with_cp; less memory, one more forward of each layer; docs/memory.md)
+sampling_chunk_queries: null     # int: SCA samples this many queries per camera at a time, each chunk recomputed in the backward (less memory); null: all at once

@@ -47,9 +47,11 @@ from pipkit.models.bev.grid import (
     project_to_images,
     warp_bev,
 )
+from pipkit.models.heads.common import run_layer
 from pipkit.models.ops.deform_attn import multi_scale_deformable_attention
+from pipkit.models.ops.deform_attn_chunked import chunked_deformable_attention
 from pipkit.registry import register
-from pipkit.validation import check_positive_int, check_range
+from pipkit.validation import check_bool, check_positive_int, check_range
 
 
 def _init_offset_bias(bias: torch.Tensor, num_heads: int, repeat: int, num_points: int, inner: int) -> None:
@@ -185,7 +187,13 @@ class TemporalSelfAttention(nn.Module):
 
 
 class SpatialCrossAttention(nn.Module):
-    """Deformable attention from BEV pillars into the cameras that see them; see the module doc."""
+    """Deformable attention from BEV pillars into the cameras that see them; see the module doc.
+
+    ``sampling_chunk_queries`` (set by the encoder; None: whole) samples that many queries per
+    camera at a time (:func:`~pipkit.models.ops.deform_attn_chunked.chunked_deformable_attention`).
+    """
+
+    sampling_chunk_queries: int | None = None
 
     def __init__(
         self,
@@ -248,10 +256,11 @@ class SpatialCrossAttention(nn.Module):
         scale = torch.tensor(sizes, device=query.device, dtype=offsets.dtype).view(1, 1, 1, lv, 1, 1, 2)
         loc = ref.view(n, k, 1, 1, 1, d, 2) + offsets / scale
         weights = weights * views.point_mask.view(n, k, 1, 1, 1, d).to(weights.dtype)
-        out = multi_scale_deformable_attention(
+        out = chunked_deformable_attention(
             values,
             loc.reshape(n, k, m, lv, p * d, 2).to(values[0].dtype),
             weights.reshape(n, k, m, lv, p * d),
+            self.sampling_chunk_queries,
         )  # (N, K, C)
         slots = query.new_zeros(b * q, c).index_add(0, views.target, out.flatten(0, 1).to(query.dtype))
         slots = slots.view(b, q, c) / views.camera_count.to(query.dtype)
@@ -327,6 +336,13 @@ class BEVFormerEncoder(BEVEncoder):
             +-(2**n - 1) cells) -> added to the current BEV (last conv zero-initialized, so it
             starts as the identity), so a cell can compare where things are now with where they
             were.
+        activation_checkpointing: run each encoder layer under ``torch.utils.checkpoint`` while
+            gradients are on (BEVFormer's ``with_cp``): only the layers' inputs are kept for the
+            backward, which runs each layer's forward once more. Same outputs and gradients
+            (dropout masks replayed).
+        sampling_chunk_queries: the spatial cross-attention samples this many queries per camera
+            at a time, each chunk under checkpointing, so that one chunk's sample tensor is alive
+            instead of the whole layer's (null: all at once). Same outputs and gradients.
         temporal_self_attention: True (BEVFormer): the current frame's layers attend to the aligned
             previous BEV. False: each frame's BEV is built from its own images alone (TSA attends
             to the frame's own queries), so the history reaches the current BEV only through
@@ -363,8 +379,14 @@ class BEVFormerEncoder(BEVEncoder):
         temporal_conv_layers: int = 0,
         temporal_self_attention: bool = True,
         max_visible_share: float = 0.28,
+        activation_checkpointing: bool = False,
+        sampling_chunk_queries: int | None = None,
     ) -> None:
         super().__init__()
+        self.activation_checkpointing = check_bool("bevformer: activation_checkpointing", activation_checkpointing,
+                                                   error=ConfigError)
+        if sampling_chunk_queries is not None:
+            check_positive_int("bevformer: sampling_chunk_queries", sampling_chunk_queries, error=ConfigError)
         self.history_grad = bool(history_grad)
         self.temporal_self_attention = bool(temporal_self_attention)
         self.embed_dims = self.bev_channels = int(embed_dims)
@@ -393,6 +415,8 @@ class BEVFormerEncoder(BEVEncoder):
             BEVFormerLayer(c, self.num_heads, self.num_levels, int(num_points), d, float(dropout))
             for _ in range(int(num_layers))
         )
+        for layer in self.layers:
+            layer.sca.sampling_chunk_queries = sampling_chunk_queries
         check_range("bevformer: temporal_conv_layers", temporal_conv_layers, 0.0, error=ConfigError)
         self.temporal_fusion = temporal_fusion_convs(c, int(temporal_conv_layers)) if temporal_conv_layers else None
 
@@ -555,7 +579,8 @@ class BEVFormerEncoder(BEVEncoder):
         memory = prev if self.temporal_self_attention else None
         views = camera_views(ref_cam, visible, self.max_visible_cells)  # shared by the layers
         for layer in self.layers:
-            bev = layer(bev, pos, memory, ref_2d, self.bev_shape, level_feats, views)
+            bev = run_layer(layer, self.activation_checkpointing, bev, pos, memory, ref_2d, self.bev_shape,
+                            level_feats, views)
         return bev
 
     def _level_feats(self, feats: list[torch.Tensor], t: int) -> list[torch.Tensor]:
