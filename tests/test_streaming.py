@@ -216,3 +216,16 @@ def test_scene_sampler_cuts_scenes_when_ranks_outnumber_them() -> None:
     stamps = [3, 0, 4, 1, 2]
     ranks = [list(SceneSampler(["a"] * 5, stamps, num_replicas=2, rank=r)) for r in range(2)]
     assert [[stamps[i] for i in r] for r in ranks] == [[2, 3, 4], [0, 1]]
+
+
+def test_hooks_on_the_bev_encoder_see_the_window_and_the_streamed_frame() -> None:
+    """The model calls its BEV encoder as a module on both paths (``step=True`` for the window, ``prev_bev`` /
+    ``cur_from_prev`` for a streamed frame), so forward hooks on it (the memory tracker's stages, profilers)
+    fire on each, with the current frame's features only when streaming."""
+    module = build("data.num_history_frames=2")
+    seen: list[int] = []
+    module.model.bev_encoder.register_forward_hook(lambda mod, args, out: seen.append(int(args[0][0].shape[1])))
+    with torch.no_grad():
+        first = module.model(collate_samples([window(0, 2, 1)]))
+        module.model(collate_samples([window(1, 2, 1)]), stream=first.stream)
+    assert seen == [2, 1]

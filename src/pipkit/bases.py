@@ -73,6 +73,9 @@ class BEVEncoder(nn.Module):
     previous frame's state, so inference over a scene in time order costs one BEV a frame. An encoder
     whose history is a window of frames (lss / ipm with ``temporal``: the mean of every aligned history
     BEV) cannot be rebuilt from one state and leaves ``streams`` False: the model then always recomputes.
+    The model reaches both through the module call, so that hooks on the encoder see them: a streaming
+    encoder's ``forward`` also takes the keywords ``step=True`` (the window's :class:`BEVStep`) and
+    ``prev_bev`` / ``cur_from_prev`` (one streamed frame's :class:`BEVStep`, ``ego_from_past`` None).
     """
 
     predicts_depth: bool = False

@@ -213,16 +213,17 @@ class PIP(nn.Module):
         self, feats: list[torch.Tensor], batch: Batch, stream: BEVStream | None = None
     ) -> BEVEncoding:
         """Backbone levels (:meth:`features_for`) -> :class:`~pipkit.models.output.BEVEncoding`. An
-        encoder that streams computes the window with its :meth:`~pipkit.bases.BEVEncoder.forward_step`
-        (its state and the views it dropped come with the BEV) whether or not this model streams."""
+        encoder that streams computes the window as a :class:`~pipkit.bases.BEVStep` (the module called
+        with ``step=True``: its state and the views it dropped come with the BEV) whether or not this
+        model streams."""
         hw = tuple(batch.imgs.shape[-2:])
         if stream is not None or getattr(self.bev_encoder, "streams", False):
             if stream is None:
-                step = self.bev_encoder.forward_step(feats, batch.img_from_ego, batch.ego_from_past, hw)
+                step = self.bev_encoder(feats, batch.img_from_ego, batch.ego_from_past, hw, step=True)
             else:
                 self._check_stream(stream, batch)
-                step = self.bev_encoder.stream_step(feats, batch.img_from_ego[:, -1:], stream.bev,
-                                                    batch.ego_from_past[:, -2], hw)
+                step = self.bev_encoder(feats, batch.img_from_ego[:, -1:], None, hw, prev_bev=stream.bev,
+                                        cur_from_prev=batch.ego_from_past[:, -2])
             history = step.history_bev if self.wants_history_bev else None
             return BEVEncoding(step.bev, history, None, step.dropped_views, step.visible_share,
                                BEVStream(step.state) if self.can_stream else None)

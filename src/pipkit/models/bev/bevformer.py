@@ -47,7 +47,7 @@ from pipkit.models.bev.grid import (
     project_to_images,
     warp_bev,
 )
-from pipkit.models.heads.common import run_layer
+from pipkit.models.ops.checkpointing import run_layer
 from pipkit.models.ops.deform_attn import multi_scale_deformable_attention
 from pipkit.models.ops.deform_attn_chunked import chunked_deformable_attention
 from pipkit.registry import register
@@ -434,15 +434,28 @@ class BEVFormerEncoder(BEVEncoder):
         self,
         feats: list[torch.Tensor],
         img_from_ego: torch.Tensor,
-        ego_from_past: torch.Tensor,
+        ego_from_past: torch.Tensor | None,
         image_size_hw: Sequence[int],
         return_history: bool = False,
-    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        *,
+        step: bool = False,
+        prev_bev: torch.Tensor | None = None,
+        cur_from_prev: torch.Tensor | None = None,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor] | BEVStep:
         """The current frame's BEV ``(B, C, H_bev, W_bev)`` in the current ego frame, or with
-        ``return_history`` ``(bev, history_bev)``; see :meth:`forward_step`, which also gives the
-        frame's state for streaming and counts the views the cross-attention dropped."""
-        step = self.forward_step(feats, img_from_ego, ego_from_past, image_size_hw)
-        return (step.bev, step.history_bev) if return_history else step.bev
+        ``return_history`` ``(bev, history_bev)``.
+
+        The streaming contract (:class:`~pipkit.bases.BEVEncoder`), through the module call so that
+        hooks on the encoder see it: ``step=True`` gives the window's :class:`~pipkit.bases.BEVStep`
+        (:meth:`forward_step`: also the frame's state for streaming and the views the cross-attention
+        dropped); ``cur_from_prev`` given (``ego_from_past`` then unused) gives one streamed frame's
+        :class:`~pipkit.bases.BEVStep` from ``prev_bev`` (:meth:`stream_step`)."""
+        if cur_from_prev is not None:
+            return self.stream_step(feats, img_from_ego, prev_bev, cur_from_prev, image_size_hw)
+        out = self.forward_step(feats, img_from_ego, ego_from_past, image_size_hw)
+        if step:
+            return out
+        return (out.bev, out.history_bev) if return_history else out.bev
 
     def query_pos(self) -> torch.Tensor:
         """Learned positional embedding of every cell, row-major: ``(H_bev * W_bev, C)``."""
