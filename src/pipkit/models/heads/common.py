@@ -14,9 +14,9 @@ import math
 from collections.abc import Sequence
 
 import torch
-import torch.utils.checkpoint
 from torch import nn
 
+from pipkit.models.ops.checkpointing import run_layer
 from pipkit.models.ops.deform_attn import multi_scale_deformable_attention
 
 RangeM = Sequence[float]
@@ -207,15 +207,6 @@ class DecoderLayer(nn.Module):
         query = self.norm1(query + self.dropout(self.self_attention(query, query_pos, **self_attn_kwargs)))
         query = self.norm2(query + self.cross_attn(query + query_pos, reference_uv, bev))
         return self.norm3(query + self.dropout(self.ffn(query)))
-
-
-def run_layer(layer: nn.Module, checkpointed: bool, *args: object, **kwargs: object) -> torch.Tensor:
-    """``layer(*args, **kwargs)``; with ``checkpointed`` and gradients on, under activation checkpointing
-    (``torch.utils.checkpoint``, non-reentrant: only the layer's inputs are kept, its inside is recomputed
-    in the backward with the same dropout masks), as BEVFormer's and mmcv's ``with_cp`` layers do."""
-    if checkpointed and torch.is_grad_enabled():
-        return torch.utils.checkpoint.checkpoint(layer, *args, use_reentrant=False, **kwargs)
-    return layer(*args, **kwargs)
 
 
 def bias_for_prior(prior_prob: float = 0.01) -> float:
