@@ -57,7 +57,11 @@ def evaluate(cfg: DictConfig) -> None:
         report["devkit"] = _devkit_scores(cfg, dm, records, collector.results, devkit_split, run_detection_eval)
     json_path, md_path = write_report(report, cfg.paths.output_dir)
     print(md_path.read_text())
-    print(f"inference: {memory.streamed} samples streamed, {memory.recomputed} recomputed over their window")
+    if streaming and module.model.can_stream:
+        print(f"inference: {memory.streamed} samples streamed, {memory.recomputed} recomputed over their window")
+    else:
+        reason = "streaming=false" if not streaming else "this model cannot stream"
+        print(f"inference: every sample recomputed over its window ({reason})")
     print(f"metrics -> {json_path}")
 
 
