@@ -57,7 +57,7 @@ BENCHMARKS = (
     Benchmark("profile_demo_step"),
     Benchmark("bench_motion_metrics"),
     Benchmark("bench_ap_metrics"),
-    Benchmark("bench_memory"),  # paper_r50 under fake tensors: about 10 min, little RAM
+    Benchmark("bench_memory"),  # paper_r50 under fake tensors: about 2 min, little RAM
     Benchmark("bench_gpu_latency", needs_cuda=True),
 )
 """The suite, cheapest set-up first; ``bench_synth`` also generates the default world the next ones read."""
