@@ -55,7 +55,8 @@ def scene_batch(frames: list[torch.Tensor], k: int, t_h: int, hw: tuple[int, int
         img_from_ego=rig.expand(1, t_h, n_v, 4, 4).clone().to(device),
         ego_from_past=torch.stack([cur_from_global @ pose(i) for i in idx])[None].to(device),
         gt_boxes=[], gt_labels=[], gt_future=[], gt_future_valid=[], gt_map_pts=[], gt_map_labels=[],
-        meta=[{"sample_token": f"f{k}", "frame_tokens": [f"f{i}" for i in idx]}],
+        meta=[{"sample_token": f"f{k}", "frame_tokens": [f"f{i}" for i in idx],
+               "history_valid": [i == k - (t_h - 1 - t) for t, i in enumerate(idx)]}],
     )
 
 
