@@ -230,3 +230,34 @@ def test_training_warns_once_where_the_cross_attention_cap_drops_views(tmp_path)
     need = float(out.bev_visible_share.max())  # the rig's rear camera: about a quarter of the cells
     assert 0.24 < need < 0.3 and "model.bev_encoder.max_visible_share=0.1 " in caps[0]
     assert f"({need:.3f})" in caps[0] and f"at least {math.ceil(need * 100) / 100:g} " in caps[0]
+
+
+@pytest.mark.parametrize("streaming", [True, False], ids=["streaming", "recompute"])
+def test_inference_warns_once_at_the_end_of_a_predict_epoch(tmp_path, streaming: bool) -> None:
+    """A predict epoch of the tiny demo model with the cap below what the rig needs: the dropped views are
+    added up without a host sync in the steps and warned once when the epoch ends, naming the checkpoint's
+    cap as the thing to train with (eval and predict run the model as saved); a cap that fits warns nothing."""
+    import warnings
+
+    import lightning as L
+    from torch.utils.data import DataLoader
+
+    from pipkit.training.module import ViewCapWarning
+    from test_pip import TINY, _Samples
+
+    def predict(share: float) -> list[str]:
+        torch.manual_seed(0)
+        module = build_module(compose("train", TINY + [f"model.bev_encoder.max_visible_share={share}"]))
+        module.streaming = streaming
+        loader = DataLoader(_Samples([sample(1), sample(2)]), batch_size=1, collate_fn=collate_samples)
+        trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                            enable_model_summary=False, default_root_dir=tmp_path, accelerator="cpu")
+        with warnings.catch_warnings(record=True) as record:
+            warnings.simplefilter("always")
+            trainer.predict(module, dataloaders=loader)
+        return [str(w.message) for w in record if issubclass(w.category, ViewCapWarning)]
+
+    caps = predict(0.1)
+    assert len(caps) == 1 and "dropped in this split" in caps[0], caps
+    assert "the checkpoint was trained with it; train with at least 0." in caps[0]
+    assert predict(0.28) == []

@@ -57,16 +57,21 @@ class ViewCapWarning(UserWarning):
     """The BEV encoder's cross-attention dropped camera views: its per-camera cap is below what the data needs."""
 
 
-def dropped_views_message(dropped: torch.Tensor | None, visible_share: torch.Tensor | None, cap: float) -> str | None:
-    """The one-line warning for a step whose encoder dropped views (``dropped (B,)``, ``visible_share
-    (B,)``, see :class:`~pipkit.models.output.PIPOutput`), or None where it dropped none. Reads both on
-    the host (a sync): called at the logging steps only."""
+def dropped_views_message(dropped: torch.Tensor | None, visible_share: torch.Tensor | None, cap: float,
+                          inference: bool = False) -> str | None:
+    """The one-line warning for a step (or, ``inference``, a test / predict epoch) whose encoder dropped views
+    (``dropped``, ``visible_share``: ``(B,)`` or summed / maxed, see :class:`~pipkit.models.output.PIPOutput`),
+    or None where it dropped none. Reads both on the host (a sync): called at the logging steps and at the
+    end of an inference epoch only. At inference the cap is the checkpoint's (its model is used as saved),
+    so the remedy named is training with a larger one."""
     if dropped is None or visible_share is None or not int(dropped.sum()):
         return None
     need = float(visible_share.max())
+    least = f"{math.ceil(need * 100) / 100:g}"
+    where, remedy = (("in this split", f"the checkpoint was trained with it; train with at least {least}")
+                     if inference else ("in this step", f"set it to at least {least}"))
     return (f"model.bev_encoder.max_visible_share={cap:g} is below the share of the BEV cells one camera sees "
-            f"({need:.3f}): {int(dropped.sum())} camera views of cells were dropped in this step; set it to at "
-            f"least {math.ceil(need * 100) / 100:g} (warned once)")
+            f"({need:.3f}): {int(dropped.sum())} camera views of cells were dropped {where}; {remedy} (warned once)")
 
 
 class StepResult(NamedTuple):
@@ -129,6 +134,7 @@ class PIPModule(L.LightningModule):
         # this epoch's training losses: key -> (sum of value x batch size, sum of batch sizes)
         self._train_sums: dict[str, tuple[torch.Tensor, int]] = {}
         self._warned_dropped_views = False
+        self._inference_views: tuple[torch.Tensor, torch.Tensor] | None = None  # dropped views, largest share
         self.streaming = False
         """Test and predict steps stream (:class:`StreamMemory`) where the model can; the inference
         commands set it from their ``streaming`` key. Training and its validation always recompute."""
@@ -184,13 +190,26 @@ class PIPModule(L.LightningModule):
     def infer(self, batch: Batch) -> PIPOutput:
         """The model's outputs at inference: streamed from the previous frame's state where
         :attr:`streaming` is on, the model can stream and :class:`StreamMemory` holds the state the batch
-        needs; else over the batch's window. Either way the batch's own state is stored for the next."""
+        needs; else over the batch's window. Either way the batch's own state is stored for the next, and
+        the camera views the encoder dropped are added up (tensors: read once, when the epoch ends)."""
         if not (self.streaming and self.model.can_stream):
-            return self.model(batch)
-        stream = self.stream_memory.previous(batch.meta)
-        out = self.model(batch, stream=stream)
-        self.stream_memory.store(batch.meta, out.stream, streamed=stream is not None)
+            out = self.model(batch)
+        else:
+            stream = self.stream_memory.previous(batch.meta)
+            out = self.model(batch, stream=stream)
+            self.stream_memory.store(batch.meta, out.stream, streamed=stream is not None)
+        if out.bev_dropped_views is not None and out.bev_visible_share is not None:
+            dropped, share = out.bev_dropped_views.sum(), out.bev_visible_share.max()
+            if self._inference_views is not None:
+                dropped, share = dropped + self._inference_views[0], share.maximum(self._inference_views[1])
+            self._inference_views = (dropped, share)
         return out
+
+    def _warn_inference_views(self) -> None:
+        """At the end of a test / predict epoch: :meth:`_warn_dropped_views` over the views it dropped."""
+        if self._inference_views is not None:
+            self._warn_dropped_views(*self._inference_views, inference=True)
+        self._inference_views = None
 
     def _step(self, batch: Batch, stage: str, metrics=None) -> StepResult:
         """Losses and, when ``metrics`` is given, the batch's predictions (scored); val / test losses are
@@ -247,12 +266,13 @@ class PIPModule(L.LightningModule):
                           on_step=True, on_epoch=False)
             self._warn_dropped_views(outputs.get("bev_dropped_views"), outputs.get("bev_visible_share"))
 
-    def _warn_dropped_views(self, dropped: torch.Tensor | None, visible_share: torch.Tensor | None) -> None:
-        """Warn once where this step's BEV encoder dropped camera views (:func:`dropped_views_message`)."""
+    def _warn_dropped_views(self, dropped: torch.Tensor | None, visible_share: torch.Tensor | None,
+                            inference: bool = False) -> None:
+        """Warn once where the BEV encoder dropped camera views (:func:`dropped_views_message`)."""
         if self._warned_dropped_views:
             return
         cap = float(getattr(self.model.bev_encoder, "max_visible_share", 1.0))
-        message = dropped_views_message(dropped, visible_share, cap)
+        message = dropped_views_message(dropped, visible_share, cap, inference)
         if message is not None:
             self._warned_dropped_views = True
             warnings.warn(message, ViewCapWarning, stacklevel=2)
@@ -284,15 +304,21 @@ class PIPModule(L.LightningModule):
 
     def on_test_epoch_start(self) -> None:
         self.stream_memory.clear()
+        self._inference_views = None
 
     def on_predict_epoch_start(self) -> None:
         self.stream_memory.clear()
+        self._inference_views = None
+
+    def on_predict_epoch_end(self) -> None:
+        self._warn_inference_views()
 
     def on_validation_epoch_end(self) -> None:
         self._log_metrics("val", self.val_metrics)
 
     def on_test_epoch_end(self) -> None:
         self._log_metrics("test", self.test_metrics)
+        self._warn_inference_views()
 
     def _log_metrics(self, stage: str, metrics) -> None:
         """Compute (synced over ranks by torchmetrics), log ``<stage>/<key>`` and reset."""
