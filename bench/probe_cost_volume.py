@@ -54,7 +54,7 @@ def main() -> None:
     seen = 0
     with torch.no_grad():
         for batch in dm.dataloader("val", shuffle=True):
-            bev, history = model.encode_with_history(batch)[:2]
+            bev, history = model.encode(batch)[:2]
             corr = local_correlation(bev.float(), history.float(), args.radius)
             table = shift_velocities_mps(args.radius, bev.shape[-2:], bev_range, 0.5 * model.history_stride)
             if own is not None:

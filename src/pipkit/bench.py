@@ -106,12 +106,6 @@ class StagedPass:
     stream: BEVStream | None
 
 
-def staged_forward(model, batch: Batch, post_cfg: Mapping[str, Any], device: torch.device) -> dict[str, float]:
-    """One inference pass over the batch's whole window through PIP's sub-steps; seconds per stage and
-    ``total`` (:func:`staged_pass` without a stream)."""
-    return staged_pass(model, batch, post_cfg, device).times
-
-
 def staged_pass(model, batch: Batch, post_cfg: Mapping[str, Any], device: torch.device,
                 stream: BEVStream | None = None) -> StagedPass:
     """One inference pass through PIP's sub-steps, streaming from ``stream`` where given.

@@ -177,10 +177,6 @@ class PIP(nn.Module):
         return bool(getattr(self.bev_encoder, "streams", False)) and self.num_history_frames > 1 \
             and not self.wants_depth
 
-    def encode_with_history(self, batch: Batch) -> BEVEncoding:
-        """Images -> :class:`~pipkit.models.output.BEVEncoding` over the batch's whole history window."""
-        return self.encode(batch)
-
     def encode(self, batch: Batch, stream: BEVStream | None = None) -> BEVEncoding:
         """Images -> :class:`~pipkit.models.output.BEVEncoding`: the current frame's BEV (B, C, H_bev,
         W_bev), the aligned previous-frame BEV when the det head needs it, else None, the current frame's
@@ -204,10 +200,6 @@ class PIP(nn.Module):
             current = self._features(batch.imgs[:, -1:])
             return [torch.cat([p, c], dim=1) for p, c in zip(past, current, strict=False)]
         return self._features(batch.imgs)
-
-    def bev_from_features(self, feats: list[torch.Tensor], batch: Batch) -> BEVEncoding:
-        """Backbone levels of the window -> :class:`~pipkit.models.output.BEVEncoding`, see :meth:`encode`."""
-        return self.encode_features(feats, batch)
 
     def encode_features(
         self, feats: list[torch.Tensor], batch: Batch, stream: BEVStream | None = None
