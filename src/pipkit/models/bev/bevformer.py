@@ -189,11 +189,9 @@ class TemporalSelfAttention(nn.Module):
 class SpatialCrossAttention(nn.Module):
     """Deformable attention from BEV pillars into the cameras that see them; see the module doc.
 
-    ``sampling_chunk_queries`` (set by the encoder; None: whole) samples that many queries per
-    camera at a time (:func:`~pipkit.models.ops.deform_attn_chunked.chunked_deformable_attention`).
+    ``sampling_chunk_queries`` (None: whole) samples that many queries per camera at a time
+    (:func:`~pipkit.models.ops.deform_attn_chunked.chunked_deformable_attention`).
     """
-
-    sampling_chunk_queries: int | None = None
 
     def __init__(
         self,
@@ -203,8 +201,10 @@ class SpatialCrossAttention(nn.Module):
         num_points: int,
         num_heights: int,
         dropout: float,
+        sampling_chunk_queries: int | None = None,
     ) -> None:
         super().__init__()
+        self.sampling_chunk_queries = sampling_chunk_queries
         self.num_heads, self.num_levels = num_heads, num_levels
         self.num_points, self.num_heights = num_points, num_heights
         n = num_heads * num_levels * num_points * num_heights
@@ -278,10 +278,12 @@ class BEVFormerLayer(nn.Module):
         num_points: int,
         num_heights: int,
         dropout: float,
+        sampling_chunk_queries: int | None = None,
     ) -> None:
         super().__init__()
         self.tsa = TemporalSelfAttention(embed_dims, num_heads, num_points, dropout)
-        self.sca = SpatialCrossAttention(embed_dims, num_heads, num_levels, num_points, num_heights, dropout)
+        self.sca = SpatialCrossAttention(embed_dims, num_heads, num_levels, num_points, num_heights, dropout,
+                                         sampling_chunk_queries)
         self.ffn = nn.Sequential(
             nn.Linear(embed_dims, 2 * embed_dims),
             nn.ReLU(inplace=True),
@@ -412,11 +414,10 @@ class BEVFormerEncoder(BEVEncoder):
         self.level_embeds = nn.Parameter(torch.randn(self.num_levels, c) * 0.02)
         d = len(self.pillar_heights_m)
         self.layers = nn.ModuleList(
-            BEVFormerLayer(c, self.num_heads, self.num_levels, int(num_points), d, float(dropout))
+            BEVFormerLayer(c, self.num_heads, self.num_levels, int(num_points), d, float(dropout),
+                           sampling_chunk_queries)
             for _ in range(int(num_layers))
         )
-        for layer in self.layers:
-            layer.sca.sampling_chunk_queries = sampling_chunk_queries
         check_range("bevformer: temporal_conv_layers", temporal_conv_layers, 0.0, error=ConfigError)
         self.temporal_fusion = temporal_fusion_convs(c, int(temporal_conv_layers)) if temporal_conv_layers else None
 
